@@ -1,0 +1,224 @@
+"""The observation/step semantics that every suite shares (REFERENCE.md, Units and Observations).
+
+A suite adapter is a :class:`SimCore`: it steps its simulator once per call and knows its task's
+success rule, proprio vector, low-dimensional state and camera. :class:`ModemEnv` wraps any core
+into the one ``gymnasium.Env`` the rest of the project uses: action repeat, sparse or dense reward,
+sticky success, a fixed episode length without early termination, and stacked uint8 frames.
+"""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from collections import deque
+from dataclasses import dataclass
+from typing import Any, Literal
+
+import gymnasium as gym
+import numpy as np
+
+from modem.errors import ModemUserError
+
+ObsMode = Literal["rgb+state", "rgb", "state"]
+OBS_MODES: tuple[str, ...] = ("rgb+state", "rgb", "state")
+RewardType = Literal["sparse", "dense"]
+
+
+class SimulatorUnstable(RuntimeError):
+    """The physics diverged (NaN/inf state or a MuJoCo instability warning)."""
+
+
+@dataclass(frozen=True)
+class SubStep:
+    """What one simulator step of a core reports."""
+
+    reward: float  # the suite's own reward for this simulator step (used when dense)
+    success: bool  # the task's success rule on the state after this step
+    terminated: bool = False  # only user envs (gym:) may end an episode early
+
+
+class SimCore(ABC):
+    """One simulator instance of one task. ``step`` advances one simulator (control) step."""
+
+    action_dim: int
+    proprio_dim: int
+    state_dim: int
+    reward_type: RewardType
+    camera_label: str  # human-readable camera description, for `modem envs show`
+
+    @abstractmethod
+    def reset(self, seed: int | None) -> None:
+        """Start a new episode; ``seed`` reseeds the task's randomness when given."""
+
+    @abstractmethod
+    def step(self, action: np.ndarray) -> SubStep:
+        """Apply ``action`` (float32 in [-1, 1]) for one simulator step."""
+
+    @abstractmethod
+    def proprio(self) -> np.ndarray:
+        """Proprioceptive vector (float32, ``proprio_dim``) of the current state."""
+
+    @abstractmethod
+    def state(self) -> np.ndarray:
+        """Full low-dimensional observation (float32, ``state_dim``) of the current state."""
+
+    @abstractmethod
+    def render(self) -> np.ndarray:
+        """Current frame, uint8 (H, W, 3), upright, at the size the core was built for."""
+
+    def close(self) -> None:  # noqa: B027 - optional hook
+        """Release renderer and simulator resources."""
+
+
+@dataclass(frozen=True)
+class TaskSpec:
+    """Everything a consumer (agent, buffer, logger) needs to know about an environment."""
+
+    task: str  # our task name, e.g. "mw-assembly"
+    suite: str  # "metaworld" | "adroit" | "dmcontrol" | "gym"
+    obs: str  # observation mode, one of OBS_MODES
+    image_size: int
+    frame_stack: int
+    action_repeat: int
+    episode_length: int  # interaction steps (agent decisions) per episode
+    action_dim: int
+    state_dim: int  # size of obs["state"]: proprio for images, full state for obs="state"
+    reward_type: str  # "sparse" (success - 1 per step) or "dense" (suite reward, summed)
+    camera: str
+    seed: int
+
+    @property
+    def has_rgb(self) -> bool:
+        return "rgb" in self.obs
+
+    @property
+    def has_state(self) -> bool:
+        return "state" in self.obs
+
+    @property
+    def env_steps_per_episode(self) -> int:
+        return self.episode_length * self.action_repeat
+
+
+class ModemEnv(gym.Env):
+    """A suite core with MoDem's observation layout and episode semantics.
+
+    Observation: ``gymnasium.spaces.Dict`` with ``rgb`` uint8 (3*frame_stack, H, W), frames
+    stacked on channels with the newest last, and/or ``state`` float32. Reward per interaction
+    step: sparse tasks give ``success_now - 1`` (0 when solved, -1 otherwise, as the reference
+    code); dense tasks give the sum of the suite's rewards over the repeated simulator steps.
+    ``info["success"]`` is true once the task succeeded at any interaction step of the episode;
+    ``info["success_now"]`` is the instantaneous signal. Episodes never terminate early (except a
+    user env that says so); they are truncated after ``episode_length`` interaction steps, or
+    early with ``info["unstable"] = True`` when the simulator diverges.
+    """
+
+    metadata = {"render_modes": ["rgb_array"]}
+
+    def __init__(self, core: SimCore, spec: TaskSpec) -> None:
+        super().__init__()
+        self.core = core
+        self.task_spec = spec
+        self.render_mode = "rgb_array" if spec.has_rgb else None
+        spaces: dict[str, gym.Space] = {}
+        if spec.has_rgb:
+            size = spec.image_size
+            spaces["rgb"] = gym.spaces.Box(
+                0, 255, shape=(3 * spec.frame_stack, size, size), dtype=np.uint8
+            )
+        if spec.has_state:
+            spaces["state"] = gym.spaces.Box(
+                -np.inf, np.inf, shape=(spec.state_dim,), dtype=np.float32
+            )
+        self.observation_space = gym.spaces.Dict(spaces)
+        self.action_space = gym.spaces.Box(-1.0, 1.0, shape=(spec.action_dim,), dtype=np.float32)
+        self._frames: deque[np.ndarray] = deque(maxlen=spec.frame_stack)
+        self._t = 0
+        self._success = False
+        self._done = True
+        self._next_seed: int | None = spec.seed
+
+    # -- gymnasium API ----------------------------------------------------------------------
+    def reset(
+        self, *, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+        super().reset(seed=seed)
+        if seed is None:  # first reset uses the seed given to make_env
+            seed, self._next_seed = self._next_seed, None
+        self.core.reset(seed)
+        self._t = 0
+        self._success = False
+        self._done = False
+        if self.task_spec.has_rgb:
+            frame = self._frame()
+            self._frames.clear()
+            for _ in range(self.task_spec.frame_stack):
+                self._frames.append(frame)
+        info = {"success": False, "success_now": False, "env_steps": 0, "unstable": False}
+        return self._observation(), info
+
+    def step(
+        self, action: np.ndarray
+    ) -> tuple[dict[str, np.ndarray], float, bool, bool, dict[str, Any]]:
+        if self._done:
+            raise RuntimeError("step() called on a finished episode; call reset() first.")
+        action = np.asarray(action, dtype=np.float32)
+        if action.shape != self.action_space.shape:
+            raise ModemUserError(
+                f"action has shape {action.shape}; {self.task_spec.task} expects "
+                f"{self.action_space.shape}."
+            )
+        if not np.all(np.isfinite(action)):
+            raise ModemUserError(f"action contains NaN or inf: {action}")
+        action = np.clip(action, -1.0, 1.0)
+
+        dense_reward = 0.0
+        sub = SubStep(reward=0.0, success=False)
+        unstable = False
+        for _ in range(self.task_spec.action_repeat):
+            try:
+                sub = self.core.step(action)
+            except SimulatorUnstable:
+                unstable = True
+                break
+            dense_reward += sub.reward
+            if sub.terminated:
+                break
+        self._t += 1
+        success_now = bool(sub.success) and not unstable
+        self._success = self._success or success_now
+        if self.task_spec.reward_type == "sparse":
+            reward = float(success_now) - 1.0
+        else:
+            reward = float(dense_reward)
+        terminated = bool(sub.terminated)
+        truncated = unstable or self._t >= self.task_spec.episode_length
+        self._done = terminated or truncated
+        if self.task_spec.has_rgb and not unstable:
+            self._frames.append(self._frame())
+        info = {
+            "success": self._success,
+            "success_now": success_now,
+            "env_steps": self._t * self.task_spec.action_repeat,
+            "unstable": unstable,
+        }
+        return self._observation(), reward, terminated, truncated, info
+
+    def render(self) -> np.ndarray:
+        """The current frame as uint8 (H, W, 3)."""
+        return self.core.render()
+
+    def close(self) -> None:
+        self.core.close()
+
+    # -- helpers ----------------------------------------------------------------------------
+    def _frame(self) -> np.ndarray:
+        return np.ascontiguousarray(self.core.render().transpose(2, 0, 1))
+
+    def _observation(self) -> dict[str, np.ndarray]:
+        obs: dict[str, np.ndarray] = {}
+        if self.task_spec.has_rgb:
+            obs["rgb"] = np.concatenate(self._frames, axis=0)
+        if self.task_spec.has_state:
+            vec = self.core.proprio() if self.task_spec.has_rgb else self.core.state()
+            obs["state"] = np.asarray(vec, dtype=np.float32)
+        return obs
