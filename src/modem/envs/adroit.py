@@ -78,7 +78,7 @@ class AdroitCore(SimCore):
         self.state_dim = int(self._env.observation_space.shape[0])
         self.proprio_dim = {"door": 30, "hammer": 36, "pen": 27}[task]
         self._obs = np.zeros(self.state_dim)
-        self._renderer: FrameRenderer | None = None
+        self.renderer: FrameRenderer | None = None
         camera = camera or DEFAULT_CAMERA
         model = self._env.model
         import mujoco
@@ -90,7 +90,7 @@ class AdroitCore(SimCore):
             cam = VIEW_1
             self.camera_label = "view_1 (pen's view_1 pose, defined by modem)"
         if image_size is not None:
-            self._renderer = FrameRenderer(model, image_size, cam, quality=quality)
+            self.renderer = FrameRenderer(model, image_size, cam, quality=quality)
 
     def reset(self, seed: int | None) -> None:
         obs, _ = self._env.reset(seed=seed)
@@ -138,12 +138,17 @@ class AdroitCore(SimCore):
     def state(self) -> np.ndarray:
         return np.asarray(self._obs, dtype=np.float32)
 
+    @property
+    def sim_data(self):
+        """The simulator's ``mujoco.MjData`` (for tests and state inspection)."""
+        return self._env.data
+
     def render(self) -> np.ndarray:
-        if self._renderer is None:
+        if self.renderer is None:
             raise RuntimeError("this env was built without images (obs='state')")
-        return self._renderer.render(self._env.data)
+        return self.renderer.render(self._env.data)
 
     def close(self) -> None:
-        if self._renderer is not None:
-            self._renderer.close()
+        if self.renderer is not None:
+            self.renderer.close()
         self._env.close()

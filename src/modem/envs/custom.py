@@ -48,7 +48,8 @@ class GymCore(SimCore):
 
     def __init__(self, env_id: str, *, image_size: int | None, reward_type: str) -> None:
         try:
-            self._env = gym.make(env_id, render_mode="rgb_array" if image_size else None)
+            kwargs = {"render_mode": "rgb_array"} if image_size else {}
+            self._env = gym.make(env_id, **kwargs)
         except gym.error.Error as exc:
             raise ModemUserError(
                 f"gym:{env_id}: gymnasium could not make it ({exc}). Register it first "

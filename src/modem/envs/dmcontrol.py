@@ -71,9 +71,9 @@ class DMControlCore(SimCore):
         elif isinstance(camera, str) and camera.isdigit():
             camera = int(camera)
         self.camera_label = f"camera {camera}" if isinstance(camera, int) else camera
-        self._renderer: FrameRenderer | None = None
+        self.renderer: FrameRenderer | None = None
         if image_size is not None:
-            self._renderer = FrameRenderer(
+            self.renderer = FrameRenderer(
                 self._env.physics.model.ptr, image_size, camera, quality=quality
             )
 
@@ -107,12 +107,17 @@ class DMControlCore(SimCore):
     def state(self) -> np.ndarray:
         return self._obs
 
+    @property
+    def sim_data(self):
+        """The simulator's ``mujoco.MjData`` (for tests and state inspection)."""
+        return self._env.physics.data.ptr
+
     def render(self) -> np.ndarray:
-        if self._renderer is None:
+        if self.renderer is None:
             raise RuntimeError("this env was built without images (obs='state')")
-        return self._renderer.render(self._env.physics.data.ptr)
+        return self.renderer.render(self._env.physics.data.ptr)
 
     def close(self) -> None:
-        if self._renderer is not None:
-            self._renderer.close()
+        if self.renderer is not None:
+            self.renderer.close()
         self._env.close()

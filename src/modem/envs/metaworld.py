@@ -53,11 +53,15 @@ class MetaWorldCore(SimCore):
         env_cls = _env_classes()[f"{name}-v3-goal-observable"]
         self._env = env_cls(seed=seed)
         self._env._freeze_rand_vec = False  # else every reset has the same object layout
+        # Draw layouts from the env's own seeded generator, not the global numpy one (which
+        # Meta-World uses by default and ignores reset(seed=...)): same seed, same episodes.
+        self._env.seeded_rand_vec = True
+        self._env.seed(seed)
         # Meta-World raises once its path length is exceeded; our wrapper owns the time limit.
         self._env.max_path_length = max_env_steps + 1
         self.action_dim = int(self._env.action_space.shape[0])
         self._obs = np.zeros(self.state_dim, dtype=np.float64)
-        self._renderer: FrameRenderer | None = None
+        self.renderer: FrameRenderer | None = None
         camera = camera or DEFAULT_CAMERA
         self.camera_label = camera
         model = self._env.model
@@ -66,12 +70,14 @@ class MetaWorldCore(SimCore):
             model.cam_pos[cam_id] = MODEM_CAMERA_POS
             self.camera_label = f"{camera} moved to {MODEM_CAMERA_POS} (MoDem)"
         if image_size is not None:
-            self._renderer = FrameRenderer(
+            self.renderer = FrameRenderer(
                 model, image_size, camera, quality=quality, flip_vertical=True
             )
 
     def reset(self, seed: int | None) -> None:
-        obs, _ = self._env.reset(seed=seed)
+        if seed is not None:
+            self._env.seed(seed)
+        obs, _ = self._env.reset()
         self._obs = obs
 
     def step(self, action: np.ndarray) -> SubStep:
@@ -87,12 +93,17 @@ class MetaWorldCore(SimCore):
     def state(self) -> np.ndarray:
         return self._obs.astype(np.float32)
 
+    @property
+    def sim_data(self):
+        """The simulator's ``mujoco.MjData`` (for tests and state inspection)."""
+        return self._env.data
+
     def render(self) -> np.ndarray:
-        if self._renderer is None:
+        if self.renderer is None:
             raise RuntimeError("this env was built without images (obs='state')")
-        return self._renderer.render(self._env.data)
+        return self.renderer.render(self._env.data)
 
     def close(self) -> None:
-        if self._renderer is not None:
-            self._renderer.close()
+        if self.renderer is not None:
+            self.renderer.close()
         self._env.close()

@@ -70,6 +70,10 @@ def configure_gl() -> str | None:
         return os.environ["MUJOCO_GL"]
     if "mujoco" in sys.modules:
         # Too late to choose: mujoco already bound its GL backend at import.
+        os.environ["MODEM_GL_FAILURES"] = (
+            "none: `mujoco` was imported before `modem.envs`, with MUJOCO_GL unset, so it bound "
+            "its default (windowed) backend; import modem.envs first or set MUJOCO_GL=egl"
+        )
         return None
     failures = {}
     for backend in ("egl", "osmesa"):
@@ -202,10 +206,14 @@ class FrameRenderer:
                     f"camera id {camera} is out of range (model has {model.ncam})."
                 )
             self._camera = int(camera)
+        renderer = mujoco.Renderer.__new__(mujoco.Renderer)
         try:
-            self._renderer = mujoco.Renderer(model, size, size)
+            renderer.__init__(model, size, size)
         except Exception as exc:  # backend failures surface as various GL/EGL errors
-            raise RenderBackendError(backend_help(exc)) from exc
+            # A half-built Renderer's __del__ would print its own traceback; disarm it.
+            renderer._gl_context = renderer._mjr_context = None
+            raise RenderBackendError(backend_help(exc)) from None
+        self._renderer = renderer
         # (Re-)registered after the exit hook that each new mujoco GL context adds, so it runs
         # before them.
         atexit.unregister(_close_live_renderers)

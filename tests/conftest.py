@@ -1,0 +1,112 @@
+"""Shared fixtures: a tiny Gymnasium env registered for the tests, a scriptable fake SimCore,
+and a folder for artefacts a person can look at (frames)."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+import modem.envs  # noqa: F401  (chooses the GL backend before anything imports mujoco)
+from modem.envs.base import SimCore, SimulatorUnstable, SubStep
+
+OUTPUT_DIR = Path(os.environ.get("MODEM_TEST_OUTPUT", "test-output"))
+
+
+@pytest.fixture(scope="session")
+def output_dir() -> Path:
+    """Where tests leave frames for a person to look at (default ./test-output)."""
+    OUTPUT_DIR.mkdir(parents=True, exist_ok=True)
+    return OUTPUT_DIR
+
+
+class PointReach(gym.Env):
+    """A 2-D point that must reach the origin; renders a 32x48 image with numpy.
+
+    Tests the ``gym:`` contract: Box obs, bounded Box actions in [-2, 2], ``info["success"]``.
+    """
+
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 10}  # noqa: RUF012
+
+    def __init__(self, render_mode: str | None = None) -> None:
+        self.render_mode = render_mode
+        self.observation_space = gym.spaces.Box(-10, 10, shape=(2,), dtype=np.float64)
+        self.action_space = gym.spaces.Box(-2.0, 2.0, shape=(2,), dtype=np.float32)
+        self.pos = np.zeros(2)
+        self.last_action = np.zeros(2)
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        self.pos = self.np_random.uniform(-5, 5, size=2)
+        return self.pos.copy(), {}
+
+    def step(self, action):
+        self.last_action = np.asarray(action, dtype=np.float64)
+        self.pos = np.clip(self.pos + 0.5 * self.last_action, -10, 10)
+        dist = float(np.linalg.norm(self.pos))
+        return self.pos.copy(), -dist, False, False, {"success": dist < 0.5}
+
+    def render(self):
+        img = np.zeros((32, 48, 3), dtype=np.uint8)
+        x = int(np.clip((self.pos[0] + 10) / 20 * 47, 0, 47))
+        y = int(np.clip((10 - self.pos[1]) / 20 * 31, 0, 31))
+        img[y, x] = 255
+        return img
+
+
+gym.register("ModemTestPointReach-v0", entry_point=PointReach, max_episode_steps=40)
+
+
+class FakeCore(SimCore):
+    """A core whose success, reward and instability are scripted per simulator step.
+
+    The frame encodes the simulator step count in its pixels, so frame order is checkable.
+    """
+
+    action_dim = 3
+    proprio_dim = 2
+    state_dim = 5
+    camera_label = "fake"
+
+    def __init__(
+        self,
+        reward_type: str = "sparse",
+        success_at: set[int] | None = None,
+        unstable_at: int | None = None,
+        size: int = 8,
+    ) -> None:
+        self.reward_type = reward_type  # type: ignore[assignment]
+        self.success_at = success_at or set()
+        self.unstable_at = unstable_at
+        self.size = size
+        self.sim_steps = 0
+        self.actions: list[np.ndarray] = []
+        self.seeds: list[int | None] = []
+
+    def reset(self, seed: int | None) -> None:
+        self.seeds.append(seed)
+        self.sim_steps = 0
+
+    def step(self, action: np.ndarray) -> SubStep:
+        if self.unstable_at is not None and self.sim_steps + 1 >= self.unstable_at:
+            raise SimulatorUnstable("scripted")
+        self.sim_steps += 1
+        self.actions.append(action.copy())
+        return SubStep(reward=1.0, success=self.sim_steps in self.success_at)
+
+    def proprio(self) -> np.ndarray:
+        return np.full(2, self.sim_steps, dtype=np.float32)
+
+    def state(self) -> np.ndarray:
+        return np.full(5, self.sim_steps, dtype=np.float32)
+
+    def render(self) -> np.ndarray:
+        return np.full((self.size, self.size, 3), self.sim_steps % 256, dtype=np.uint8)
+
+
+@pytest.fixture
+def fake_core_cls():
+    return FakeCore
