@@ -311,3 +311,16 @@ def test_image_size_larger_than_the_default_framebuffer():
     env = make_env("walker-run", image_size=512)
     obs, _ = env.reset()
     assert obs["rgb"].shape == (6, 512, 512)
+
+
+@pytest.mark.parametrize("task", ["mw-assembly", "adroit-door", "walker-run"])
+def test_a_diverging_simulation_ends_the_episode_and_the_next_one_runs(task):
+    env = make_env(task, obs="state", seed=0)
+    env.reset()
+    env.core.sim_data.qvel[:] = 1e30  # MuJoCo flags the blow-up (and resets, or raises)
+    zero = np.zeros(env.action_space.shape, dtype=np.float32)
+    _, _, terminated, truncated, info = env.step(zero)
+    assert info["unstable"] and truncated and not terminated
+    obs, _ = env.reset()
+    _, _, _, truncated, info = env.step(zero)
+    assert not info["unstable"] and not truncated and np.all(np.isfinite(obs["state"]))

@@ -13,7 +13,7 @@ import warnings
 
 import numpy as np
 
-from modem.envs.base import SimCore, SimulatorUnstable, SubStep
+from modem.envs.base import SimCore, SimulatorUnstable, SubStep, instability_warnings
 from modem.envs.rendering import CameraPose, FrameRenderer
 from modem.errors import SuiteNotInstalledError
 
@@ -97,7 +97,10 @@ class AdroitCore(SimCore):
         self._obs = obs
 
     def step(self, action: np.ndarray) -> SubStep:
+        warnings_before = instability_warnings(self._env.data)
         obs, reward, _, _, _ = self._env.step(action)
+        if instability_warnings(self._env.data) > warnings_before:
+            raise SimulatorUnstable("MuJoCo reported bad qpos/qvel/qacc and reset the state")
         if not np.all(np.isfinite(obs)):
             raise SimulatorUnstable(f"adroit-{self.task} observation is not finite")
         self._obs = obs

@@ -27,6 +27,16 @@ class SimulatorUnstable(RuntimeError):
     """The physics diverged (NaN/inf state or a MuJoCo instability warning)."""
 
 
+def instability_warnings(data: Any) -> int:
+    """How often MuJoCo flagged bad qpos/qvel/qacc in ``data`` (it then resets the state
+    silently, so a finite observation alone does not show the blow-up)."""
+    import mujoco
+
+    kinds = (mujoco.mjtWarning.mjWARN_BADQPOS, mujoco.mjtWarning.mjWARN_BADQVEL)
+    kinds += (mujoco.mjtWarning.mjWARN_BADQACC,)
+    return sum(int(data.warning[k].number) for k in kinds)
+
+
 @dataclass(frozen=True)
 class SubStep:
     """What one simulator step of a core reports."""

@@ -96,9 +96,10 @@ class DMControlCore(SimCore):
             time_step = self._env.step(scaled)
         except PhysicsError as exc:
             raise SimulatorUnstable(str(exc)) from exc
-        self._obs = self._flatten(time_step.observation)
-        if not np.all(np.isfinite(self._obs)):
+        obs = self._flatten(time_step.observation)
+        if not np.all(np.isfinite(obs)):
             raise SimulatorUnstable("DMControl observation is not finite")
+        self._obs = obs
         return SubStep(reward=float(time_step.reward or 0.0), success=False)
 
     def proprio(self) -> np.ndarray:

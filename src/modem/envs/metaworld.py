@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from modem.envs.base import SimCore, SimulatorUnstable, SubStep
+from modem.envs.base import SimCore, SimulatorUnstable, SubStep, instability_warnings
 from modem.envs.rendering import FrameRenderer
 from modem.errors import SuiteNotInstalledError
 
@@ -81,7 +81,10 @@ class MetaWorldCore(SimCore):
         self._obs = obs
 
     def step(self, action: np.ndarray) -> SubStep:
+        warnings_before = instability_warnings(self._env.data)
         obs, reward, _, _, info = self._env.step(action)
+        if instability_warnings(self._env.data) > warnings_before:
+            raise SimulatorUnstable("MuJoCo reported bad qpos/qvel/qacc and reset the state")
         if not np.all(np.isfinite(obs)):
             raise SimulatorUnstable("Meta-World observation is not finite")
         self._obs = obs
