@@ -13,7 +13,7 @@ import warnings
 
 import numpy as np
 
-from modem.envs.base import SimCore, SimulatorUnstable, SubStep, instability_warnings
+from modem.envs.base import MujocoCore, SimulatorUnstable, SubStep, instability_warnings
 from modem.envs.rendering import CameraPose, FrameRenderer
 from modem.errors import SuiteNotInstalledError
 
@@ -62,7 +62,7 @@ def task_names() -> list[str]:
     return [f"adroit-{t}" for t in TASKS]
 
 
-class AdroitCore(SimCore):
+class AdroitCore(MujocoCore):
     """Proprio as in the reference (door 30 = 27 hand joints + palm xyz; hammer 36 = 27 hand
     joints + 6 clipped hammer velocities + palm xyz; pen 27 = 24 hand joints + target
     orientation); state = the env's full observation (door 39, hammer 46, pen 45)."""
@@ -78,7 +78,6 @@ class AdroitCore(SimCore):
         self.state_dim = int(self._env.observation_space.shape[0])
         self.proprio_dim = {"door": 30, "hammer": 36, "pen": 27}[task]
         self._obs = np.zeros(self.state_dim)
-        self.renderer: FrameRenderer | None = None
         camera = camera or DEFAULT_CAMERA
         model = self._env.model
         import mujoco
@@ -143,15 +142,4 @@ class AdroitCore(SimCore):
 
     @property
     def sim_data(self):
-        """The simulator's ``mujoco.MjData`` (for tests and state inspection)."""
         return self._env.data
-
-    def render(self) -> np.ndarray:
-        if self.renderer is None:
-            raise RuntimeError("this env was built without images (obs='state')")
-        return self.renderer.render(self._env.data)
-
-    def close(self) -> None:
-        if self.renderer is not None:
-            self.renderer.close()
-        self._env.close()

@@ -79,6 +79,28 @@ class SimCore(ABC):
         """Release renderer and simulator resources."""
 
 
+class MujocoCore(SimCore):
+    """A core over one MuJoCo simulation (``sim_data``) rendered by one ``FrameRenderer``."""
+
+    renderer: Any = None  # modem.envs.rendering.FrameRenderer, or None without images
+    _env: Any  # the suite's env object; closed with the core
+
+    @property
+    @abstractmethod
+    def sim_data(self) -> Any:
+        """The simulator's ``mujoco.MjData`` (for rendering, tests and state inspection)."""
+
+    def render(self) -> np.ndarray:
+        if self.renderer is None:
+            raise RuntimeError("this env was built without images (obs='state')")
+        return self.renderer.render(self.sim_data)
+
+    def close(self) -> None:
+        if self.renderer is not None:
+            self.renderer.close()
+        self._env.close()
+
+
 @dataclass(frozen=True)
 class TaskSpec:
     """Everything a consumer (agent, buffer, logger) needs to know about an environment."""

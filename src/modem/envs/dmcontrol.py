@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from modem.envs.base import SimCore, SimulatorUnstable, SubStep
+from modem.envs.base import MujocoCore, SimulatorUnstable, SubStep
 from modem.envs.rendering import FrameRenderer
 from modem.errors import SuiteNotInstalledError
 
@@ -34,7 +34,7 @@ def task_names() -> list[str]:
     return sorted(task_table())
 
 
-class DMControlCore(SimCore):
+class DMControlCore(MujocoCore):
     """Dense reward; proprio = state = all observation features of the task, concatenated."""
 
     reward_type = "dense"
@@ -71,7 +71,6 @@ class DMControlCore(SimCore):
         elif isinstance(camera, str) and camera.isdigit():
             camera = int(camera)
         self.camera_label = f"camera {camera}" if isinstance(camera, int) else camera
-        self.renderer: FrameRenderer | None = None
         if image_size is not None:
             self.renderer = FrameRenderer(
                 self._env.physics.model.ptr, image_size, camera, quality=quality
@@ -110,15 +109,4 @@ class DMControlCore(SimCore):
 
     @property
     def sim_data(self):
-        """The simulator's ``mujoco.MjData`` (for tests and state inspection)."""
         return self._env.physics.data.ptr
-
-    def render(self) -> np.ndarray:
-        if self.renderer is None:
-            raise RuntimeError("this env was built without images (obs='state')")
-        return self.renderer.render(self._env.physics.data.ptr)
-
-    def close(self) -> None:
-        if self.renderer is not None:
-            self.renderer.close()
-        self._env.close()

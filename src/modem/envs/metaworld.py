@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from modem.envs.base import SimCore, SimulatorUnstable, SubStep, instability_warnings
+from modem.envs.base import MujocoCore, SimulatorUnstable, SubStep, instability_warnings
 from modem.envs.rendering import FrameRenderer
 from modem.errors import SuiteNotInstalledError
 
@@ -30,7 +30,7 @@ def task_names() -> list[str]:
     return sorted("mw-" + key[: -len(suffix)] for key in _env_classes() if key.endswith(suffix))
 
 
-class MetaWorldCore(SimCore):
+class MetaWorldCore(MujocoCore):
     """One Meta-World v3 goal-observable env. Proprio (8) = hand xyz + gripper of the current and
     the previous step (``obs[0:4]``, ``obs[18:22]``); state = the full 39-dim observation."""
 
@@ -61,7 +61,6 @@ class MetaWorldCore(SimCore):
         self._env.max_path_length = max_env_steps + 1
         self.action_dim = int(self._env.action_space.shape[0])
         self._obs = np.zeros(self.state_dim, dtype=np.float64)
-        self.renderer: FrameRenderer | None = None
         camera = camera or DEFAULT_CAMERA
         self.camera_label = camera
         model = self._env.model
@@ -98,15 +97,4 @@ class MetaWorldCore(SimCore):
 
     @property
     def sim_data(self):
-        """The simulator's ``mujoco.MjData`` (for tests and state inspection)."""
         return self._env.data
-
-    def render(self) -> np.ndarray:
-        if self.renderer is None:
-            raise RuntimeError("this env was built without images (obs='state')")
-        return self.renderer.render(self._env.data)
-
-    def close(self) -> None:
-        if self.renderer is not None:
-            self.renderer.close()
-        self._env.close()
