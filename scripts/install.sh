@@ -52,8 +52,9 @@ if [[ "$have" != "$want" ]]; then
     say "installing PyTorch $TORCH_VERSION ($want build)"
     if [[ "$want" == cpu ]]; then
         # The CPU wheels carry a +cpu local version, which pip prefers to PyPI's CUDA build.
+        # --no-deps: torch's own dependencies come from the usual index in the next step.
         index="${MODEM_TORCH_INDEX:-https://download.pytorch.org/whl/cpu}"
-        "${pip[@]}" "torch==$TORCH_VERSION" --extra-index-url "$index"
+        "${pip[@]}" --no-deps --retries 1 "torch==$TORCH_VERSION" --extra-index-url "$index"
     elif [[ -n "${MODEM_TORCH_INDEX:-}" ]]; then
         "${pip[@]}" "torch==$TORCH_VERSION" --index-url "$MODEM_TORCH_INDEX"
     else
