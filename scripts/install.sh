@@ -61,11 +61,11 @@ if [[ "$have" != "$want" ]]; then
         "${pip[@]}" "torch==$TORCH_VERSION"  # PyPI's Linux wheel is a CUDA build
     fi
 fi
+
+say "installing modem[$extras]"
+"${pip[@]}" -c requirements/constraints.txt -e ".[$extras]"
 got=$("$VENV/bin/python" -c 'import torch; print("cuda" if torch.version.cuda else "cpu")')
 if [[ "$got" != "$want" ]]; then
     echo "warning: wanted a $want build of PyTorch but got a $got build; see docs/install.md" >&2
 fi
-
-say "installing modem[$extras]"
-"${pip[@]}" -c requirements/constraints.txt -e ".[$extras]"
 "$VENV/bin/python" -c 'import modem, torch; print(f"modem {modem.__version__}, torch {torch.__version__}, threads {torch.get_num_threads()}")'
