@@ -15,7 +15,7 @@ import numpy as np
 
 from modem.envs.base import MujocoCore, SimulatorUnstable, SubStep, instability_warnings
 from modem.envs.rendering import CameraPose, FrameRenderer
-from modem.errors import SuiteNotInstalledError
+from modem.errors import ModemUserError, SuiteNotInstalledError
 
 INSTALL_HINT = (
     "Adroit tasks need the `gymnasium-robotics` package: pip install 'gymnasium-robotics==1.4.2'"
@@ -62,6 +62,18 @@ def task_names() -> list[str]:
     return [f"adroit-{t}" for t in TASKS]
 
 
+def proprio_from_state(task: str, state: np.ndarray) -> np.ndarray:
+    """The reference's proprio slices of the Adroit observation (..., D) for door/hammer/pen."""
+    state = np.asarray(state)
+    if task == "door":
+        parts = [state[..., :27], state[..., 29:32]]
+    elif task == "hammer":
+        parts = [state[..., :36]]
+    else:
+        parts = [state[..., :24], state[..., -9:-6]]
+    return np.concatenate(parts, axis=-1).astype(np.float32)
+
+
 class AdroitCore(MujocoCore):
     """Proprio as in the reference (door 30 = 27 hand joints + palm xyz; hammer 36 = 27 hand
     joints + 6 clipped hammer velocities + palm xyz; pen 27 = 24 hand joints + target
@@ -94,6 +106,20 @@ class AdroitCore(MujocoCore):
     def reset(self, seed: int | None) -> None:
         obs, _ = self._env.reset(seed=seed)
         self._obs = obs
+
+    def set_initial_state(self, state: dict[str, np.ndarray]) -> None:
+        """``state`` as hand_dapg records it (``get_env_state()``: qpos, qvel and the task's
+        object poses, e.g. door_body_pos)."""
+        keys = tuple(self._env._state_space.spaces)
+        missing = [k for k in keys if k not in state]
+        if missing:
+            raise ModemUserError(f"adroit-{self.task} initial state lacks {', '.join(missing)}")
+        self._env.set_env_state({k: np.asarray(state[k], dtype=np.float64) for k in keys})
+        self._obs = self._env._get_obs()
+
+    def initial_state(self) -> dict[str, np.ndarray]:
+        state = self._env.get_env_state()
+        return {k: np.asarray(state[k]).copy() for k in self._env._state_space.spaces}
 
     def step(self, action: np.ndarray) -> SubStep:
         warnings_before = instability_warnings(self._env.data)
@@ -128,14 +154,7 @@ class AdroitCore(MujocoCore):
         )
 
     def proprio(self) -> np.ndarray:
-        obs = self._obs
-        if self.task == "door":
-            parts = [obs[:27], obs[29:32]]
-        elif self.task == "hammer":
-            parts = [obs[:36]]
-        else:
-            parts = [obs[:24], obs[-9:-6]]
-        return np.concatenate(parts).astype(np.float32)
+        return proprio_from_state(self.task, self._obs)
 
     def state(self) -> np.ndarray:
         return np.asarray(self._obs, dtype=np.float32)

@@ -59,6 +59,14 @@ class SimCore(ABC):
     def reset(self, seed: int | None) -> None:
         """Start a new episode; ``seed`` reseeds the task's randomness when given."""
 
+    def set_initial_state(self, state: dict[str, np.ndarray]) -> None:
+        """Put the simulator in a recorded initial state (after ``reset``); optional."""
+        raise ModemUserError(f"{type(self).__name__} cannot start from a recorded state")
+
+    def physics_state(self) -> np.ndarray | None:
+        """The simulator's physics state (qpos, qvel, act) as float64, if it has one."""
+        return None
+
     @abstractmethod
     def step(self, action: np.ndarray) -> SubStep:
         """Apply ``action`` (float32 in [-1, 1]) for one simulator step."""
@@ -89,6 +97,10 @@ class MujocoCore(SimCore):
     @abstractmethod
     def sim_data(self) -> Any:
         """The simulator's ``mujoco.MjData`` (for rendering, tests and state inspection)."""
+
+    def physics_state(self) -> np.ndarray:
+        d = self.sim_data
+        return np.concatenate([d.qpos, d.qvel, d.act]).astype(np.float64)
 
     def render(self) -> np.ndarray:
         if self.renderer is None:
@@ -177,6 +189,8 @@ class ModemEnv(gym.Env):
         if seed is None:  # first reset uses the seed given to make_env
             seed, self._next_seed = self._next_seed, None
         self.core.reset(seed)
+        if options and options.get("initial_state") is not None:
+            self.core.set_initial_state(options["initial_state"])
         self._t = 0
         self._success = False
         self._done = False

@@ -30,6 +30,12 @@ def task_names() -> list[str]:
     return sorted("mw-" + key[: -len(suffix)] for key in _env_classes() if key.endswith(suffix))
 
 
+def proprio_from_state(state: np.ndarray) -> np.ndarray:
+    """Proprio from Meta-World observations (..., 39): hand xyz + gripper now and before."""
+    state = np.asarray(state)
+    return np.concatenate([state[..., 0:4], state[..., 18:22]], axis=-1).astype(np.float32)
+
+
 class MetaWorldCore(MujocoCore):
     """One Meta-World v3 goal-observable env. Proprio (8) = hand xyz + gripper of the current and
     the previous step (``obs[0:4]``, ``obs[18:22]``); state = the full 39-dim observation."""
@@ -90,7 +96,7 @@ class MetaWorldCore(MujocoCore):
         return SubStep(reward=float(reward), success=bool(info["success"]))
 
     def proprio(self) -> np.ndarray:
-        return np.concatenate([self._obs[0:4], self._obs[18:22]]).astype(np.float32)
+        return proprio_from_state(self._obs)
 
     def state(self) -> np.ndarray:
         return self._obs.astype(np.float32)
