@@ -22,11 +22,128 @@ commands:
                                  episode_length render_quality out
   envs smoke [k=v ..]      build, reset and step one task per suite; print frames/s
                            keys: tasks image_size steps seed render_quality out
+  demos collect task=T [k=v ..]
+                           collect n successful demonstrations into one .hdf5 file
+                           keys: n source(scripted|human|expert|mpc) image_size seed
+                                 max_attempts data_dir out
+  demos show PATH [out=sheet.png] [columns=8]
+                           per-episode table and a contact sheet of the frames
+  demos check PATH [task=T] [allow_failed=true]
+                           validate a demo file against its task (exit 1 on problems)
+  demos convert PATH task=T out=FILE [kind=reference|minari] [image_size=..]
+                           convert a reference demo folder or a local Minari dataset
 
 examples:
   modem envs show mw-assembly image_size=64 out=frame.png
   modem envs smoke image_size=64 steps=50
+  modem demos collect task=mw-assembly n=5 image_size=224
+  MODEM_DATA=/path/to/data modem demos collect task=adroit-door source=human
 """
+
+
+def _progress(message: str) -> None:
+    end = "\r" if sys.stderr.isatty() else "\n"
+    print(f"  {message}\x1b[K" if end == "\r" else f"  {message}", end=end, file=sys.stderr)
+
+
+def _positional(args: list[str], usage: str) -> tuple[str, list[str]]:
+    if not args or "=" in args[0]:
+        raise ModemUserError(f"usage: {usage}")
+    return args[0], args[1:]
+
+
+def cmd_demos_collect(args: list[str]) -> int:
+    from modem.config import compose
+    from modem.demos.format import save_demos
+    from modem.demos.show import episode_table
+    from modem.demos.sources import collect, default_source
+
+    cfg = compose("demos_collect", args)
+    source = cfg.source or default_source(cfg.task)
+    size = cfg.image_size or None
+    out = Path(cfg.out or f"runs/demos/{cfg.task}/{source}-{size or 'state'}px.hdf5")
+    start = time.perf_counter()
+    demos = collect(
+        cfg.task,
+        n=cfg.n,
+        source=source,
+        image_size=size,
+        seed=cfg.seed,
+        data=cfg.data_dir,
+        max_attempts=cfg.max_attempts,
+        progress=_progress,
+    )
+    path = save_demos(demos, out)
+    if sys.stderr.isatty():
+        print(file=sys.stderr)
+    print(episode_table(demos))
+    rate = demos.info.get("success_rate")
+    rate_text = f", source success rate {rate:.0%}" if rate is not None else ""
+    print(
+        f"saved {path} ({path.stat().st_size / 1e6:.1f} MB) in "
+        f"{time.perf_counter() - start:.0f} s{rate_text}"
+    )
+    return 0
+
+
+def cmd_demos_show(args: list[str]) -> int:
+    from modem.config import compose
+    from modem.demos.format import load_demos
+    from modem.demos.show import contact_sheet, episode_table
+
+    path, rest = _positional(args, "modem demos show PATH [out=sheet.png]")
+    cfg = compose("demos_show", [f"path={path}", *rest])
+    demos = load_demos(cfg.path)
+    print(episode_table(demos))
+    sheet = contact_sheet(demos, cfg.out or Path(cfg.path).with_suffix(".png"), cfg.columns)
+    print(f"contact sheet: {sheet}" if sheet else "no frames in this set (state-only)")
+    return 0
+
+
+def cmd_demos_check(args: list[str]) -> int:
+    from modem.config import compose
+    from modem.demos.check import check_file
+
+    path, rest = _positional(args, "modem demos check PATH [task=T]")
+    cfg = compose("demos_check", [f"path={path}", *rest])
+    problems = check_file(cfg.path, cfg.task, require_success=not cfg.allow_failed)
+    for problem in problems:
+        print(f"modem: check failed: {problem}", file=sys.stderr)
+    if problems:
+        return 1
+    print(f"{cfg.path}: ok")
+    return 0
+
+
+def cmd_demos_convert(args: list[str]) -> int:
+    from modem.config import compose
+    from modem.demos.format import save_demos
+    from modem.demos.readers import read_minari, read_reference_folder
+    from modem.demos.show import episode_table
+
+    path, rest = _positional(args, "modem demos convert PATH task=T out=FILE")
+    cfg = compose("demos_convert", [f"path={path}", *rest])
+    if not cfg.task or not cfg.out:
+        raise ModemUserError("demos convert needs task=T and out=FILE")
+    kind = cfg.kind
+    if kind == "auto":
+        kind = "reference" if Path(cfg.path).is_dir() else "minari"
+    if kind == "reference":
+        demos = read_reference_folder(cfg.path, cfg.task, action_repeat=cfg.action_repeat)
+    elif kind == "minari":
+        demos = read_minari(
+            cfg.path,
+            cfg.task,
+            image_size=cfg.image_size or None,
+            dataset_action_repeat=cfg.dataset_action_repeat,
+            action_repeat=cfg.action_repeat,
+        )
+    else:
+        raise ModemUserError(f"kind={kind!r} is not allowed; use auto, reference or minari")
+    out = save_demos(demos, cfg.out)
+    print(episode_table(demos))
+    print(f"saved {out}")
+    return 0
 
 
 def _save_png(path: Path, frame) -> None:
@@ -172,6 +289,19 @@ def main(argv: list[str] | None = None) -> int:
             if rest[0] == "smoke":
                 return cmd_envs_smoke(rest[1:])
             raise ModemUserError(f"unknown envs command {rest[0]!r}; use list, show or smoke.")
+        if command == "demos":
+            commands = {
+                "collect": cmd_demos_collect,
+                "show": cmd_demos_show,
+                "check": cmd_demos_check,
+                "convert": cmd_demos_convert,
+            }
+            if not rest or rest[0] not in commands:
+                given = repr(rest[0]) if rest else "nothing"
+                raise ModemUserError(
+                    f"demos needs one of {', '.join(commands)} (got {given}); see modem --help"
+                )
+            return commands[rest[0]](rest[1:])
         raise ModemUserError(f"unknown command {command!r}. Run `modem --help`.")
     except ModemUserError as exc:
         print(f"modem: error: {exc}", file=sys.stderr)

@@ -12,7 +12,14 @@ from modem.errors import ModemUserError
 def _schema(name: str) -> type:
     from modem.config import schema
 
-    return {"envs_show": schema.EnvShowConfig, "envs_smoke": schema.EnvSmokeConfig}[name]
+    return {
+        "envs_show": schema.EnvShowConfig,
+        "envs_smoke": schema.EnvSmokeConfig,
+        "demos_collect": schema.DemosCollectConfig,
+        "demos_show": schema.DemosShowConfig,
+        "demos_check": schema.DemosCheckConfig,
+        "demos_convert": schema.DemosConvertConfig,
+    }[name]
 
 
 def compose(name: str, overrides: list[str]) -> Any:

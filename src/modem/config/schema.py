@@ -42,7 +42,48 @@ class EnvSmokeConfig:
     out: str = "runs/smoke"  # folder for the frame strip and results.json
 
 
+@dataclass
+class DemosCollectConfig:
+    task: str = "mw-assembly"  # task to demonstrate
+    n: int = 5  # successful episodes to keep
+    source: str | None = None  # scripted | human | expert | mpc; null = the suite's default
+    image_size: int = 224  # frame size; 0 = no frames (state-only demos)
+    seed: int = 0  # first episode seed (policy sources try seed, seed+1, ...)
+    max_attempts: int | None = None  # episodes to try (policy sources); null = 20 * n
+    data_dir: str | None = None  # folder holding hand_dapg/; null = $MODEM_DATA
+    out: str | None = None  # .hdf5 path; null = runs/demos/<task>/<source>-<size>px.hdf5
+
+
+@dataclass
+class DemosShowConfig:
+    path: str = ""  # demo file
+    out: str | None = None  # contact sheet PNG; null = next to the file (<name>.png)
+    columns: int = 8  # frames per episode in the contact sheet
+
+
+@dataclass
+class DemosCheckConfig:
+    path: str = ""  # demo file
+    task: str | None = None  # check against this task; null = the task recorded in the file
+    allow_failed: bool = False  # accept episodes that never succeed
+
+
+@dataclass
+class DemosConvertConfig:
+    path: str = ""  # reference demo folder, or a local Minari dataset id
+    kind: str = "auto"  # auto (a folder = reference, else Minari) | reference | minari
+    task: str = ""  # the task the demos are of
+    out: str = ""  # .hdf5 path to write
+    image_size: int = 224  # frame size for Minari replays
+    action_repeat: int = 2  # interaction-step repeat of the reference demos / target
+    dataset_action_repeat: int = 1  # simulator steps per recorded Minari action
+
+
 def register_configs() -> None:
     cs = ConfigStore.instance()
     cs.store(name="envs_show", node=EnvShowConfig)
     cs.store(name="envs_smoke", node=EnvSmokeConfig)
+    cs.store(name="demos_collect", node=DemosCollectConfig)
+    cs.store(name="demos_show", node=DemosShowConfig)
+    cs.store(name="demos_check", node=DemosCheckConfig)
+    cs.store(name="demos_convert", node=DemosConvertConfig)

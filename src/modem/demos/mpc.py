@@ -17,7 +17,7 @@ from typing import Any
 import numpy as np
 
 from modem.demos.format import DemoSet
-from modem.demos.sources import EpisodeRecorder, ProgressFn, _demo_set
+from modem.demos.sources import ProgressFn, demo_set_from_env, rollout
 from modem.envs import ModemEnv, make_env
 
 
@@ -119,39 +119,38 @@ def collect_mpc(
     episode_length: int | None = None,
     **planner: Any,
 ) -> DemoSet:
-    """``n`` episodes of ``task`` acted by :class:`TrueSimulatorMPPI` (all kept: DMControl has
-    no success signal; the returns are in the set's info)."""
+    """``n`` episodes of ``task`` (seeds seed..seed+n-1) acted by :class:`TrueSimulatorMPPI`.
+
+    All are kept (DMControl has no success signal); their returns are in the set's info."""
     config = MPPIConfig(**planner)
     obs_mode = "rgb+state" if image_size else "state"
     env = make_env(
         task, obs=obs_mode, image_size=image_size or 224, seed=seed, episode_length=episode_length
     )
-    planner_ = TrueSimulatorMPPI(env, config, seed=seed)
-    episodes, returns = [], []
+    mppi = TrueSimulatorMPPI(env, config, seed=seed)
+    steps = env.task_spec.episode_length
+    episodes = []
     start = time.perf_counter()
     for i in range(n):
-        obs, _ = env.reset(seed=seed + i)
-        planner_.reset()
-        recorder = EpisodeRecorder(env)
-        recorder.start(obs)
-        total, t0 = 0.0, time.perf_counter()
-        for t in range(env.task_spec.episode_length):
-            action = planner_.act()
-            obs, reward, _, truncated, info = env.step(action)
-            recorder.add(action, obs, reward, info)
-            total += reward
-            if progress and (t + 1) % 25 == 0:
-                progress(f"{task} mpc: episode {i + 1}/{n}, step {t + 1}, return {total:.1f}")
-            if truncated:
-                break
-        episode = recorder.finish(seed=seed + i, seconds=round(time.perf_counter() - t0, 1))
+        t0 = time.perf_counter()
+        counter = {"t": 0}
+
+        def policy(_env: ModemEnv, i: int = i, counter: dict = counter) -> np.ndarray:
+            counter["t"] += 1
+            if progress and counter["t"] % 25 == 0:
+                progress(f"{task} mpc: episode {i + 1}/{n}, step {counter['t']}/{steps}")
+            return mppi.act()
+
+        policy.reset = mppi.reset  # type: ignore[attr-defined]
+        episode, _ = rollout(env, policy, seed + i, record=True)
+        assert episode is not None
+        episode.info["seconds"] = round(time.perf_counter() - t0, 1)
         episodes.append(episode)
-        returns.append(total)
-    demos = _demo_set(
+    demos = demo_set_from_env(
         env,
         "mpc",
         episodes,
-        returns=[round(r, 2) for r in returns],
+        returns=[round(ep.total_return, 2) for ep in episodes],
         planner=asdict(config),
         collect_seconds=round(time.perf_counter() - start, 1),
     )

@@ -23,7 +23,9 @@ from modem.demos.format import DemoEpisode, DemoSet, package_versions
 from modem.envs import ModemEnv, make_env, parse_task
 from modem.errors import ModemUserError
 
-Policy = Callable[[ModemEnv], np.ndarray]  # reads env.core.state() etc., returns an action
+# A policy reads the env (env.core.state(), ...) and returns an action; if it has a ``reset()``
+# method, that is called at the start of every episode.
+Policy = Callable[[ModemEnv], np.ndarray]
 ProgressFn = Callable[[str], None]
 
 DEFAULT_SOURCE = {"metaworld": "scripted", "dmcontrol": "mpc"}
@@ -103,6 +105,8 @@ def rollout(
 ) -> tuple[DemoEpisode | None, bool]:
     """Run one episode from ``reset(seed=seed)``; returns (episode if recorded, succeeded)."""
     obs, _ = env.reset(seed=seed)
+    if callable(getattr(policy, "reset", None)):
+        policy.reset()  # type: ignore[attr-defined]
     recorder = EpisodeRecorder(env) if record else None
     if recorder:
         recorder.start(obs)
@@ -118,7 +122,9 @@ def rollout(
     return (recorder.finish(seed=seed) if recorder else None), bool(success)
 
 
-def _demo_set(env: ModemEnv, source: str, episodes: list[DemoEpisode], **info: Any) -> DemoSet:
+def demo_set_from_env(
+    env: ModemEnv, source: str, episodes: list[DemoEpisode], **info: Any
+) -> DemoSet:
     spec = env.task_spec
     return DemoSet(
         task=spec.task,
@@ -180,7 +186,7 @@ def collect_with_policy(
         episodes.append(episode)
         if progress:
             progress(f"{task}: recorded {len(episodes)}/{n}")
-    demos = _demo_set(
+    demos = demo_set_from_env(
         env,
         source,
         episodes,
@@ -375,6 +381,24 @@ def replay_human_door(
     return replay_recorded(
         "adroit-door", recorded, n=n, image_size=image_size, source="human", progress=progress
     )
+
+
+def source_success_rate(
+    task: str, source: str | None = None, *, episodes: int = 50, seed: int = 0, data=None
+) -> float:
+    """Fraction of ``episodes`` (seeds seed..seed+episodes-1, no rendering) in which a policy
+    source (scripted, expert) succeeds at some step."""
+    source = source or default_source(task)
+    if source == "scripted":
+        policy = metaworld_scripted_policy(task)
+    elif source == "expert":
+        policy = adroit_expert_policy(task, data)
+    else:
+        raise ModemUserError(f"source_success_rate is for policy sources, not {source}")
+    env = make_env(task, obs="state")
+    wins = sum(rollout(env, policy, s, record=False)[1] for s in range(seed, seed + episodes))
+    env.close()
+    return wins / episodes
 
 
 SOURCES = ("scripted", "human", "expert", "mpc", "checkpoint")
