@@ -165,6 +165,13 @@ def test_check_missing_key_and_wrong_task(tmp_path):
     assert problems == [f"{path}: data/demo_0 is missing actions"]
 
 
+def test_load_with_task_validates(tmp_path):
+    path = save_demos(_break(synthetic_set(), "range"), tmp_path / "d.hdf5")
+    assert load_demos(path)  # no task: read as is
+    with pytest.raises(ModemUserError, match=rf"{path} do not fit mw-assembly"):
+        load_demos(path, task="mw-assembly")
+
+
 def test_validate_raises_with_all_problems():
     demos = _break(_break(synthetic_set(), "nan"), "range")
     with pytest.raises(ModemUserError, match="do not fit mw-assembly") as info:

@@ -178,12 +178,26 @@ def _resize_frames(frames: np.ndarray, size: int) -> np.ndarray:
 
 
 def load_demos(
-    path: str | Path, *, image_size: int | None = None, max_episodes: int | None = None
+    path: str | Path,
+    *,
+    image_size: int | None = None,
+    max_episodes: int | None = None,
+    task: str | None = None,
 ) -> DemoSet:
-    """Read a demo set; frames are resized (bilinear) when ``image_size`` differs."""
+    """Read a demo set; frames are resized (bilinear) when ``image_size`` differs. With
+    ``task``, the set is also checked against that task's env (dims, lengths, values, success)
+    and any problem raises :class:`ModemUserError` naming the file."""
+    demos = _read(Path(path), image_size, max_episodes)
+    if task is not None:
+        from modem.demos.check import validate
+
+        validate(demos, task, origin=str(path))
+    return demos
+
+
+def _read(path: Path, image_size: int | None, max_episodes: int | None) -> DemoSet:
     import h5py
 
-    path = Path(path)
     if not path.is_file():
         raise ModemUserError(f"demo file not found: {path}")
     try:
