@@ -21,6 +21,7 @@ import numpy as np
 
 from modem.demos.format import DemoEpisode, DemoSet, package_versions
 from modem.envs import ModemEnv, make_env, parse_task
+from modem.envs.registry import default_episode_length
 from modem.errors import ModemUserError
 
 # A policy reads the env (env.core.state(), ...) and returns an action; if it has a ``reset()``
@@ -267,7 +268,9 @@ def replay_recorded(
     start = time.perf_counter()
     k = action_repeat // recorded_repeat
     parsed = parse_task(task)
-    length = make_env(task, obs="state").task_spec.episode_length
+    length = default_episode_length(parsed)
+    if length is None:
+        raise ModemUserError(f"{task}: replaying recorded episodes needs a suite task")
     steps = length * k
 
     def compare(replayed: np.ndarray, observed: np.ndarray) -> dict[str, float]:
@@ -293,11 +296,9 @@ def replay_recorded(
         obs, _ = env.reset(seed=0, options={"initial_state": ep.init_state})
         recorder = EpisodeRecorder(env)
         recorder.start(obs)
-        replayed = [env.core.state()]
         for t in range(steps):
             obs, reward, _, _, info = env.step(actions[t])
             recorder.add(actions[t], obs, reward, info)
-            replayed.append(env.core.state())
         full = recorder.finish(seed=None)
         return DemoEpisode(
             frames=None if full.frames is None else full.frames[::k],
@@ -307,7 +308,7 @@ def replay_recorded(
             rewards=full.rewards[k - 1 :: k],
             success=full.success[k - 1 :: k],
             sim_states=None if full.sim_states is None else full.sim_states[::k],
-            info={"replayed": ep.label, **compare(np.stack(replayed), ep.observations)},
+            info={"replayed": ep.label, **compare(full.states, ep.observations)},
         )
 
     env_kwargs = dict(action_repeat=recorded_repeat, episode_length=steps)
