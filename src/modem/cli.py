@@ -61,7 +61,8 @@ def cmd_demos_collect(args: list[str]) -> int:
     cfg = compose("demos_collect", args)
     source = cfg.source or default_source(cfg.task)
     size = cfg.image_size or None
-    out = Path(cfg.out or f"runs/demos/{cfg.task}/{source}-{size or 'state'}px.hdf5")
+    name = f"{source}-{size}px" if size else f"{source}-state"
+    out = Path(cfg.out or f"runs/demos/{cfg.task}/{name}.hdf5")
     start = time.perf_counter()
     demos = collect(
         cfg.task,

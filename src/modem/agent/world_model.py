@@ -1,0 +1,187 @@
+"""The TD-MPC world model of MoDem (REFERENCE.md, Networks).
+
+Encoder h (image + proprio fusion, or state only), latent dynamics d(z, a), reward R(z, a),
+deterministic tanh policy pi(z) and two Q heads. Built from plain sizes (no config object), so
+the same class serves every suite and image size.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import nn
+
+
+@dataclass(frozen=True)
+class ModelSizes:
+    """Network sizes; defaults are the paper's (about 1.6M parameters at 224 px)."""
+
+    latent_dim: int = 50  # 100 for humanoid
+    mlp_dim: int = 512  # dynamics, reward, policy and Q hidden width
+    enc_dim: int = 256  # proprio encoder and fusion hidden width
+    num_channels: int = 32  # conv channels
+
+
+def conv_layout(image_size: int) -> list[tuple[int, int]]:
+    """(kernel, stride) of each conv layer for ``image_size``.
+
+    Conv 7/2, Conv 5/2, then as many Conv 3/2 (at most four) as keep the feature map at least
+    2x2: six layers and a 2x2 map at 224 px as in MoDem, four layers at 84 px (3x3 map) as in
+    TD-MPC, four at 64 px (2x2) as in TD-MPC2. The reference always used six, which collapses
+    images below ~128 px.
+    """
+    layers = [(7, 2), (5, 2)]
+    size = (image_size - 7) // 2 + 1
+    size = (size - 5) // 2 + 1
+    if size < 2:
+        raise ValueError(f"image_size={image_size} is too small for the encoder (minimum 19)")
+    for _ in range(4):
+        nxt = (size - 3) // 2 + 1
+        if nxt < 2:
+            break
+        layers.append((3, 2))
+        size = nxt
+    return layers
+
+
+def conv_output_size(image_size: int) -> int:
+    size = image_size
+    for kernel, stride in conv_layout(image_size):
+        size = (size - kernel) // stride + 1
+    return size
+
+
+def mlp(in_dim: int, hidden: int, out_dim: int) -> nn.Sequential:
+    return nn.Sequential(
+        nn.Linear(in_dim, hidden), nn.ELU(), nn.Linear(hidden, hidden), nn.ELU(),
+        nn.Linear(hidden, out_dim),
+    )  # fmt: skip
+
+
+def q_head(in_dim: int, hidden: int) -> nn.Sequential:
+    return nn.Sequential(
+        nn.Linear(in_dim, hidden), nn.LayerNorm(hidden), nn.Tanh(),
+        nn.Linear(hidden, hidden), nn.ELU(), nn.Linear(hidden, 1),
+    )  # fmt: skip
+
+
+class Encoder(nn.Module):
+    """h(obs): images (uint8, (B, 3*frame_stack, S, S)) and/or a state vector -> latent z.
+
+    Images: x/255, the conv stack of :func:`conv_layout` with ReLU, flatten, Linear(-> latent).
+    State: Linear(Q, enc_dim), ELU, Linear(enc_dim, latent). With both, the two latents are
+    summed and fused by Linear(latent, enc_dim), ELU, Linear(enc_dim, latent).
+    """
+
+    def __init__(
+        self,
+        *,
+        image_channels: int | None,
+        image_size: int | None,
+        state_dim: int | None,
+        sizes: ModelSizes,
+    ) -> None:
+        super().__init__()
+        if image_channels is None and state_dim is None:
+            raise ValueError("the encoder needs images, a state vector, or both")
+        self.image: nn.Sequential | None = None
+        self.state: nn.Sequential | None = None
+        self.fuse: nn.Sequential | None = None
+        z = sizes.latent_dim
+        if image_channels is not None:
+            assert image_size is not None
+            layers: list[nn.Module] = []
+            channels = image_channels
+            for kernel, stride in conv_layout(image_size):
+                layers += [nn.Conv2d(channels, sizes.num_channels, kernel, stride), nn.ReLU()]
+                channels = sizes.num_channels
+            out = conv_output_size(image_size)
+            layers += [nn.Flatten(), nn.Linear(sizes.num_channels * out * out, z)]
+            self.image = nn.Sequential(*layers)
+        if state_dim is not None:
+            self.state = nn.Sequential(
+                nn.Linear(state_dim, sizes.enc_dim), nn.ELU(), nn.Linear(sizes.enc_dim, z)
+            )
+        if self.image is not None and self.state is not None:
+            self.fuse = nn.Sequential(
+                nn.Linear(z, sizes.enc_dim), nn.ELU(), nn.Linear(sizes.enc_dim, z)
+            )
+
+    def forward(self, rgb: torch.Tensor | None, state: torch.Tensor | None) -> torch.Tensor:
+        parts = []
+        if self.image is not None:
+            if rgb is None:
+                raise ValueError("this encoder needs rgb input")
+            parts.append(self.image(rgb.float().div(255.0)))
+        if self.state is not None:
+            if state is None:
+                raise ValueError("this encoder needs state input")
+            parts.append(self.state(state))
+        z = parts[0] if len(parts) == 1 else parts[0] + parts[1]
+        return self.fuse(z) if self.fuse is not None else z
+
+
+class WorldModel(nn.Module):
+    """Encoder, dynamics, reward, policy and two Q heads (orthogonal init, zero last layer of
+    the reward and Q heads)."""
+
+    def __init__(
+        self,
+        *,
+        action_dim: int,
+        image_channels: int | None,
+        image_size: int | None,
+        state_dim: int | None,
+        sizes: ModelSizes = ModelSizes(),
+    ) -> None:
+        super().__init__()
+        z, h = sizes.latent_dim, sizes.mlp_dim
+        self.sizes = sizes
+        self.action_dim = action_dim
+        self.encoder = Encoder(
+            image_channels=image_channels, image_size=image_size, state_dim=state_dim, sizes=sizes
+        )
+        self.dynamics = mlp(z + action_dim, h, z)
+        self.reward = mlp(z + action_dim, h, 1)
+        self.policy = mlp(z, h, action_dim)
+        self.q1 = q_head(z + action_dim, h)
+        self.q2 = q_head(z + action_dim, h)
+        self.apply(_orthogonal_init)
+        for head in (self.reward, self.q1, self.q2):
+            nn.init.zeros_(head[-1].weight)
+            nn.init.zeros_(head[-1].bias)
+
+    def encode(self, rgb: torch.Tensor | None, state: torch.Tensor | None) -> torch.Tensor:
+        return self.encoder(rgb, state)
+
+    def next(self, z: torch.Tensor, a: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """One latent step: (next latent, predicted reward (B, 1))."""
+        za = torch.cat([z, a], dim=-1)
+        return self.dynamics(za), self.reward(za)
+
+    def pi(self, z: torch.Tensor, std: float = 0.0) -> torch.Tensor:
+        """Deterministic policy tanh(pi(z)); with ``std`` > 0, plus clipped Gaussian noise."""
+        mu = torch.tanh(self.policy(z))
+        if std > 0:
+            noise = (torch.randn_like(mu) * std).clamp(-0.3, 0.3)
+            mu = (mu + noise).clamp(-1.0, 1.0)
+        return mu
+
+    def q(self, z: torch.Tensor, a: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        za = torch.cat([z, a], dim=-1)
+        return self.q1(za), self.q2(za)
+
+    def parameter_count(self) -> int:
+        return sum(p.numel() for p in self.parameters())
+
+
+def _orthogonal_init(m: nn.Module) -> None:
+    if isinstance(m, nn.Linear):
+        nn.init.orthogonal_(m.weight)
+        if m.bias is not None:
+            nn.init.zeros_(m.bias)
+    elif isinstance(m, nn.Conv2d):
+        nn.init.orthogonal_(m.weight, nn.init.calculate_gain("relu"))
+        if m.bias is not None:
+            nn.init.zeros_(m.bias)

@@ -1,0 +1,63 @@
+"""World model shapes, conv depth per image size, initialisation and parameter count."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from modem.agent.world_model import ModelSizes, WorldModel, conv_layout, conv_output_size
+
+
+@pytest.mark.parametrize(
+    ("size", "layers", "out"), [(64, 4, 2), (84, 4, 3), (96, 4, 4), (128, 5, 2), (224, 6, 2)]
+)
+def test_conv_depth_follows_image_size(size, layers, out):
+    assert len(conv_layout(size)) == layers and conv_output_size(size) == out
+
+
+def test_too_small_images_fail_clearly():
+    with pytest.raises(ValueError, match="too small"):
+        conv_layout(16)
+
+
+def test_parameter_count_at_224_is_the_papers():
+    model = WorldModel(action_dim=4, image_channels=6, image_size=224, state_dim=8)
+    assert 1.55e6 < model.parameter_count() < 1.65e6  # REFERENCE.md: about 1.6M
+
+
+@pytest.mark.parametrize("size", [64, 84, 96, 128, 224])
+@pytest.mark.parametrize("with_state", [True, False])
+def test_shapes(size, with_state):
+    model = WorldModel(
+        action_dim=4, image_channels=6, image_size=size, state_dim=8 if with_state else None
+    )
+    rgb = torch.randint(0, 256, (3, 6, size, size), dtype=torch.uint8)
+    state = torch.randn(3, 8) if with_state else None
+    z = model.encode(rgb, state)
+    a = torch.rand(3, 4) * 2 - 1
+    nz, r = model.next(z, a)
+    q1, q2 = model.q(z, a)
+    assert z.shape == nz.shape == (3, 50) and r.shape == q1.shape == q2.shape == (3, 1)
+    assert model.pi(z).shape == (3, 4) and model.pi(z).abs().max() <= 1
+
+
+def test_state_only_variant_and_latent_size():
+    model = WorldModel(
+        action_dim=6, image_channels=None, image_size=None, state_dim=24,
+        sizes=ModelSizes(latent_dim=100),
+    )  # fmt: skip
+    assert model.encoder.image is None and model.encoder.fuse is None
+    assert model.encode(None, torch.randn(5, 24)).shape == (5, 100)
+    with pytest.raises(ValueError, match="needs state"):
+        model.encode(None, None)
+
+
+def test_reward_and_q_start_at_zero_and_policy_noise_is_clipped():
+    model = WorldModel(action_dim=4, image_channels=None, image_size=None, state_dim=8)
+    z = torch.randn(64, 50)
+    a = torch.rand(64, 4)
+    assert torch.all(model.next(z, a)[1] == 0)
+    assert all(torch.all(q == 0) for q in model.q(z, a))
+    torch.manual_seed(0)
+    noisy = model.pi(z, std=10.0)
+    assert (noisy - model.pi(z)).abs().max() <= 0.3 + 1e-6 and noisy.abs().max() <= 1
