@@ -1,0 +1,143 @@
+"""TD-MPC and behaviour-cloning objectives as pure functions of (model, batch).
+
+They return the loss to back-propagate and detached scalars for logging; the trainer does the
+backward pass, gradient clipping, optimiser steps and the EMA (REFERENCE.md, Losses).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import torch
+import torch.nn.functional as F
+
+from modem.agent.world_model import WorldModel
+
+
+class Batch(NamedTuple):
+    """A batch of sub-trajectories of length H (time first).
+
+    rgb:    uint8 [H+1, B, C, S, S] stacked frames o_0..o_H (already augmented), or None
+    state:  float32 [H+1, B, Q], or None
+    action: float32 [H, B, A]
+    reward: float32 [H, B]
+    weight: float32 [B] importance weights (ones without prioritised replay)
+    """
+
+    rgb: torch.Tensor | None
+    state: torch.Tensor | None
+    action: torch.Tensor
+    reward: torch.Tensor
+    weight: torch.Tensor
+
+    @property
+    def horizon(self) -> int:
+        return int(self.action.shape[0])
+
+
+@dataclass(frozen=True)
+class LossWeights:
+    """REFERENCE.md: consistency 2, reward 0.5, value 0.1, rho 0.5, gamma 0.99, clamp 1e4."""
+
+    consistency: float = 2.0
+    reward: float = 0.5
+    value: float = 0.1
+    rho: float = 0.5
+    gamma: float = 0.99
+    clamp: float = 1e4
+    policy_std: float = 0.05  # noise of pi(z') in the TD target (TD-MPC: min_std)
+
+
+def _encode_steps(model: WorldModel, batch: Batch, steps: slice) -> torch.Tensor:
+    """Encode o_t for t in ``steps`` in one pass: [T, B, Z]."""
+    rgb = batch.rgb[steps] if batch.rgb is not None else None
+    state = batch.state[steps] if batch.state is not None else None
+    t = (rgb if rgb is not None else state).shape[0]
+    flat_rgb = rgb.flatten(0, 1) if rgb is not None else None
+    flat_state = state.flatten(0, 1) if state is not None else None
+    z = model.encode(flat_rgb, flat_state)
+    return z.view(t, -1, z.shape[-1])
+
+
+def tdmpc_loss(
+    model: WorldModel, target: WorldModel, batch: Batch, w: LossWeights = LossWeights()
+) -> tuple[torch.Tensor, torch.Tensor, list[torch.Tensor], dict[str, float]]:
+    """The TD-MPC world-model loss.
+
+    Returns (loss, priorities [B], latents z_0..z_H detached for the policy loss, logs).
+    The loss is weighted by ``batch.weight`` and its gradient is scaled by 1/H.
+    """
+    horizon = batch.horizon
+    with torch.no_grad():
+        next_online = _encode_steps(model, batch, slice(1, None))  # z'_t = h(o_{t+1})
+        next_target = _encode_steps(target, batch, slice(1, None))  # h_target(o_{t+1})
+        next_pi = model.pi(next_online.flatten(0, 1), w.policy_std)
+        q1t, q2t = target.q(next_online.flatten(0, 1), next_pi)
+        td_target = batch.reward + w.gamma * torch.min(q1t, q2t).view(horizon, -1)
+
+    z = _encode_steps(model, batch, slice(0, 1))[0]
+    latents = [z.detach()]
+    consistency = reward_loss = value_loss = priority = torch.zeros_like(batch.weight)
+    for t in range(horizon):
+        q1, q2 = model.q(z, batch.action[t])
+        z, r_hat = model.next(z, batch.action[t])
+        latents.append(z.detach())
+        rho = w.rho**t
+        y = td_target[t]
+        consistency = consistency + rho * F.mse_loss(z, next_target[t], reduction="none").mean(-1)
+        reward_loss = reward_loss + rho * (r_hat.squeeze(-1) - batch.reward[t]) ** 2
+        value_loss = value_loss + rho * ((q1.squeeze(-1) - y) ** 2 + (q2.squeeze(-1) - y) ** 2)
+        priority = priority + rho * ((q1.squeeze(-1) - y).abs() + (q2.squeeze(-1) - y).abs())
+
+    total = (
+        w.consistency * consistency.clamp(max=w.clamp)
+        + w.reward * reward_loss.clamp(max=w.clamp)
+        + w.value * value_loss.clamp(max=w.clamp)
+    )
+    loss = (total * batch.weight).mean()
+    if loss.requires_grad:
+        loss.register_hook(lambda grad: grad * (1.0 / horizon))
+    logs = {
+        "consistency_loss": float(consistency.mean()),
+        "reward_loss": float(reward_loss.mean()),
+        "value_loss": float(value_loss.mean()),
+        "total_loss": float(total.mean()),
+        "weighted_loss": float(loss.detach()),
+    }
+    return loss, priority.detach().clamp(max=w.clamp), latents, logs
+
+
+def policy_loss(
+    model: WorldModel, latents: list[torch.Tensor], rho: float = 0.5, std: float = 0.05
+) -> tuple[torch.Tensor, dict[str, float]]:
+    """-sum_t rho^t min(Q1, Q2)(sg(z_t), pi(sg(z_t))), with the Q heads frozen: only the
+    policy receives gradients. ``std``: exploration noise of pi, as the reference code."""
+    q_params = [*model.q1.parameters(), *model.q2.parameters()]
+    for p in q_params:
+        p.requires_grad_(False)
+    try:
+        loss = torch.zeros((), device=latents[0].device)
+        for t, z in enumerate(latents):
+            q1, q2 = model.q(z, model.pi(z, std))
+            loss = loss - (rho**t) * torch.min(q1, q2).mean()
+    finally:
+        for p in q_params:
+            p.requires_grad_(True)
+    return loss, {"policy_loss": float(loss.detach())}
+
+
+def bc_loss(model: WorldModel, batch: Batch) -> tuple[torch.Tensor, dict[str, float]]:
+    """Behaviour cloning of encoder + policy: MSE of pi(h(o_t)) to the demo action a_t over
+    the H steps of the batch (a Gaussian log-likelihood with fixed std)."""
+    z = _encode_steps(model, batch, slice(0, batch.horizon))
+    pred = model.pi(z.flatten(0, 1))
+    loss = F.mse_loss(pred, batch.action.flatten(0, 1))
+    return loss, {"bc_loss": float(loss.detach())}
+
+
+@torch.no_grad()
+def ema_update(model: WorldModel, target: WorldModel, tau: float) -> None:
+    """target <- (1 - tau) * target + tau * model, for all parameters."""
+    for p, pt in zip(model.parameters(), target.parameters(), strict=True):
+        pt.lerp_(p, tau)
