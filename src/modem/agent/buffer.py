@@ -1,0 +1,232 @@
+"""Episodic replay with prioritised sampling (REFERENCE.md, Prioritised replay).
+
+- Frames are stored once each (uint8, 3 x S x S; optionally in a disk-backed ``np.memmap``);
+  frame stacks are rebuilt at sample time, clamped at the episode's first frame.
+- Priorities live in a sum tree: O(log N) updates and sampling, vectorised over the batch.
+- A batch holds only what one update needs: uint8 frames [H+1, B, 3*k, S, S] (no float copy).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from modem.agent.losses import Batch
+
+
+class SumTree:
+    """Binary sum tree over ``capacity`` leaves (float64), batched updates and prefix search."""
+
+    def __init__(self, capacity: int) -> None:
+        self.size = 1
+        while self.size < capacity:
+            self.size *= 2
+        self.tree = np.zeros(2 * self.size, dtype=np.float64)
+
+    @property
+    def total(self) -> float:
+        return float(self.tree[1])
+
+    def leaves(self, idx: np.ndarray) -> np.ndarray:
+        return self.tree[self.size + np.asarray(idx)]
+
+    def update(self, idx: np.ndarray, values: np.ndarray) -> None:
+        idx = np.asarray(idx, dtype=np.int64) + self.size
+        self.tree[idx] = values
+        while idx[0] > 1:  # recompute parents from their children, level by level
+            idx = np.unique(idx // 2)
+            self.tree[idx] = self.tree[2 * idx] + self.tree[2 * idx + 1]
+
+    def find(self, values: np.ndarray) -> np.ndarray:
+        """Leaf index of each prefix-sum value in [0, total); never a zero-priority leaf."""
+        values = np.asarray(values, dtype=np.float64).copy()
+        idx = np.ones(values.shape, dtype=np.int64)
+        while idx[0] < self.size:
+            left = 2 * idx
+            go_right = (values >= self.tree[left]) & (self.tree[left + 1] > 0)
+            values = np.where(go_right, values - self.tree[left], values)
+            idx = np.where(go_right, left + 1, left)
+        return idx - self.size
+
+
+@dataclass(frozen=True)
+class BufferSpec:
+    """What one buffer stores."""
+
+    capacity: int  # interaction steps (transitions) it can hold
+    episode_length: int
+    action_dim: int
+    state_dim: int | None  # proprio (or full state) size; None = no state input
+    image_size: int | None  # None = no frames
+    frame_stack: int = 2
+    horizon: int = 5
+    alpha: float = 0.6
+    beta: float = 0.4
+    eps: float = 1e-6
+    frames_path: str | None = None  # disk-backed frames (np.memmap) instead of RAM
+
+
+class EpisodeBuffer:
+    """Fixed-length episodes; transition i of episode e has global index e*T + t."""
+
+    def __init__(self, spec: BufferSpec) -> None:
+        self.spec = spec
+        t = spec.episode_length
+        self.max_episodes = max(1, -(-spec.capacity // t))
+        steps = self.max_episodes * t
+        frames = self.max_episodes * (t + 1)
+        self.frames: np.ndarray | None = None
+        if spec.image_size:
+            shape = (frames, 3, spec.image_size, spec.image_size)
+            if spec.frames_path:
+                Path(spec.frames_path).parent.mkdir(parents=True, exist_ok=True)
+                self.frames = np.lib.format.open_memmap(
+                    spec.frames_path, mode="w+", dtype=np.uint8, shape=shape
+                )
+            else:
+                self.frames = np.zeros(shape, dtype=np.uint8)
+        self.states = (
+            np.zeros((frames, spec.state_dim), dtype=np.float32) if spec.state_dim else None
+        )
+        self.actions = np.zeros((steps, spec.action_dim), dtype=np.float32)
+        self.rewards = np.zeros(steps, dtype=np.float32)
+        self.tree = SumTree(steps)
+        self.num_episodes = 0
+
+    def __len__(self) -> int:
+        return self.num_episodes * self.spec.episode_length
+
+    @property
+    def full(self) -> bool:
+        return self.num_episodes >= self.max_episodes
+
+    def add_episode(
+        self,
+        frames: np.ndarray | None,
+        states: np.ndarray | None,
+        actions: np.ndarray,
+        rewards: np.ndarray,
+    ) -> None:
+        """One episode: frames uint8 (T+1, 3, S, S), states (T+1, Q), actions (T, A),
+        rewards (T,). New starts get the current maximum priority; the last H cannot start."""
+        t = self.spec.episode_length
+        if actions.shape != (t, self.spec.action_dim):
+            raise ValueError(f"actions shape {actions.shape}, expected {(t, self.spec.action_dim)}")
+        if self.full:
+            raise ValueError(f"buffer full ({self.max_episodes} episodes)")
+        e = self.num_episodes
+        if self.frames is not None:
+            if frames is None:
+                raise ValueError("this buffer stores frames; got none")
+            self.frames[e * (t + 1) : (e + 1) * (t + 1)] = frames
+        if self.states is not None:
+            if states is None:
+                raise ValueError("this buffer stores states; got none")
+            self.states[e * (t + 1) : (e + 1) * (t + 1)] = states
+        self.actions[e * t : (e + 1) * t] = actions
+        self.rewards[e * t : (e + 1) * t] = rewards
+        priorities = np.full(t, self.max_priority() ** self.spec.alpha)
+        priorities[t - self.spec.horizon :] = 0.0  # the last H steps cannot start a sample
+        self.tree.update(np.arange(e * t, (e + 1) * t), priorities)
+        self.num_episodes += 1
+
+    def max_priority(self) -> float:
+        """The current maximum priority (1 for an empty buffer), given to new data."""
+        if len(self) == 0:
+            return 1.0
+        return float(self.tree.leaves(np.arange(len(self))).max()) ** (1.0 / self.spec.alpha)
+
+    def sample_indices(self, n: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+        """``n`` start indices drawn (with replacement) with probability P(i) = p_i^alpha /
+        sum_j p_j^alpha, and importance weights (N P(i))^-beta divided by their max."""
+        total = self.tree.total
+        if total <= 0:
+            raise ValueError("the buffer has no sample-able transitions yet")
+        idx = self.tree.find(rng.random(n) * total)
+        probs = self.tree.leaves(idx) / total
+        weights = (len(self) * probs) ** (-self.spec.beta)
+        return idx, (weights / weights.max()).astype(np.float32)
+
+    def update_priorities(self, idx: np.ndarray, priorities: np.ndarray) -> None:
+        """Set the priorities of sampled starts (the TD-error priority, + eps)."""
+        priorities = np.asarray(priorities, dtype=np.float64) + self.spec.eps
+        self.tree.update(idx, priorities**self.spec.alpha)
+
+    def _stack(self, frame_idx: np.ndarray, first_frame: np.ndarray) -> np.ndarray:
+        """Stacked frames (..., 3k, S, S) at ``frame_idx``, oldest first, clamped at the
+        episode's first frame."""
+        k = self.spec.frame_stack
+        offsets = np.arange(k - 1, -1, -1)  # k-1, ..., 0
+        idx = np.maximum(frame_idx[..., None] - offsets, first_frame[..., None])
+        frames = self.frames[idx.reshape(-1)]  # (..., k, 3, S, S)
+        s = self.spec.image_size
+        return frames.reshape(*frame_idx.shape, 3 * k, s, s)
+
+    def gather(self, idx: np.ndarray, weights: np.ndarray, device: torch.device) -> Batch:
+        """The sub-trajectories starting at ``idx`` as a :class:`Batch` on ``device``."""
+        t, h = self.spec.episode_length, self.spec.horizon
+        episode, step = np.divmod(idx, t)
+        first_frame = episode * (t + 1)
+        frame_idx = first_frame[None] + step[None] + np.arange(h + 1)[:, None]  # (H+1, B)
+        step_idx = idx[None] + np.arange(h)[:, None]  # (H, B)
+        rgb = state = None
+        if self.frames is not None:
+            stacked = self._stack(frame_idx, np.broadcast_to(first_frame, frame_idx.shape))
+            rgb = torch.from_numpy(np.ascontiguousarray(stacked)).to(device, non_blocking=True)
+        if self.states is not None:
+            state = torch.from_numpy(self.states[frame_idx]).to(device)
+        return Batch(
+            rgb=rgb,
+            state=state,
+            action=torch.from_numpy(self.actions[step_idx]).to(device),
+            reward=torch.from_numpy(self.rewards[step_idx]).to(device),
+            weight=torch.from_numpy(weights).to(device),
+        )
+
+
+def concat_batches(parts: list[Batch]) -> Batch:
+    """Concatenate batches along the batch dimension (demo part first)."""
+    parts = [p for p in parts if p.action.shape[1] > 0]
+
+    def cat(name: str, dim: int) -> torch.Tensor | None:
+        values = [getattr(p, name) for p in parts]
+        return None if values[0] is None else torch.cat(values, dim=dim)
+
+    return Batch(
+        rgb=cat("rgb", 1),
+        state=cat("state", 1),
+        action=cat("action", 1),
+        reward=cat("reward", 1),
+        weight=cat("weight", 0),
+    )
+
+
+def sample_mixed(
+    replay: EpisodeBuffer | None,
+    demos: EpisodeBuffer | None,
+    batch_size: int,
+    demo_fraction: float,
+    rng: np.random.Generator,
+    device: torch.device,
+) -> tuple[Batch, dict[str, np.ndarray]]:
+    """A batch of ``round(demo_fraction * batch_size)`` demo samples followed by replay
+    samples, each part with its own importance weights. Returns the batch and the sampled
+    indices per buffer (for priority updates, in batch order)."""
+    n_demo = round(demo_fraction * batch_size) if demos is not None else 0
+    if replay is None or len(replay) == 0:
+        n_demo = batch_size
+    parts, indices = [], {}
+    if n_demo > 0:
+        assert demos is not None
+        idx, w = demos.sample_indices(n_demo, rng)
+        parts.append(demos.gather(idx, w, device))
+        indices["demos"] = idx
+    if batch_size - n_demo > 0:
+        assert replay is not None
+        idx, w = replay.sample_indices(batch_size - n_demo, rng)
+        parts.append(replay.gather(idx, w, device))
+        indices["replay"] = idx
+    return concat_batches(parts), indices
