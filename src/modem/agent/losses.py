@@ -99,10 +99,10 @@ def tdmpc_loss(
     if loss.requires_grad:
         loss.register_hook(lambda grad: grad * (1.0 / horizon))
     logs = {
-        "consistency_loss": float(consistency.mean()),
-        "reward_loss": float(reward_loss.mean()),
-        "value_loss": float(value_loss.mean()),
-        "total_loss": float(total.mean()),
+        "consistency_loss": float(consistency.detach().mean()),
+        "reward_loss": float(reward_loss.detach().mean()),
+        "value_loss": float(value_loss.detach().mean()),
+        "total_loss": float(total.detach().mean()),
         "weighted_loss": float(loss.detach()),
     }
     return loss, priority.detach().clamp(max=w.clamp), latents, logs
