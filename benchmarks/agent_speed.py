@@ -1,0 +1,112 @@
+"""Agent speed: world-model update, BC iteration and planning time, paper-size networks.
+
+    python benchmarks/agent_speed.py                    # state, 64 and 224 px, batch 256
+    python benchmarks/agent_speed.py --sizes 0 64 --repeats 5 --device cpu
+
+Per input size: median milliseconds (after one warm-up) of (a) sampling a batch of 256
+sub-trajectories (H=5) from a prioritised buffer holding 20 episodes of 100 steps, (b) one
+world-model + policy update on it, (c) one BC iteration (sample + step); and planning time per
+action at 4/6/8 MPPI iterations (512 samples, 64 elites). Peak RSS of the process is printed at
+the end. Size 0 means state input (Meta-World's 39-dim state). Prints a table, writes JSON.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import resource
+import statistics
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from modem.agent.agent import TDMPCAgent
+from modem.agent.buffer import BufferSpec, EpisodeBuffer, sample_mixed
+from modem.agent.planner import PlannerConfig
+
+T, A = 100, 4
+
+
+def timed(fn, repeats: int) -> float:
+    fn()  # warm-up
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - start)
+    return 1000 * statistics.median(times)
+
+
+def bench_size(size: int, batch: int, repeats: int, device: torch.device) -> dict:
+    rng = np.random.default_rng(0)
+    images = size > 0
+    state_dim = 8 if images else 39
+    spec = BufferSpec(capacity=20 * T, episode_length=T, action_dim=A, state_dim=state_dim,
+                      image_size=size or None, horizon=5)  # fmt: skip
+    buf = EpisodeBuffer(spec)
+    for _ in range(20):
+        frames = None
+        if images:
+            frames = rng.integers(0, 256, (T + 1, 3, size, size), dtype=np.uint8)
+        buf.add_episode(frames, rng.standard_normal((T + 1, state_dim), dtype=np.float32),
+                        rng.uniform(-1, 1, (T, A)).astype(np.float32),
+                        rng.standard_normal(T).astype(np.float32))  # fmt: skip
+    agent = TDMPCAgent(action_dim=A, image_channels=6 if images else None,
+                       image_size=size or None, state_dim=state_dim, device=device)  # fmt: skip
+
+    def sample():
+        return sample_mixed(buf, None, batch, 0.0, rng, device)[0]
+
+    obs = {"state": np.zeros(state_dim, np.float32)}
+    if images:
+        obs["rgb"] = np.zeros((6, size, size), np.uint8)
+    row = {
+        "input": f"{size} px" if images else "state",
+        "params": agent.model.parameter_count(),
+        "sample_ms": timed(sample, repeats),
+        "update_ms": timed(lambda: agent.update(sample()), repeats),
+        "bc_ms": timed(lambda: agent.bc_update(sample()), repeats),
+        "plan_ms": {},
+    }
+    for iterations in (4, 6, 8):
+        agent.planner.cfg = PlannerConfig(iterations=iterations)
+        row["plan_ms"][iterations] = timed(
+            lambda: agent.act(obs, step=30_000, first=False, eval_mode=False), repeats
+        )
+    return row
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--sizes", nargs="+", type=int, default=[0, 64, 224])
+    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--batch", type=int, default=256)
+    parser.add_argument("--device", default="cpu")
+    parser.add_argument("--out", default="runs/benchmarks/agent_speed.json")
+    args = parser.parse_args()
+    device = torch.device(args.device)
+    print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, device {device}")
+    print("| input | params | sample ms | update ms | BC iteration ms | plan ms (4/6/8 it) |")
+    print("|---|---|---|---|---|---|")
+    rows = []
+    for size in args.sizes:
+        r = bench_size(size, args.batch, args.repeats, device)
+        rows.append(r)
+        plans = " / ".join(f"{v:.0f}" for v in r["plan_ms"].values())
+        print(
+            f"| {r['input']} | {r['params']:,} | {r['sample_ms']:.0f} | {r['update_ms']:.0f} "
+            f"| {r['bc_ms']:.0f} | {plans} |",
+            flush=True,
+        )
+    peak_gb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1e6
+    print(f"peak RSS {peak_gb:.2f} GB")
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    result = {"rows": rows, "peak_rss_gb": peak_gb, "batch": args.batch}
+    out.write_text(json.dumps(result, indent=2))
+
+
+if __name__ == "__main__":
+    main()
