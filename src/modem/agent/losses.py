@@ -128,11 +128,11 @@ def policy_loss(
 
 
 def bc_loss(model: WorldModel, batch: Batch) -> tuple[torch.Tensor, dict[str, float]]:
-    """Behaviour cloning of encoder + policy: MSE of pi(h(o_t)) to the demo action a_t over
-    the H steps of the batch (a Gaussian log-likelihood with fixed std)."""
-    z = _encode_steps(model, batch, slice(0, batch.horizon))
-    pred = model.pi(z.flatten(0, 1))
-    loss = F.mse_loss(pred, batch.action.flatten(0, 1))
+    """Behaviour cloning of encoder + policy: MSE of pi(h(o_0)) to the demo action a_0 (a
+    Gaussian log-likelihood with fixed std), on the first step of each sample as the reference
+    does (one encoder pass per iteration)."""
+    z = _encode_steps(model, batch, slice(0, 1))[0]
+    loss = F.mse_loss(model.pi(z), batch.action[0])
     return loss, {"bc_loss": float(loss.detach())}
 
 
