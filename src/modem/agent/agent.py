@@ -105,12 +105,13 @@ class TDMPCAgent:
         return action.cpu().numpy().astype(np.float32)
 
     # -- learning ----------------------------------------------------------------------------
-    def augment(self, batch: Batch) -> Batch:
-        """Image shift on every observation of the batch (training only)."""
+    def augment(self, batch: Batch, steps: int | None = None) -> Batch:
+        """Image shift on the first ``steps`` (default all) observations (training only)."""
         if batch.rgb is None or self.pad == 0:
             return batch
-        h1, b = batch.rgb.shape[:2]
-        flat = random_shift(batch.rgb.flatten(0, 1), self.pad, self.generator)
+        rgb = batch.rgb if steps is None else batch.rgb[:steps]
+        h1, b = rgb.shape[:2]
+        flat = random_shift(rgb.flatten(0, 1), self.pad, self.generator)
         return batch._replace(rgb=flat.view(h1, b, *flat.shape[1:]))
 
     def update(self, batch: Batch) -> tuple[np.ndarray, dict[str, float]]:
@@ -141,8 +142,8 @@ class TDMPCAgent:
         return priorities.cpu().numpy(), logs
 
     def bc_update(self, batch: Batch) -> dict[str, float]:
-        """One behaviour-cloning step of encoder + policy (phase 1)."""
-        batch = self.augment(batch)
+        """One behaviour-cloning step of encoder + policy (phase 1): only o_0 is used."""
+        batch = self.augment(batch, steps=1)
         self.model.train()
         loss, logs = bc_loss(self.model, batch)
         self.bc_optim.zero_grad(set_to_none=True)

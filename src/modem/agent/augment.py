@@ -2,14 +2,14 @@
 number of pixels per sample. Applied for training only, never when acting.
 
 The reference pads with ``F.pad(mode="replicate")`` and samples with ``grid_sample`` at exact
-pixel centres, which equals cropping the padded image at an integer offset. We gather with
-clamped indices (clamping the index *is* replicate padding), directly on uint8: exact, and no
-float copy of the padded batch.
+pixel centres, which equals cropping the padded image at an integer offset. We pad and crop
+directly on uint8: exact, and no float copy of the batch.
 """
 
 from __future__ import annotations
 
 import torch
+import torch.nn.functional as F
 
 
 def shift_pad(image_size: int) -> int:
@@ -19,14 +19,20 @@ def shift_pad(image_size: int) -> int:
 
 def shift_by(images: torch.Tensor, dy: torch.Tensor, dx: torch.Tensor) -> torch.Tensor:
     """Shift image b of ``images`` (B, C, H, W) so that output[y, x] = input[y + dy[b], x +
-    dx[b]], reading outside the image as the nearest edge pixel (replicate padding)."""
-    b, c, h, w = images.shape
-    dev = images.device
-    rows = (torch.arange(h, device=dev)[None] + dy[:, None]).clamp(0, h - 1)[:, None, :, None]
-    cols = (torch.arange(w, device=dev)[None] + dx[:, None]).clamp(0, w - 1)[:, None, None, :]
-    bi = torch.arange(b, device=dev)[:, None, None, None]
-    ci = torch.arange(c, device=dev)[None, :, None, None]
-    return images[bi, ci, rows, cols]
+    dx[b]], reading outside the image as the nearest edge pixel (replicate padding).
+
+    Pads once (replicate, on the input dtype), then copies one crop per image: no per-pixel
+    index tensors, no float copy.
+    """
+    b, _, h, w = images.shape
+    pad = int(max(dy.abs().max(), dx.abs().max())) if b else 0
+    padded = F.pad(images, (pad,) * 4, mode="replicate") if pad else images
+    out = torch.empty_like(images)
+    oy = (dy + pad).tolist()
+    ox = (dx + pad).tolist()
+    for i in range(b):
+        out[i] = padded[i, :, oy[i] : oy[i] + h, ox[i] : ox[i] + w]
+    return out
 
 
 def random_shift(

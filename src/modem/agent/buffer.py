@@ -72,7 +72,8 @@ class BufferSpec:
 class EpisodeBuffer:
     """Fixed-length episodes; transition i of episode e has global index e*T + t."""
 
-    def __init__(self, spec: BufferSpec) -> None:
+    def __init__(self, spec: BufferSpec, *, reopen: bool = False) -> None:
+        """``reopen``: continue a disk-backed frame file instead of starting a new one."""
         self.spec = spec
         t = spec.episode_length
         self.max_episodes = max(1, -(-spec.capacity // t))
@@ -81,10 +82,17 @@ class EpisodeBuffer:
         self.frames: np.ndarray | None = None
         if spec.image_size:
             shape = (frames, 3, spec.image_size, spec.image_size)
-            if spec.frames_path:
-                Path(spec.frames_path).parent.mkdir(parents=True, exist_ok=True)
+            path = Path(spec.frames_path) if spec.frames_path else None
+            if path is not None and reopen and path.exists():
+                self.frames = np.load(path, mmap_mode="r+")
+                if self.frames.shape != shape:
+                    raise ValueError(
+                        f"{path} holds frames of shape {self.frames.shape}, not {shape}"
+                    )
+            elif path is not None:
+                path.parent.mkdir(parents=True, exist_ok=True)
                 self.frames = np.lib.format.open_memmap(
-                    spec.frames_path, mode="w+", dtype=np.uint8, shape=shape
+                    path, mode="w+", dtype=np.uint8, shape=shape
                 )
             else:
                 self.frames = np.zeros(shape, dtype=np.uint8)
@@ -132,6 +140,39 @@ class EpisodeBuffer:
         priorities[t - self.spec.horizon :] = 0.0  # the last H steps cannot start a sample
         self.tree.update(np.arange(e * t, (e + 1) * t), priorities)
         self.num_episodes += 1
+
+    # -- checkpointing ------------------------------------------------------------------------
+    def state_dict(self) -> dict[str, object]:
+        """Everything but disk-backed frames (those stay in their file; see ``flush``)."""
+        n = self.num_episodes
+        t = self.spec.episode_length
+        state: dict[str, object] = {
+            "num_episodes": n,
+            "actions": torch.from_numpy(self.actions[: n * t].copy()),
+            "rewards": torch.from_numpy(self.rewards[: n * t].copy()),
+            "tree": torch.from_numpy(self.tree.tree.copy()),
+        }
+        if self.states is not None:
+            state["states"] = torch.from_numpy(self.states[: n * (t + 1)].copy())
+        if self.frames is not None and not isinstance(self.frames, np.memmap):
+            state["frames"] = torch.from_numpy(self.frames[: n * (t + 1)].copy())
+        return state
+
+    def load_state_dict(self, state: dict[str, object]) -> None:
+        n = int(state["num_episodes"])
+        t = self.spec.episode_length
+        self.actions[: n * t] = state["actions"].numpy()
+        self.rewards[: n * t] = state["rewards"].numpy()
+        self.tree.tree[:] = state["tree"].numpy()
+        if self.states is not None:
+            self.states[: n * (t + 1)] = state["states"].numpy()
+        if "frames" in state and self.frames is not None:
+            self.frames[: n * (t + 1)] = state["frames"].numpy()
+        self.num_episodes = n
+
+    def flush(self) -> None:
+        if isinstance(self.frames, np.memmap):
+            self.frames.flush()
 
     def max_priority(self) -> float:
         """The current maximum priority (1 for an empty buffer), given to new data."""

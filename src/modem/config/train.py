@@ -1,0 +1,200 @@
+"""The training config: a typed schema, presets, and the one place where per-suite and per-algo
+defaults are resolved (REFERENCE.md). The trainer only reads the resolved, frozen result."""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field, fields, replace
+from typing import Any
+
+from modem.errors import ModemUserError
+
+ALGOS = ("modem", "tdmpc", "tdmpc-demos", "bc")
+SCHEDULES = ("annealed", "constant")
+DEVICES = ("auto", "cpu", "cuda")
+
+# REFERENCE.md: planner iterations and demo-fraction schedule per suite
+ITERATIONS = {"adroit": 8, "metaworld": 4, "dmcontrol": 6, "gym": 6}
+DEMO_FRACTION = {"adroit": (0.75, 0.25), "metaworld": (0.5, 0.25), "dmcontrol": (0.75, 0.25),
+                 "gym": (0.5, 0.25)}  # fmt: skip
+
+
+@dataclass
+class TrainConfig:
+    """`modem train key=value ...`; null means "the default for this suite/algo"."""
+
+    # what to train
+    task: str = "mw-assembly"  # see `modem envs`
+    algo: str = "modem"  # modem | tdmpc | tdmpc-demos | bc
+    seed: int = 1
+    steps: int = 100_000  # interaction steps, seeding included
+    preset: str = "paper"  # paper | quick (applied before your overrides)
+    # observations
+    obs: str = "rgb+state"  # rgb+state | rgb | state
+    image_size: int = 224
+    frame_stack: int = 2
+    action_repeat: int = 2
+    render_quality: str = "auto"
+    # demonstrations
+    demos: int = 5  # number of demonstrations (0 = none: plain TD-MPC)
+    demo_dir: str | None = None  # .hdf5 file or folder; null = cache, collected when missing
+    demo_source: str | None = None  # null = the suite's default source
+    data_dir: str | None = None  # folder holding hand_dapg/ (Adroit); null = $MODEM_DATA
+    # the three phases (null = on for algo=modem, off otherwise)
+    bc_pretrain: bool | None = None  # phase 1
+    bc_updates: int | None = None  # null = 2 * demos * episode_length
+    bc_seeding: bool | None = None  # phase 2: seed with the BC policy (else uniform random)
+    seed_steps: int = 5000
+    pretrain_updates: int | None = None  # after seeding; null = seed_steps
+    oversample: bool | None = None  # demo part in every batch (else demos appended to replay)
+    oversample_schedule: str = "annealed"  # annealed | constant
+    demo_fraction_start: float | None = None  # null = suite default (0.75 or 0.5)
+    demo_fraction_end: float = 0.25
+    demo_fraction_steps: int = 50_000
+    augment: bool = True
+    copy_target_after_bc: bool = True  # False reproduces the reference (random target encoder)
+    # model and optimisation
+    latent_dim: int | None = None  # null = 50 (100 for humanoid)
+    mlp_dim: int = 512
+    enc_dim: int = 256
+    num_channels: int = 32
+    batch_size: int = 256
+    horizon: int = 5
+    lr: float = 3e-4
+    # planner
+    samples: int = 512
+    elites: int = 64
+    iterations: int | None = None  # null = suite default (Adroit 8, MW 4, DMC 6, humanoid 8)
+    horizon_warmup: int = 25_000
+    # evaluation and logging
+    eval_every: int = 1000  # interaction steps
+    eval_episodes: int = 30
+    video: bool = False
+    checkpoint_every: int = 5000  # interaction steps (rounded to episode ends)
+    run_dir: str | None = None  # null = runs/<task>/<algo>/<seed>-<time>
+    resume: str | None = None  # a run directory to continue
+    tensorboard: bool = True
+    wandb: bool = False
+    device: str = "auto"  # auto | cpu | cuda
+    threads: int | None = None  # torch threads; null = the cores available
+
+
+# The reduced-compute preset: state input, smaller planner and networks, short seeding, so a
+# 2-core CPU finishes a run in minutes. Every other value stays the paper's.
+PRESETS: dict[str, dict[str, Any]] = {
+    "paper": {},
+    "quick": dict(
+        obs="state", steps=6000, seed_steps=1000, pretrain_updates=500, samples=128, elites=16,
+        iterations=2, batch_size=128, mlp_dim=256, enc_dim=128, eval_every=1000,
+        eval_episodes=10, demo_fraction_steps=5000, horizon_warmup=2000, checkpoint_every=1000,
+    ),
+}  # fmt: skip
+
+
+@dataclass(frozen=True)
+class Phases:
+    bc_pretrain: bool
+    bc_seeding: bool
+    oversample: bool
+    demos_in_replay: bool  # demos appended to the replay buffer (tdmpc-demos, oversample off)
+
+
+def apply_preset(cfg: TrainConfig, overrides: set[str]) -> TrainConfig:
+    """The preset's values, except for keys the user set explicitly."""
+    if cfg.preset not in PRESETS:
+        raise ModemUserError(f"preset={cfg.preset!r} is not allowed; use {', '.join(PRESETS)}")
+    values = {k: v for k, v in PRESETS[cfg.preset].items() if k not in overrides}
+    return replace(cfg, **values)
+
+
+def check(cfg: TrainConfig) -> None:
+    """Raise ModemUserError for values that cannot work, before any work starts."""
+
+    def allowed(key: str, options: tuple[str, ...]) -> None:
+        value = getattr(cfg, key)
+        if value not in options:
+            raise ModemUserError(f"{key}={value!r} is not allowed; use one of {', '.join(options)}")
+
+    allowed("algo", ALGOS)
+    allowed("oversample_schedule", SCHEDULES)
+    allowed("device", DEVICES)
+    positive = ("steps", "batch_size", "horizon", "samples", "elites", "eval_every",
+                "eval_episodes", "checkpoint_every", "mlp_dim", "enc_dim", "num_channels",
+                "frame_stack", "action_repeat", "image_size")  # fmt: skip
+    for key in positive:
+        if getattr(cfg, key) < 1:
+            raise ModemUserError(f"{key}={getattr(cfg, key)} is not allowed; it must be >= 1")
+    for key in ("demos", "seed_steps", "seed", "demo_fraction_steps", "horizon_warmup"):
+        if getattr(cfg, key) < 0:
+            raise ModemUserError(f"{key}={getattr(cfg, key)} is not allowed; it must be >= 0")
+    if cfg.elites > cfg.samples:
+        raise ModemUserError(f"elites={cfg.elites} must not exceed samples={cfg.samples}")
+    for key in ("demo_fraction_start", "demo_fraction_end"):
+        value = getattr(cfg, key)
+        if value is not None and not 0 <= value <= 1:
+            raise ModemUserError(f"{key}={value} is not allowed; it must be in [0, 1]")
+    if cfg.algo in ("modem", "tdmpc-demos", "bc") and cfg.demos == 0:
+        raise ModemUserError(
+            f"algo={cfg.algo} needs demonstrations (demos >= 1); use algo=tdmpc for none"
+        )
+
+
+def phases(cfg: TrainConfig) -> Phases:
+    """Which MoDem phases are on: algo defaults, then the explicit switches."""
+    is_modem = cfg.algo == "modem"
+    bc_pretrain = cfg.bc_pretrain if cfg.bc_pretrain is not None else cfg.algo in ("modem", "bc")
+    bc_seeding = cfg.bc_seeding if cfg.bc_seeding is not None else is_modem
+    oversample = cfg.oversample if cfg.oversample is not None else is_modem
+    if cfg.demos == 0:
+        bc_pretrain = bc_seeding = oversample = False
+    if bc_seeding and not bc_pretrain:
+        raise ModemUserError("bc_seeding=true needs bc_pretrain=true (a BC policy to seed with)")
+    demos_in_replay = cfg.demos > 0 and not oversample and cfg.algo != "bc"
+    return Phases(bc_pretrain, bc_seeding, oversample, demos_in_replay)
+
+
+def to_dict(cfg: TrainConfig) -> dict[str, Any]:
+    return asdict(cfg)
+
+
+def from_dict(values: dict[str, Any]) -> TrainConfig:
+    names = {f.name for f in fields(TrainConfig)}
+    unknown = set(values) - names
+    if unknown:
+        raise ModemUserError(f"unknown settings in the saved config: {', '.join(sorted(unknown))}")
+    return TrainConfig(**values)
+
+
+@dataclass(frozen=True)
+class Derived:
+    """Values computed once from the config and the task."""
+
+    suite: str
+    episode_length: int
+    iterations: int
+    latent_dim: int
+    demo_fraction_start: float
+    bc_updates: int
+    pretrain_updates: int
+    phases: Phases
+    extra: dict[str, Any] = field(default_factory=dict)
+
+
+def derive(cfg: TrainConfig, suite: str, episode_length: int) -> Derived:
+    humanoid = cfg.task.startswith("humanoid")
+    iterations = cfg.iterations or (8 if humanoid else ITERATIONS[suite])
+    return Derived(
+        suite=suite,
+        episode_length=episode_length,
+        iterations=iterations,
+        latent_dim=cfg.latent_dim or (100 if humanoid else 50),
+        demo_fraction_start=(
+            cfg.demo_fraction_start
+            if cfg.demo_fraction_start is not None
+            else DEMO_FRACTION[suite][0]
+        ),
+        bc_updates=cfg.bc_updates if cfg.bc_updates is not None
+        else 2 * cfg.demos * episode_length,
+        pretrain_updates=cfg.pretrain_updates if cfg.pretrain_updates is not None
+        else cfg.seed_steps,
+        phases=phases(cfg),
+    )  # fmt: skip

@@ -1,0 +1,131 @@
+"""A run directory: resolved config, CSV logs, TensorBoard, atomic checkpoints.
+
+::
+
+    <run_dir>/config.yaml      the resolved TrainConfig
+    <run_dir>/train.csv        losses and speed, one row per logged step
+    <run_dir>/eval.csv         step, env_step, phase, success, return (+ CI), per evaluation
+    <run_dir>/tb/              TensorBoard events (when tensorboard is installed and on)
+    <run_dir>/checkpoint.pt    the latest checkpoint (torch.save, loaded with weights_only=True)
+    <run_dir>/replay_frames.npy  replay frames on disk (image runs), flushed at checkpoints
+"""
+
+from __future__ import annotations
+
+import csv
+import os
+import time
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from modem.errors import ModemUserError
+
+
+class CsvLog:
+    """Append-only CSV; a row with new keys widens the header (the file is rewritten once)."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+        self.columns: list[str] = []
+        if path.exists() and path.stat().st_size:
+            with path.open() as f:
+                self.columns = next(csv.reader(f), [])
+
+    def _rewrite(self, rows: list[dict[str, Any]]) -> None:
+        tmp = self.path.with_suffix(".tmp")
+        with tmp.open("w", newline="") as f:
+            writer = csv.DictWriter(f, fieldnames=self.columns, extrasaction="ignore")
+            writer.writeheader()
+            writer.writerows(rows)
+        tmp.replace(self.path)
+
+    def write(self, row: dict[str, Any]) -> None:
+        new_keys = [k for k in row if k not in self.columns]
+        if new_keys:
+            old_rows = self.rows()
+            self.columns = self.columns + new_keys
+            self._rewrite(old_rows)
+        with self.path.open("a", newline="") as f:
+            csv.DictWriter(f, fieldnames=self.columns, extrasaction="ignore").writerow(row)
+
+    def rows(self) -> list[dict[str, str]]:
+        if not self.path.exists():
+            return []
+        with self.path.open() as f:
+            return list(csv.DictReader(f))
+
+    def truncate_after(self, step: int) -> int:
+        """Drop rows whose ``step`` is beyond ``step`` (redone after a resume); returns how many."""
+        rows = self.rows()
+        keep = [r for r in rows if int(float(r["step"])) <= step]
+        if len(keep) != len(rows):
+            self._rewrite(keep)
+        return len(rows) - len(keep)
+
+
+class RunLog:
+    def __init__(self, run_dir: Path, *, tensorboard: bool, wandb: bool, config: dict) -> None:
+        self.dir = run_dir
+        run_dir.mkdir(parents=True, exist_ok=True)
+        self.train = CsvLog(run_dir / "train.csv")
+        self.eval = CsvLog(run_dir / "eval.csv")
+        self.tb = None
+        if tensorboard:
+            try:
+                from torch.utils.tensorboard import SummaryWriter
+
+                self.tb = SummaryWriter(str(run_dir / "tb"))
+            except ImportError:
+                print("note: tensorboard is not installed; logging to CSV only")
+        self.wandb = None
+        if wandb:
+            try:
+                import wandb as wandb_module
+
+                self.wandb = wandb_module.init(
+                    project="modem", dir=str(run_dir), config=config, name=run_dir.name
+                )
+            except ImportError:
+                print("note: wandb is not installed; logging to CSV only")
+
+    def log(self, kind: str, row: dict[str, Any]) -> None:
+        (self.train if kind == "train" else self.eval).write(row)
+        step = int(row["step"])
+        numeric = {k: v for k, v in row.items() if isinstance(v, (int, float)) and k != "step"}
+        if self.tb is not None:
+            for key, value in numeric.items():
+                self.tb.add_scalar(f"{kind}/{key}", value, step)
+            self.tb.flush()
+        if self.wandb is not None:
+            self.wandb.log({f"{kind}/{k}": v for k, v in numeric.items()}, step=step)
+
+    def close(self) -> None:
+        if self.tb is not None:
+            self.tb.close()
+        if self.wandb is not None:
+            self.wandb.finish()
+
+
+def save_checkpoint(path: Path, state: dict[str, Any]) -> None:
+    """Write atomically: a temporary file, fsync, then rename over the old checkpoint."""
+    tmp = path.with_name(path.name + ".tmp")
+    with tmp.open("wb") as f:
+        torch.save(state, f)
+        f.flush()
+        os.fsync(f.fileno())
+    tmp.replace(path)
+
+
+def load_checkpoint(path: Path) -> dict[str, Any]:
+    if not path.is_file():
+        raise ModemUserError(f"no checkpoint at {path}")
+    try:
+        return torch.load(path, weights_only=True, map_location="cpu")
+    except Exception as exc:  # torch raises several types for a corrupt or foreign file
+        raise ModemUserError(f"{path}: cannot be read as a modem checkpoint ({exc})") from None
+
+
+def default_run_dir(task: str, algo: str, seed: int) -> Path:
+    return Path("runs") / task / algo / f"{seed}-{time.strftime('%Y%m%d-%H%M%S')}"

@@ -1,0 +1,498 @@
+"""MoDem's Algorithm 1 as three named phases, read top to bottom:
+
+1. ``phase_1_pretrain_policy``: behaviour cloning of encoder + policy on the demos.
+2. ``phase_2_seed``: seeding episodes with the BC policy plus noise (uniform random actions for
+   TD-MPC), then model pretraining updates on seed data + oversampled demos.
+3. ``phase_3_interact``: planning with MPPI, one update per interaction step (done at episode
+   ends, as the reference), annealed oversampling, periodic evaluation and checkpoints.
+
+The baselines are configurations of the same loop (``algo=tdmpc|tdmpc-demos|bc``). Every episode
+``i`` is reset with seed ``seed * 1_000_003 + i`` and evaluation episode ``j`` with
+``10**9 + seed * 1000 + j``, so a resumed run replays the same layouts without env RNG state.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from modem.agent.agent import AgentConfig, TDMPCAgent
+from modem.agent.buffer import BufferSpec, EpisodeBuffer, sample_mixed
+from modem.agent.losses import LossWeights
+from modem.agent.planner import PlannerConfig, linear_schedule
+from modem.agent.world_model import ModelSizes
+from modem.config.train import Derived, TrainConfig, derive, to_dict
+from modem.demos.format import DemoSet
+from modem.envs import ModemEnv, make_env
+from modem.errors import ModemUserError
+from modem.runlog import RunLog, save_checkpoint
+
+EVAL_SEED_BASE = 10**9
+
+
+@dataclass
+class Progress:
+    """Counters saved in every checkpoint."""
+
+    step: int = 0  # interaction steps done (seeding included)
+    episode: int = 0  # training episodes started
+    phase: str = "start"  # last completed phase: start | bc | seed | interact
+    last_eval_step: int = -1
+    last_success: float = float("nan")
+
+
+# -- setup -----------------------------------------------------------------------------------
+def pick_device(name: str) -> torch.device:
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if name == "cuda" and not torch.cuda.is_available():
+        raise ModemUserError("device=cuda but no CUDA GPU is visible; use device=auto or cpu")
+    return torch.device(name)
+
+
+def make_train_env(cfg: TrainConfig, seed: int) -> ModemEnv:
+    return make_env(
+        cfg.task,
+        obs=cfg.obs,
+        image_size=cfg.image_size,
+        frame_stack=cfg.frame_stack,
+        action_repeat=cfg.action_repeat,
+        seed=seed,
+        render_quality=cfg.render_quality,
+    )
+
+
+def build_agent(cfg: TrainConfig, d: Derived, env: ModemEnv, device: torch.device) -> TDMPCAgent:
+    spec = env.task_spec
+    agent_cfg = AgentConfig(
+        lr=cfg.lr,
+        augment=cfg.augment,
+        sizes=ModelSizes(
+            latent_dim=d.latent_dim,
+            mlp_dim=cfg.mlp_dim,
+            enc_dim=cfg.enc_dim,
+            num_channels=cfg.num_channels,
+        ),
+        losses=LossWeights(),
+        planner=PlannerConfig(
+            samples=cfg.samples,
+            elites=cfg.elites,
+            iterations=d.iterations,
+            horizon=cfg.horizon,
+            horizon_warmup=cfg.horizon_warmup,
+        ),
+    )
+    return TDMPCAgent(
+        action_dim=spec.action_dim,
+        image_channels=3 * spec.frame_stack if spec.has_rgb else None,
+        image_size=spec.image_size if spec.has_rgb else None,
+        state_dim=spec.state_dim if spec.has_state else None,
+        config=agent_cfg,
+        device=device,
+        seed=cfg.seed,
+    )
+
+
+def buffer_spec(
+    cfg: TrainConfig, env: ModemEnv, capacity: int, frames_path: str | None = None
+) -> BufferSpec:
+    spec = env.task_spec
+    return BufferSpec(
+        capacity=capacity,
+        episode_length=spec.episode_length,
+        action_dim=spec.action_dim,
+        state_dim=spec.state_dim if spec.has_state else None,
+        image_size=spec.image_size if spec.has_rgb else None,
+        frame_stack=spec.frame_stack,
+        horizon=cfg.horizon,
+        frames_path=frames_path,
+    )
+
+
+def demo_cache_path(cfg: TrainConfig, source: str) -> Path:
+    import os
+
+    root = Path(cfg.demo_dir or os.environ.get("MODEM_CACHE", "~/.cache/modem")).expanduser()
+    if cfg.demo_dir and root.suffix == ".hdf5":
+        return root
+    if not cfg.demo_dir:
+        root = root / "demos"
+    name = f"{source}-{cfg.image_size}px" if "rgb" in cfg.obs else f"{source}-state"
+    return root / cfg.task / f"{name}.hdf5"
+
+
+def load_training_demos(cfg: TrainConfig, log=print) -> DemoSet | None:
+    """The demos of the run: from ``demo_dir`` or the cache, collected there when missing."""
+    if cfg.demos == 0:
+        return None
+    from modem.demos.format import load_demos, save_demos
+    from modem.demos.sources import collect, default_source
+
+    source = cfg.demo_source or default_source(cfg.task)
+    path = demo_cache_path(cfg, source)
+    size = cfg.image_size if "rgb" in cfg.obs else None
+    if path.is_file():
+        demos = load_demos(path, image_size=size, max_episodes=cfg.demos)
+        if len(demos.episodes) >= cfg.demos:
+            log(f"demos: {cfg.demos} from {path}")
+            return _checked(demos, cfg, path)
+    log(f"demos: collecting {cfg.demos} with source={source} into {path}")
+    demos = collect(cfg.task, n=cfg.demos, source=source, image_size=size, data=cfg.data_dir)
+    save_demos(demos, path)
+    return _checked(demos, cfg, path)
+
+
+def _checked(demos: DemoSet, cfg: TrainConfig, path: Path) -> DemoSet:
+    from modem.demos.check import validate
+
+    validate(demos, cfg.task, origin=str(path))
+    if "rgb" in cfg.obs and demos.episodes[0].frames is None:
+        raise ModemUserError(f"{path} has no frames, but obs={cfg.obs} needs images")
+    return demos
+
+
+def add_demos(buffer: EpisodeBuffer, demos: DemoSet, obs: str) -> None:
+    for ep in demos.episodes:
+        states = ep.states if obs == "state" else ep.proprio
+        frames = ep.frames if "rgb" in obs else None
+        buffer.add_episode(frames, states if "state" in obs else None, ep.actions, ep.rewards)
+
+
+# -- the run ---------------------------------------------------------------------------------
+class Trainer:
+    def __init__(self, cfg: TrainConfig, run_dir: Path, log=print, *, resume: bool = False):
+        self.cfg = cfg
+        self.run_dir = run_dir
+        self.print = log
+        if cfg.threads:
+            torch.set_num_threads(cfg.threads)
+        self.device = pick_device(cfg.device)
+        self.env = make_train_env(cfg, cfg.seed)
+        self.eval_env = make_train_env(cfg, EVAL_SEED_BASE + cfg.seed)
+        spec = self.env.task_spec
+        self.d = derive(cfg, spec.suite, spec.episode_length)
+        self.agent = build_agent(cfg, self.d, self.env, self.device)
+        self.demos = load_training_demos(cfg, log) if cfg.algo != "tdmpc" else None
+        self.demo_buffer: EpisodeBuffer | None = None
+        if self.demos is not None and (self.d.phases.oversample or self.d.phases.bc_pretrain):
+            self.demo_buffer = EpisodeBuffer(
+                buffer_spec(cfg, self.env, cfg.demos * spec.episode_length)
+            )
+            add_demos(self.demo_buffer, self.demos, cfg.obs)
+        capacity = cfg.steps + (
+            cfg.demos * spec.episode_length if self.d.phases.demos_in_replay else 0
+        )
+        frames_path = str(run_dir / "replay_frames.npy") if spec.has_rgb else None
+        self.replay = EpisodeBuffer(
+            buffer_spec(cfg, self.env, capacity, frames_path), reopen=resume
+        )
+        if self.d.phases.demos_in_replay and self.demos is not None and not resume:
+            add_demos(self.replay, self.demos, cfg.obs)
+        self.rng = np.random.default_rng(cfg.seed)
+        self.progress = Progress()
+        self.runlog = RunLog(
+            run_dir, tensorboard=cfg.tensorboard, wandb=cfg.wandb, config=to_dict(cfg)
+        )
+        self._start = time.perf_counter()
+        self._steps_at_start = 0
+
+    # -- schedules -------------------------------------------------------------------------
+    def demo_fraction(self, step: int) -> float:
+        if self.demo_buffer is None or not self.d.phases.oversample:
+            return 0.0
+        if self.cfg.oversample_schedule == "constant":
+            return self.cfg.demo_fraction_end
+        return linear_schedule(
+            self.d.demo_fraction_start,
+            self.cfg.demo_fraction_end,
+            self.cfg.demo_fraction_steps,
+            step,
+        )
+
+    # -- one episode -----------------------------------------------------------------------
+    def run_episode(self, act) -> tuple[float, bool]:
+        """Collect one training episode with ``act(obs, t)`` and add it to replay (dropped,
+        and logged, when the simulator became unstable). Returns its return and success."""
+        env = self.env
+        seed = self.cfg.seed * 1_000_003 + self.progress.episode
+        self.progress.episode += 1
+        obs, _ = env.reset(seed=seed)
+        frames, states, actions, rewards = [], [], [], []
+        ret, success, complete = 0.0, False, True
+
+        def observe(o):
+            if "rgb" in o:
+                frames.append(o["rgb"][-3:])
+            if "state" in o:
+                if not np.all(np.isfinite(o["state"])):
+                    return False
+                states.append(o["state"])
+            return True
+
+        observe(obs)
+        for t in range(env.task_spec.episode_length):
+            action = np.clip(np.asarray(act(obs, t), dtype=np.float32), -1, 1)
+            obs, reward, _, truncated, info = env.step(action)
+            actions.append(action)
+            rewards.append(reward)
+            ret += reward
+            success = info["success"]
+            if info["unstable"] or not observe(obs):
+                complete = False
+                break
+            if truncated:
+                break
+        self.progress.step += len(actions)
+        if complete:
+            self.replay.add_episode(
+                np.stack(frames) if frames else None,
+                np.stack(states) if states else None,
+                np.stack(actions),
+                np.asarray(rewards, dtype=np.float32),
+            )
+        else:
+            self.print(
+                f"episode {self.progress.episode}: simulator instability at step "
+                f"{len(actions)}; episode dropped, run continues"
+            )
+            self.runlog.log("train", {"step": self.progress.step, "unstable_episode": 1})
+        return ret, bool(success)
+
+    def updates(self, count: int, step: int) -> dict[str, float]:
+        """``count`` model updates on mixed demo/replay batches; priorities written back."""
+        logs: dict[str, float] = {}
+        for i in range(count):
+            fraction = self.demo_fraction(step + i)
+            batch, idx = sample_mixed(
+                self.replay if len(self.replay) else None,
+                self.demo_buffer,
+                self.cfg.batch_size,
+                fraction,
+                self.rng,
+                self.device,
+            )
+            priorities, logs = self.agent.update(batch)
+            self._check_finite(logs, step + i)
+            n_demo = len(idx.get("demos", ()))
+            if "demos" in idx:
+                self.demo_buffer.update_priorities(idx["demos"], priorities[:n_demo])
+            if "replay" in idx:
+                self.replay.update_priorities(idx["replay"], priorities[n_demo:])
+        logs["demo_fraction"] = self.demo_fraction(step)
+        return logs
+
+    def _check_finite(self, logs: dict[str, float], step: int) -> None:
+        bad = [k for k, v in logs.items() if not math.isfinite(v)]
+        if bad:
+            path = self.run_dir / "checkpoint-nonfinite.pt"
+            save_checkpoint(path, self.state_dict())
+            raise ModemUserError(
+                f"non-finite {', '.join(bad)} at update step {step}; the model state was saved "
+                f"to {path} (the last good checkpoint is {self.run_dir / 'checkpoint.pt'})"
+            )
+
+    # -- evaluation ------------------------------------------------------------------------
+    def evaluate(self, step: int, phase: str) -> dict[str, float]:
+        plan = self.cfg.algo != "bc"
+        successes, returns = [], []
+        for j in range(self.cfg.eval_episodes):
+            obs, _ = self.eval_env.reset(seed=EVAL_SEED_BASE + self.cfg.seed * 1000 + j)
+            ret, info = 0.0, {"success": False}
+            for t in range(self.eval_env.task_spec.episode_length):
+                action = self.agent.act(obs, step=step, first=t == 0, eval_mode=True, plan=plan)
+                obs, reward, _, truncated, info = self.eval_env.step(action)
+                ret += reward
+                if truncated:
+                    break
+            successes.append(float(info["success"]))
+            returns.append(ret)
+        row = {
+            "step": step,
+            "env_step": step * self.cfg.action_repeat,
+            "phase": phase,
+            **summarize("success", successes),
+            **summarize("return", returns),
+            "episodes": len(successes),
+            "wall_s": round(time.perf_counter() - self._start, 1),
+        }
+        self.runlog.log("eval", row)
+        self.progress.last_eval_step = step
+        self.progress.last_success = row["success"]
+        self.print(
+            f"eval at step {step} ({phase}): success {row['success']:.2f} "
+            f"[{row['success_ci_low']:.2f}, {row['success_ci_high']:.2f}], "
+            f"return {row['return']:.1f}"
+        )
+        return row
+
+    # -- checkpoints -----------------------------------------------------------------------
+    def state_dict(self) -> dict[str, Any]:
+        a = self.agent
+        return {
+            "config": to_dict(self.cfg),
+            "progress": vars(self.progress).copy(),
+            "model": a.model.state_dict(),
+            "target": a.target.state_dict(),
+            "optim": a.optim.state_dict(),
+            "pi_optim": a.pi_optim.state_dict(),
+            "bc_optim": a.bc_optim.state_dict(),
+            "agent_updates": a.updates,
+            "agent_rng": a.generator.get_state(),
+            "torch_rng": torch.get_rng_state(),
+            "numpy_rng": self.rng.bit_generator.state,
+            "replay": self.replay.state_dict(),
+            "demo_buffer": None if self.demo_buffer is None else self.demo_buffer.state_dict(),
+        }
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        a = self.agent
+        a.model.load_state_dict(state["model"])
+        a.target.load_state_dict(state["target"])
+        a.optim.load_state_dict(state["optim"])
+        a.pi_optim.load_state_dict(state["pi_optim"])
+        a.bc_optim.load_state_dict(state["bc_optim"])
+        a.updates = int(state["agent_updates"])
+        a.generator.set_state(state["agent_rng"])
+        torch.set_rng_state(state["torch_rng"])
+        self.rng.bit_generator.state = state["numpy_rng"]
+        self.replay.load_state_dict(state["replay"])
+        if self.demo_buffer is not None and state["demo_buffer"] is not None:
+            self.demo_buffer.load_state_dict(state["demo_buffer"])
+        self.progress = Progress(**state["progress"])
+
+    def checkpoint(self) -> None:
+        self.replay.flush()
+        save_checkpoint(self.run_dir / "checkpoint.pt", self.state_dict())
+
+    # -- the three phases ------------------------------------------------------------------
+    def phase_1_pretrain_policy(self) -> None:
+        """BC of encoder + policy on the demos; the EMA target is copied afterwards."""
+        if self.d.phases.bc_pretrain:
+            assert self.demo_buffer is not None
+            self.print(f"phase 1: policy pretraining, {self.d.bc_updates} BC updates")
+            logs: dict[str, float] = {}
+            for i in range(self.d.bc_updates):
+                batch, _ = sample_mixed(
+                    None, self.demo_buffer, self.cfg.batch_size, 1.0, self.rng, self.device
+                )
+                logs = self.agent.bc_update(batch)
+                self._check_finite(logs, i)
+            self.runlog.log("train", {"step": 0, "phase": "bc", **logs})
+            if self.cfg.copy_target_after_bc:
+                self.agent.copy_target()  # fixes the reference's random target encoder
+        self.progress.phase = "bc"
+        self.checkpoint()
+
+    def phase_2_seed(self, bar) -> None:
+        """Seeding episodes, then the model pretraining updates."""
+        cfg = self.cfg
+        if self.progress.phase == "bc":
+            how = "BC policy + noise" if self.d.phases.bc_seeding else "random actions"
+            self.print(f"phase 2: seeding {cfg.seed_steps} steps ({how})")
+        last_ckpt = self.progress.step
+        while self.progress.step < min(cfg.seed_steps, cfg.steps):
+            if self.d.phases.bc_seeding:
+
+                def act(obs, t):
+                    return self.agent.act(
+                        obs, step=0, first=t == 0, eval_mode=False, plan=False, policy_std=0.05
+                    )
+            else:
+
+                def act(obs, t):
+                    return self.rng.uniform(-1, 1, self.env.action_space.shape)
+
+            ret, success = self.run_episode(act)
+            bar.update(self.progress.step - bar.n)
+            self._log_episode(ret, success, "seed", {})
+            if self.progress.step - last_ckpt >= cfg.checkpoint_every:
+                self.checkpoint()
+                last_ckpt = self.progress.step
+        updates = self.d.pretrain_updates if len(self.replay) else 0
+        self.print(f"phase 2: {updates} model pretraining updates")
+        logs = self.updates(updates, self.progress.step) if updates else {}
+        self.runlog.log("train", {"step": self.progress.step, "phase": "pretrain", **logs})
+        self.progress.phase = "seed"
+        self.checkpoint()
+        self.evaluate(self.progress.step, "seed")
+
+    def phase_3_interact(self, bar) -> None:
+        """Plan, act, update (one per step), evaluate, checkpoint, until ``steps``."""
+        cfg = self.cfg
+        self.print("phase 3: interactive learning")
+        last_ckpt = self.progress.step
+        while self.progress.step < cfg.steps:
+            start_step = self.progress.step
+
+            def act(obs, t, start_step=start_step):
+                return self.agent.act(obs, step=start_step + t, first=t == 0, eval_mode=False)
+
+            ret, success = self.run_episode(act)
+            logs = self.updates(self.progress.step - start_step, start_step)
+            bar.update(self.progress.step - bar.n)
+            self._log_episode(ret, success, "interact", logs)
+            if (
+                self.progress.step // cfg.eval_every
+                > self.progress.last_eval_step // cfg.eval_every
+            ):
+                self.evaluate(self.progress.step, "interact")
+                bar.set_postfix(phase="interact", success=f"{self.progress.last_success:.2f}")
+            if self.progress.step - last_ckpt >= cfg.checkpoint_every:
+                self.checkpoint()
+                last_ckpt = self.progress.step
+        self.progress.phase = "interact"
+        self.checkpoint()
+
+    def _log_episode(self, ret: float, success: bool, phase: str, logs: dict) -> None:
+        elapsed = time.perf_counter() - self._start
+        sps = (self.progress.step - self._steps_at_start) / max(elapsed, 1e-9)
+        row = {
+            "step": self.progress.step,
+            "env_step": self.progress.step * self.cfg.action_repeat,
+            "phase": phase,
+            "episode_return": ret,
+            "episode_success": float(success),
+            "steps_per_s": sps,
+            **logs,
+        }
+        self.runlog.log("train", row)
+
+    def run(self) -> dict[str, float]:
+        from tqdm import tqdm
+
+        cfg = self.cfg
+        spec = self.env.task_spec
+        self.print(
+            f"{cfg.task} ({spec.suite}), algo={cfg.algo}, obs={cfg.obs}, "
+            f"{self.agent.model.parameter_count():,} parameters, device {self.device}, "
+            f"run dir {self.run_dir}"
+        )
+        self._steps_at_start = self.progress.step
+        if self.progress.phase == "start":
+            self.phase_1_pretrain_policy()
+        if cfg.algo == "bc":
+            return self.evaluate(0, "bc")
+        with tqdm(
+            total=cfg.steps, initial=self.progress.step, unit="step", dynamic_ncols=True
+        ) as bar:
+            if self.progress.phase == "bc":
+                self.phase_2_seed(bar)
+            if self.progress.phase == "seed":
+                self.phase_3_interact(bar)
+        final = self.evaluate(self.progress.step, "final")
+        self.runlog.close()
+        return final
+
+
+def summarize(name: str, values: list[float]) -> dict[str, float]:
+    """Mean and a 95% normal-approximation confidence interval."""
+    arr = np.asarray(values, dtype=np.float64)
+    mean = float(arr.mean())
+    half = 1.96 * float(arr.std(ddof=1)) / math.sqrt(len(arr)) if len(arr) > 1 else 0.0
+    return {name: mean, f"{name}_ci_low": mean - half, f"{name}_ci_high": mean + half}
