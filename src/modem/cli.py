@@ -16,6 +16,11 @@ from modem.errors import ModemUserError
 USAGE = """usage: modem <command> [args] [key=value ...]
 
 commands:
+  train [k=v ..]           train MoDem (or algo=tdmpc|tdmpc-demos|bc); resume=RUN_DIR continues
+                           e.g. task=mw-assembly seed=1 demos=5 steps=100000 image_size=224
+                                preset=quick (CPU-sized) | paper (default), obs=state, device=auto
+  eval checkpoint=PATH [episodes=30] [video=true]
+                           evaluate a run's checkpoint: success and return with 95% CIs
   envs                     list tasks by suite (* = a task of the paper)
   envs show TASK [k=v ..]  save a frame and print the observation/action spec
                            keys: obs image_size frame_stack action_repeat seed camera
@@ -50,6 +55,31 @@ def _positional(args: list[str], usage: str) -> tuple[str, list[str]]:
     if not args or "=" in args[0]:
         raise ModemUserError(f"usage: {usage}")
     return args[0], args[1:]
+
+
+def cmd_train(args: list[str]) -> int:
+    from omegaconf import OmegaConf
+
+    from modem.config import compose
+    from modem.config.train import TrainConfig
+    from modem.trainer import train
+
+    cfg = compose("train", args)
+    values = OmegaConf.to_container(cfg, resolve=True)
+    user_keys = frozenset(a.partition("=")[0] for a in args)
+    train(TrainConfig(**values), user_keys)
+    return 0
+
+
+def cmd_eval(args: list[str]) -> int:
+    from modem.config import compose
+    from modem.trainer import evaluate_checkpoint
+
+    cfg = compose("eval", args)
+    if not cfg.checkpoint:
+        raise ModemUserError("usage: modem eval checkpoint=RUN_DIR_OR_FILE [episodes=30]")
+    evaluate_checkpoint(Path(cfg.checkpoint), cfg.episodes, cfg.video)
+    return 0
 
 
 def cmd_demos_collect(args: list[str]) -> int:
@@ -290,6 +320,10 @@ def main(argv: list[str] | None = None) -> int:
             if rest[0] == "smoke":
                 return cmd_envs_smoke(rest[1:])
             raise ModemUserError(f"unknown envs command {rest[0]!r}; use list, show or smoke.")
+        if command == "train":
+            return cmd_train(rest)
+        if command == "eval":
+            return cmd_eval(rest)
         if command == "demos":
             commands = {
                 "collect": cmd_demos_collect,

@@ -31,7 +31,7 @@ from modem.config.train import Derived, TrainConfig, derive, to_dict
 from modem.demos.format import DemoSet
 from modem.envs import ModemEnv, make_env
 from modem.errors import ModemUserError
-from modem.runlog import RunLog, save_checkpoint
+from modem.runlog import RunLog, load_checkpoint, save_checkpoint
 
 EVAL_SEED_BASE = 10**9
 
@@ -299,19 +299,9 @@ class Trainer:
 
     # -- evaluation ------------------------------------------------------------------------
     def evaluate(self, step: int, phase: str) -> dict[str, float]:
-        plan = self.cfg.algo != "bc"
-        successes, returns = [], []
-        for j in range(self.cfg.eval_episodes):
-            obs, _ = self.eval_env.reset(seed=EVAL_SEED_BASE + self.cfg.seed * 1000 + j)
-            ret, info = 0.0, {"success": False}
-            for t in range(self.eval_env.task_spec.episode_length):
-                action = self.agent.act(obs, step=step, first=t == 0, eval_mode=True, plan=plan)
-                obs, reward, _, truncated, info = self.eval_env.step(action)
-                ret += reward
-                if truncated:
-                    break
-            successes.append(float(info["success"]))
-            returns.append(ret)
+        successes, returns, _ = eval_episodes(
+            self.agent, self.eval_env, self.cfg, step, self.cfg.eval_episodes
+        )
         row = {
             "step": step,
             "env_step": step * self.cfg.action_repeat,
@@ -490,9 +480,171 @@ class Trainer:
         return final
 
 
+def eval_episodes(
+    agent: TDMPCAgent,
+    env: ModemEnv,
+    cfg: TrainConfig,
+    step: int,
+    episodes: int,
+    video: bool = False,
+) -> tuple[list[float], list[float], list[np.ndarray]]:
+    """Evaluation episodes (fixed seeds, planning without noise; the policy for algo=bc).
+    Returns successes, returns, and the frames of the first episode when ``video``."""
+    successes, returns, frames = [], [], []
+    for j in range(episodes):
+        obs, _ = env.reset(seed=EVAL_SEED_BASE + cfg.seed * 1000 + j)
+        ret, info = 0.0, {"success": False}
+        for t in range(env.task_spec.episode_length):
+            action = agent.act(obs, step=step, first=t == 0, eval_mode=True, plan=cfg.algo != "bc")
+            obs, reward, _, truncated, info = env.step(action)
+            ret += reward
+            if video and j == 0 and env.task_spec.has_rgb:
+                frames.append(env.render())
+            if truncated:
+                break
+        successes.append(float(info["success"]))
+        returns.append(ret)
+    return successes, returns, frames
+
+
 def summarize(name: str, values: list[float]) -> dict[str, float]:
     """Mean and a 95% normal-approximation confidence interval."""
     arr = np.asarray(values, dtype=np.float64)
     mean = float(arr.mean())
     half = 1.96 * float(arr.std(ddof=1)) / math.sqrt(len(arr)) if len(arr) > 1 else 0.0
     return {name: mean, f"{name}_ci_low": mean - half, f"{name}_ci_high": mean + half}
+
+
+# -- entry points ----------------------------------------------------------------------------
+def _save_config(cfg: TrainConfig, run_dir: Path) -> None:
+    from omegaconf import OmegaConf
+
+    run_dir.mkdir(parents=True, exist_ok=True)
+    OmegaConf.save(OmegaConf.create(to_dict(cfg)), run_dir / "config.yaml")
+
+
+def _read_config(run_dir: Path) -> TrainConfig:
+    from omegaconf import OmegaConf
+
+    from modem.config.train import from_dict
+
+    path = run_dir / "config.yaml"
+    if not path.is_file():
+        raise ModemUserError(f"{run_dir} is not a run directory (no config.yaml)")
+    return from_dict(OmegaConf.to_container(OmegaConf.load(path), resolve=True))
+
+
+def train(cfg: TrainConfig, user_keys: frozenset[str] = frozenset(), log=print) -> Path:
+    """Run (or, with ``cfg.resume``, continue) a training run; returns its run directory."""
+    from modem.config.train import apply_preset, check
+    from modem.runlog import default_run_dir
+
+    if cfg.resume:
+        return resume_run(Path(cfg.resume), log=log)
+    cfg = apply_preset(cfg, set(user_keys))
+    check(cfg)
+    run_dir = Path(cfg.run_dir) if cfg.run_dir else default_run_dir(cfg.task, cfg.algo, cfg.seed)
+    if (run_dir / "checkpoint.pt").exists():
+        raise ModemUserError(
+            f"{run_dir} already holds a run; continue it with resume={run_dir} "
+            "or choose another run_dir"
+        )
+    _save_config(cfg, run_dir)
+    trainer = Trainer(cfg, run_dir, log)
+    trainer.run()
+    png = plot_eval(run_dir)
+    log(f"done: {run_dir}" + (f"; eval curve {png}" if png else ""))
+    return run_dir
+
+
+def resume_run(run_dir: Path, log=print) -> Path:
+    """Continue a run from its last checkpoint (any kill, SIGKILL included)."""
+    cfg = _read_config(run_dir)
+    state = load_checkpoint(run_dir / "checkpoint.pt")
+    trainer = Trainer(cfg, run_dir, log, resume=True)
+    trainer.load_state_dict(state)
+    step = trainer.progress.step
+    if trainer.progress.phase == "interact" or (
+        cfg.algo == "bc" and trainer.progress.phase != "start"
+    ):
+        log(f"{run_dir} is already complete (step {step}); nothing to resume")
+        return run_dir
+    logged = [int(float(r["step"])) for r in trainer.runlog.train.rows()]
+    reached = max(logged, default=step)
+    trainer.runlog.train.truncate_after(step)
+    trainer.runlog.eval.truncate_after(step)
+    log(
+        f"resuming {run_dir} at step {step} (phase {trainer.progress.phase} done); "
+        f"{max(0, reached - step)} steps logged after the checkpoint are redone"
+    )
+    trainer.run()
+    png = plot_eval(run_dir)
+    log(f"done: {run_dir}" + (f"; eval curve {png}" if png else ""))
+    return run_dir
+
+
+def plot_eval(run_dir: Path) -> Path | None:
+    """eval.csv -> eval.png (success, or return for dense tasks, with the 95% CI)."""
+    from modem.runlog import CsvLog
+
+    rows = CsvLog(run_dir / "eval.csv").rows()
+    if not rows:
+        return None
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    steps = np.array([float(r["step"]) for r in rows])
+    sparse = any(float(r["success"]) > 0 for r in rows) or _read_config(run_dir).task.startswith(
+        ("mw-", "adroit-")
+    )
+    key = "success" if sparse else "return"
+    y = np.array([float(r[key]) for r in rows])
+    lo = np.array([float(r[f"{key}_ci_low"]) for r in rows])
+    hi = np.array([float(r[f"{key}_ci_high"]) for r in rows])
+    fig, ax = plt.subplots(figsize=(6, 4))
+    ax.plot(steps, y, marker="o")
+    ax.fill_between(steps, lo, hi, alpha=0.25)
+    ax.set_xlabel("interaction steps")
+    ax.set_ylabel(f"eval {key}")
+    ax.set_title(run_dir.as_posix()[-60:])
+    ax.grid(alpha=0.3)
+    out = run_dir / "eval.png"
+    fig.tight_layout()
+    fig.savefig(out, dpi=100)
+    plt.close(fig)
+    return out
+
+
+def evaluate_checkpoint(path: Path, episodes: int, video: bool = False, log=print) -> dict:
+    """Load a run's checkpoint and evaluate it for ``episodes`` episodes."""
+    run_dir = path.parent if path.is_file() else path
+    ckpt = path if path.is_file() else path / "checkpoint.pt"
+    cfg = _read_config(run_dir)
+    state = load_checkpoint(ckpt)
+    env = make_train_env(cfg, EVAL_SEED_BASE + cfg.seed)
+    d = derive(cfg, env.task_spec.suite, env.task_spec.episode_length)
+    agent = build_agent(cfg, d, env, pick_device(cfg.device))
+    agent.model.load_state_dict(state["model"])
+    step = int(state["progress"]["step"])
+    successes, returns, frames = eval_episodes(agent, env, cfg, step, episodes, video)
+    result = {
+        "step": step,
+        "episodes": episodes,
+        **summarize("success", successes),
+        **summarize("return", returns),
+    }
+    if frames:
+        import imageio.v3 as iio
+
+        out = run_dir / f"eval-{step}.gif"
+        iio.imwrite(out, np.stack(frames), duration=50, loop=0)
+        result["video"] = str(out)
+    log(
+        f"{ckpt}: success {result['success']:.2f} [{result['success_ci_low']:.2f}, "
+        f"{result['success_ci_high']:.2f}], return {result['return']:.1f} "
+        f"[{result['return_ci_low']:.1f}, {result['return_ci_high']:.1f}] over {episodes} "
+        "episodes"
+    )
+    return result

@@ -11,8 +11,11 @@ from modem.errors import ModemUserError
 
 def _schema(name: str) -> type:
     from modem.config import schema
+    from modem.config.train import TrainConfig
 
     return {
+        "train": TrainConfig,
+        "eval": schema.EvalConfig,
         "envs_show": schema.EnvShowConfig,
         "envs_smoke": schema.EnvSmokeConfig,
         "demos_collect": schema.DemosCollectConfig,

@@ -43,6 +43,13 @@ class EnvSmokeConfig:
 
 
 @dataclass
+class EvalConfig:
+    checkpoint: str = ""  # a run directory or its checkpoint.pt
+    episodes: int = 30
+    video: bool = False  # GIF of the first episode next to the checkpoint
+
+
+@dataclass
 class DemosCollectConfig:
     task: str = "mw-assembly"  # task to demonstrate
     n: int = 5  # successful episodes to keep
@@ -87,3 +94,7 @@ def register_configs() -> None:
     cs.store(name="demos_show", node=DemosShowConfig)
     cs.store(name="demos_check", node=DemosCheckConfig)
     cs.store(name="demos_convert", node=DemosConvertConfig)
+    cs.store(name="eval", node=EvalConfig)
+    from modem.config.train import TrainConfig
+
+    cs.store(name="train", node=TrainConfig)

@@ -1,0 +1,178 @@
+"""The trainer end to end at tiny sizes: every algo, run directory contents, config errors,
+non-finite losses, evaluation of a checkpoint, and resume after SIGKILL."""
+
+from __future__ import annotations
+
+import csv
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import torch
+
+from modem.cli import main
+from modem.config.train import TrainConfig, apply_preset, check, phases
+from modem.errors import ModemUserError
+from modem.trainer import Trainer, evaluate_checkpoint, train
+
+TINY = dict(
+    task="mw-reach", obs="state", steps=300, seed_steps=100, pretrain_updates=10, demos=2,
+    bc_updates=20, batch_size=16, samples=16, elites=4, iterations=1, mlp_dim=32, enc_dim=16,
+    latent_dim=8, eval_every=100, eval_episodes=1, checkpoint_every=100, tensorboard=False,
+    horizon_warmup=100, demo_fraction_steps=200,
+)  # fmt: skip
+
+
+@pytest.fixture(autouse=True)
+def demo_cache(tmp_path_factory, monkeypatch):
+    cache = tmp_path_factory.getbasetemp() / "modem-cache"
+    monkeypatch.setenv("MODEM_CACHE", str(cache))
+    return cache
+
+
+def rows(path: Path) -> list[dict[str, str]]:
+    with path.open() as f:
+        return list(csv.DictReader(f))
+
+
+@pytest.mark.parametrize("algo", ["modem", "tdmpc", "tdmpc-demos", "bc"])
+def test_each_algo_runs_and_writes_its_run_directory(algo, tmp_path):
+    demos = 0 if algo == "tdmpc" else 2
+    run = train(TrainConfig(**{**TINY, "demos": demos}, algo=algo, run_dir=str(tmp_path / "r")))
+    for name in ("config.yaml", "eval.csv", "train.csv", "checkpoint.pt", "eval.png"):
+        assert (run / name).is_file(), name
+    evals = rows(run / "eval.csv")
+    assert {"step", "env_step", "phase", "success", "return"} <= set(evals[0])
+    if algo == "bc":
+        assert [e["phase"] for e in evals] == ["bc"]
+    else:
+        steps = [int(e["step"]) for e in evals]
+        assert steps == sorted(steps) and steps[-1] == 300 and evals[-1]["phase"] == "final"
+        assert int(evals[0]["env_step"]) == 2 * int(evals[0]["step"])
+        train_rows = rows(run / "train.csv")
+        assert any(r["phase"] == "interact" and r["value_loss"] for r in train_rows)
+
+
+def test_phase_switches_follow_the_algo():
+    assert phases(TrainConfig(algo="modem")) == phases(TrainConfig())
+    p = phases(TrainConfig(algo="modem"))
+    assert p.bc_pretrain and p.bc_seeding and p.oversample and not p.demos_in_replay
+    p = phases(TrainConfig(algo="tdmpc-demos"))
+    assert not (p.bc_pretrain or p.bc_seeding or p.oversample) and p.demos_in_replay
+    p = phases(TrainConfig(algo="tdmpc", demos=0))
+    assert not (p.bc_pretrain or p.bc_seeding or p.oversample or p.demos_in_replay)
+    p = phases(TrainConfig(algo="modem", oversample=False))
+    assert p.bc_pretrain and p.demos_in_replay
+
+
+def test_demo_fraction_schedules(tmp_path):
+    cfg = TrainConfig(**TINY, run_dir=str(tmp_path / "r"))
+    trainer = Trainer(cfg, tmp_path / "r")
+    assert trainer.demo_fraction(0) == pytest.approx(0.5)  # Meta-World: 0.5 -> 0.25
+    assert trainer.demo_fraction(100) == pytest.approx(0.375)
+    assert trainer.demo_fraction(10_000) == pytest.approx(0.25)
+    const = Trainer(TrainConfig(**TINY, oversample_schedule="constant"), tmp_path / "c")
+    assert const.demo_fraction(0) == const.demo_fraction(10_000) == 0.25
+
+
+@pytest.mark.parametrize(
+    ("changes", "message"),
+    [
+        ({"algo": "sac"}, "algo='sac' is not allowed"),
+        ({"algo": "modem", "demos": 0}, "needs demonstrations"),
+        ({"elites": 64, "samples": 16}, "elites=64 must not exceed samples=16"),
+        ({"bc_seeding": True, "bc_pretrain": False}, "bc_seeding=true needs bc_pretrain"),
+        ({"steps": 0}, "steps=0 is not allowed"),
+        ({"demo_fraction_start": 1.5}, "demo_fraction_start=1.5"),
+        ({"preset": "huge"}, "preset='huge' is not allowed"),
+    ],
+)
+def test_bad_config_values_fail_before_any_work(changes, message):
+    with pytest.raises(ModemUserError, match=message):
+        cfg = apply_preset(TrainConfig(**{**TINY, **changes}), set(changes))
+        check(cfg)
+        phases(cfg)
+
+
+def test_cli_config_errors_exit_2(capsys):
+    assert main(["train", "algo=sac"]) == 2
+    assert main(["train", "stepz=10"]) == 2
+    assert main(["train", "steps=many"]) == 2
+    err = capsys.readouterr().err
+    assert "algo='sac'" in err and "unknown setting 'stepz'" in err and "bad value for steps" in err
+
+
+def test_quick_preset_keeps_explicit_overrides():
+    cfg = apply_preset(TrainConfig(preset="quick", steps=123), {"steps", "preset"})
+    assert cfg.steps == 123 and cfg.obs == "state" and cfg.samples == 128
+
+
+def test_existing_run_dir_is_not_overwritten(tmp_path):
+    run = train(TrainConfig(**TINY, algo="bc", run_dir=str(tmp_path / "r")))
+    with pytest.raises(ModemUserError, match="already holds a run"):
+        train(TrainConfig(**TINY, algo="bc", run_dir=str(run)))
+
+
+def test_non_finite_loss_stops_with_a_message_and_saves(tmp_path, monkeypatch):
+    from modem.agent.agent import TDMPCAgent
+
+    def broken(self, batch):
+        return torch.zeros(batch.weight.shape[0]).numpy(), {"value_loss": float("nan")}
+
+    monkeypatch.setattr(TDMPCAgent, "update", broken)
+    with pytest.raises(ModemUserError, match="non-finite value_loss") as info:
+        train(TrainConfig(**TINY, run_dir=str(tmp_path / "r")))
+    assert (tmp_path / "r" / "checkpoint-nonfinite.pt").is_file()
+    assert "checkpoint-nonfinite.pt" in str(info.value)
+
+
+def test_evaluate_a_checkpoint(tmp_path):
+    run = train(TrainConfig(**{**TINY, "demos": 0}, algo="tdmpc", run_dir=str(tmp_path / "r")))
+    result = evaluate_checkpoint(run, episodes=2)
+    assert result["episodes"] == 2 and 0 <= result["success"] <= 1
+    assert result["step"] == 300
+    assert main(["eval", f"checkpoint={run / 'checkpoint.pt'}", "episodes=1"]) == 0
+
+
+def test_resume_after_sigkill(tmp_path, demo_cache):
+    run = tmp_path / "run"
+    args = [f"{k}={v}" for k, v in {**TINY, "steps": 800, "checkpoint_every": 100}.items()]
+    env = {**os.environ, "MODEM_CACHE": str(demo_cache)}
+    cmd = [sys.executable, "-m", "modem.cli", "train", *args, f"run_dir={run}"]
+    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    deadline = time.time() + 240
+    while time.time() < deadline and proc.poll() is None:
+        evals = run / "eval.csv"
+        if evals.exists() and any(int(r["step"]) >= 300 for r in rows(evals)):
+            break
+        time.sleep(0.2)
+    assert proc.poll() is None, proc.stderr.read().decode()[-2000:]
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    out = subprocess.run(
+        [sys.executable, "-m", "modem.cli", "train", f"resume={run}"],
+        env=env, capture_output=True, text=True, timeout=300,
+    )  # fmt: skip
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert "resuming" in out.stdout and "redone" in out.stdout
+    evals = rows(run / "eval.csv")
+    steps = [int(r["step"]) for r in evals]
+    assert steps == sorted(steps) and steps[-1] == 800
+    assert len(steps) == len(set(zip(steps, [r["phase"] for r in evals], strict=True)))
+
+
+def test_image_run_with_disk_backed_frames_and_resume_of_a_finished_run(tmp_path):
+    from modem.trainer import resume_run
+
+    cfg = TrainConfig(**{**TINY, "obs": "rgb+state", "steps": 200, "eval_episodes": 1},
+                      image_size=32, num_channels=4, run_dir=str(tmp_path / "r"))  # fmt: skip
+    run = train(cfg)
+    frames = run / "replay_frames.npy"
+    assert frames.is_file() and frames.stat().st_size > 100 * 3 * 32 * 32
+    before = rows(run / "eval.csv")
+    resume_run(run)  # reopens the frame file; the run is complete, so nothing changes
+    assert rows(run / "eval.csv") == before
