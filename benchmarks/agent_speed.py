@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from modem.agent.agent import TDMPCAgent
+from modem.agent.agent import AgentConfig, TDMPCAgent
 from modem.agent.buffer import BufferSpec, EpisodeBuffer, sample_mixed
 from modem.agent.planner import PlannerConfig
 
@@ -39,7 +39,9 @@ def timed(fn, repeats: int) -> float:
     return 1000 * statistics.median(times)
 
 
-def bench_size(size: int, batch: int, repeats: int, device: torch.device) -> dict:
+def bench_size(
+    size: int, batch: int, repeats: int, device: torch.device, precision: str = "fp32"
+) -> dict:
     rng = np.random.default_rng(0)
     images = size > 0
     state_dim = 8 if images else 39
@@ -54,7 +56,8 @@ def bench_size(size: int, batch: int, repeats: int, device: torch.device) -> dic
                         rng.uniform(-1, 1, (T, A)).astype(np.float32),
                         rng.standard_normal(T).astype(np.float32))  # fmt: skip
     agent = TDMPCAgent(action_dim=A, image_channels=6 if images else None,
-                       image_size=size or None, state_dim=state_dim, device=device)  # fmt: skip
+                       image_size=size or None, state_dim=state_dim, device=device,
+                       config=AgentConfig(precision=precision))  # fmt: skip
 
     def sample():
         return sample_mixed(buf, None, batch, 0.0, rng, device)[0]
@@ -63,7 +66,7 @@ def bench_size(size: int, batch: int, repeats: int, device: torch.device) -> dic
     if images:
         obs["rgb"] = np.zeros((6, size, size), np.uint8)
     row = {
-        "input": f"{size} px" if images else "state",
+        "input": (f"{size} px" if images else "state") + ("" if precision == "fp32" else " bf16"),
         "params": agent.model.parameter_count(),
         "sample_ms": timed(sample, repeats),
         "update_ms": timed(lambda: agent.update(sample()), repeats),
@@ -84,6 +87,7 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--batch", type=int, default=256)
     parser.add_argument("--device", default="cpu")
+    parser.add_argument("--precision", nargs="+", default=["fp32", "bf16"])
     parser.add_argument("--out", default="runs/benchmarks/agent_speed.json")
     args = parser.parse_args()
     device = torch.device(args.device)
@@ -92,14 +96,15 @@ def main() -> None:
     print("|---|---|---|---|---|---|")
     rows = []
     for size in args.sizes:
-        r = bench_size(size, args.batch, args.repeats, device)
-        rows.append(r)
-        plans = " / ".join(f"{v:.0f}" for v in r["plan_ms"].values())
-        print(
-            f"| {r['input']} | {r['params']:,} | {r['sample_ms']:.0f} | {r['update_ms']:.0f} "
-            f"| {r['bc_ms']:.0f} | {plans} |",
-            flush=True,
-        )
+        for precision in args.precision if size else ["fp32"]:
+            r = bench_size(size, args.batch, args.repeats, device, precision)
+            rows.append(r)
+            plans = " / ".join(f"{v:.0f}" for v in r["plan_ms"].values())
+            print(
+                f"| {r['input']} | {r['params']:,} | {r['sample_ms']:.0f} | {r['update_ms']:.0f} "
+                f"| {r['bc_ms']:.0f} | {plans} |",
+                flush=True,
+            )
     peak_gb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1e6
     print(f"peak RSS {peak_gb:.2f} GB")
     out = Path(args.out)

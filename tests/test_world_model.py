@@ -61,3 +61,15 @@ def test_reward_and_q_start_at_zero_and_policy_noise_is_clipped():
     torch.manual_seed(0)
     noisy = model.pi(z, std=10.0)
     assert (noisy - model.pi(z)).abs().max() <= 0.3 + 1e-6 and noisy.abs().max() <= 1
+
+
+def test_bf16_encoder_stays_close_to_fp32():
+    torch.manual_seed(0)
+    fp32 = WorldModel(action_dim=4, image_channels=6, image_size=64, state_dim=8)
+    bf16 = WorldModel(action_dim=4, image_channels=6, image_size=64, state_dim=8, image_bf16=True)
+    bf16.load_state_dict(fp32.state_dict())
+    rgb = torch.randint(0, 256, (16, 6, 64, 64), dtype=torch.uint8)
+    state = torch.randn(16, 8)
+    a, b = fp32.encode(rgb, state), bf16.encode(rgb, state)
+    assert b.dtype == torch.float32
+    assert (a - b).norm() / a.norm() < 0.02

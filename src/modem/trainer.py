@@ -73,6 +73,7 @@ def build_agent(cfg: TrainConfig, d: Derived, env: ModemEnv, device: torch.devic
     agent_cfg = AgentConfig(
         lr=cfg.lr,
         augment=cfg.augment,
+        precision=cfg.precision,
         sizes=ModelSizes(
             latent_dim=d.latent_dim,
             mlp_dim=cfg.mlp_dim,

@@ -81,8 +81,10 @@ class Encoder(nn.Module):
         image_size: int | None,
         state_dim: int | None,
         sizes: ModelSizes,
+        bf16: bool = False,
     ) -> None:
         super().__init__()
+        self.bf16 = bf16
         if image_channels is None and state_dim is None:
             raise ValueError("the encoder needs images, a state vector, or both")
         self.image: nn.Sequential | None = None
@@ -113,7 +115,12 @@ class Encoder(nn.Module):
         if self.image is not None:
             if rgb is None:
                 raise ValueError("this encoder needs rgb input")
-            parts.append(self.image(rgb.float().div(255.0)))
+            x = rgb.contiguous(memory_format=torch.channels_last).float().div_(255.0)
+            if self.bf16:  # bf16 autocast on the conv stack only (about 2x on a CPU)
+                with torch.autocast(device_type=x.device.type, dtype=torch.bfloat16):
+                    parts.append(self.image(x).float())
+            else:
+                parts.append(self.image(x))
         if self.state is not None:
             if state is None:
                 raise ValueError("this encoder needs state input")
@@ -134,13 +141,18 @@ class WorldModel(nn.Module):
         image_size: int | None,
         state_dim: int | None,
         sizes: ModelSizes = ModelSizes(),
+        image_bf16: bool = False,
     ) -> None:
         super().__init__()
         z, h = sizes.latent_dim, sizes.mlp_dim
         self.sizes = sizes
         self.action_dim = action_dim
         self.encoder = Encoder(
-            image_channels=image_channels, image_size=image_size, state_dim=state_dim, sizes=sizes
+            image_channels=image_channels,
+            image_size=image_size,
+            state_dim=state_dim,
+            sizes=sizes,
+            bf16=image_bf16,
         )
         self.dynamics = mlp(z + action_dim, h, z)
         self.reward = mlp(z + action_dim, h, 1)
@@ -151,6 +163,8 @@ class WorldModel(nn.Module):
         for head in (self.reward, self.q1, self.q2):
             nn.init.zeros_(head[-1].weight)
             nn.init.zeros_(head[-1].bias)
+        if self.encoder.image is not None:  # NHWC convolutions: ~1.5x faster, same numbers
+            self.encoder.image.to(memory_format=torch.channels_last)
 
     def encode(self, rgb: torch.Tensor | None, state: torch.Tensor | None) -> torch.Tensor:
         return self.encoder(rgb, state)

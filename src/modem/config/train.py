@@ -60,6 +60,7 @@ class TrainConfig:
     batch_size: int = 256
     horizon: int = 5
     lr: float = 3e-4
+    precision: str = "fp32"  # fp32 | bf16 (image encoder convolutions; ~2x faster on CPU)
     # planner
     samples: int = 512
     elites: int = 64
@@ -117,6 +118,7 @@ def check(cfg: TrainConfig) -> None:
     allowed("algo", ALGOS)
     allowed("oversample_schedule", SCHEDULES)
     allowed("device", DEVICES)
+    allowed("precision", ("fp32", "bf16"))
     positive = ("steps", "batch_size", "horizon", "samples", "elites", "eval_every",
                 "eval_episodes", "checkpoint_every", "mlp_dim", "enc_dim", "num_channels",
                 "frame_stack", "action_repeat", "image_size")  # fmt: skip
