@@ -176,3 +176,10 @@ def test_image_run_with_disk_backed_frames_and_resume_of_a_finished_run(tmp_path
     before = rows(run / "eval.csv")
     resume_run(run)  # reopens the frame file; the run is complete, so nothing changes
     assert rows(run / "eval.csv") == before
+
+
+def test_tensorboard_events_are_written(tmp_path):
+    run = train(
+        TrainConfig(**{**TINY, "tensorboard": True}, algo="bc", run_dir=str(tmp_path / "r"))
+    )
+    assert list((run / "tb").glob("events.out.tfevents.*"))
