@@ -36,6 +36,13 @@ from modem.runlog import RunLog, load_checkpoint, save_checkpoint
 EVAL_SEED_BASE = 10**9
 
 
+def _write(message: str) -> None:
+    """Print without breaking the progress bar."""
+    from tqdm import tqdm
+
+    tqdm.write(message)
+
+
 @dataclass
 class Progress:
     """Counters saved in every checkpoint."""
@@ -128,7 +135,7 @@ def demo_cache_path(cfg: TrainConfig, source: str) -> Path:
     return root / cfg.task / f"{name}.hdf5"
 
 
-def load_training_demos(cfg: TrainConfig, log=print) -> DemoSet | None:
+def load_training_demos(cfg: TrainConfig, log=_write) -> DemoSet | None:
     """The demos of the run: from ``demo_dir`` or the cache, collected there when missing."""
     if cfg.demos == 0:
         return None
@@ -167,7 +174,7 @@ def add_demos(buffer: EpisodeBuffer, demos: DemoSet, obs: str) -> None:
 
 # -- the run ---------------------------------------------------------------------------------
 class Trainer:
-    def __init__(self, cfg: TrainConfig, run_dir: Path, log=print, *, resume: bool = False):
+    def __init__(self, cfg: TrainConfig, run_dir: Path, log=_write, *, resume: bool = False):
         self.cfg = cfg
         self.run_dir = run_dir
         self.print = log
@@ -535,7 +542,7 @@ def _read_config(run_dir: Path) -> TrainConfig:
     return from_dict(OmegaConf.to_container(OmegaConf.load(path), resolve=True))
 
 
-def train(cfg: TrainConfig, user_keys: frozenset[str] = frozenset(), log=print) -> Path:
+def train(cfg: TrainConfig, user_keys: frozenset[str] = frozenset(), log=_write) -> Path:
     """Run (or, with ``cfg.resume``, continue) a training run; returns its run directory."""
     from modem.config.train import apply_preset, check
     from modem.runlog import default_run_dir
@@ -558,7 +565,7 @@ def train(cfg: TrainConfig, user_keys: frozenset[str] = frozenset(), log=print) 
     return run_dir
 
 
-def resume_run(run_dir: Path, log=print) -> Path:
+def resume_run(run_dir: Path, log=_write) -> Path:
     """Continue a run from its last checkpoint (any kill, SIGKILL included)."""
     cfg = _read_config(run_dir)
     state = load_checkpoint(run_dir / "checkpoint.pt")
@@ -618,7 +625,7 @@ def plot_eval(run_dir: Path) -> Path | None:
     return out
 
 
-def evaluate_checkpoint(path: Path, episodes: int, video: bool = False, log=print) -> dict:
+def evaluate_checkpoint(path: Path, episodes: int, video: bool = False, log=_write) -> dict:
     """Load a run's checkpoint and evaluate it for ``episodes`` episodes."""
     run_dir = path.parent if path.is_file() else path
     ckpt = path if path.is_file() else path / "checkpoint.pt"
