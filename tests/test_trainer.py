@@ -183,3 +183,13 @@ def test_tensorboard_events_are_written(tmp_path):
         TrainConfig(**{**TINY, "tensorboard": True}, algo="bc", run_dir=str(tmp_path / "r"))
     )
     assert list((run / "tb").glob("events.out.tfevents.*"))
+
+
+def test_confidence_intervals():
+    from modem.trainer import summarize
+
+    s = summarize("success", [1, 0, 0, 0, 0, 0, 0, 0, 0, 0])
+    assert s["success"] == 0.1 and 0 <= s["success_ci_low"] < 0.1 < s["success_ci_high"] < 0.5
+    assert summarize("success", [0.0] * 10)["success_ci_low"] == pytest.approx(0.0, abs=1e-12)
+    r = summarize("return", [1.0, 3.0])
+    assert r["return"] == 2.0 and r["return_ci_low"] < 2.0 < r["return_ci_high"]

@@ -516,10 +516,16 @@ def eval_episodes(
 
 
 def summarize(name: str, values: list[float]) -> dict[str, float]:
-    """Mean and a 95% normal-approximation confidence interval."""
+    """Mean and a 95% confidence interval: Wilson's score interval for 0/1 outcomes (success),
+    the normal approximation otherwise (return)."""
     arr = np.asarray(values, dtype=np.float64)
-    mean = float(arr.mean())
-    half = 1.96 * float(arr.std(ddof=1)) / math.sqrt(len(arr)) if len(arr) > 1 else 0.0
+    n, mean = len(arr), float(arr.mean())
+    if n and np.all((arr == 0) | (arr == 1)):
+        z = 1.96
+        centre = (mean + z * z / (2 * n)) / (1 + z * z / n)
+        half = z * math.sqrt(mean * (1 - mean) / n + z * z / (4 * n * n)) / (1 + z * z / n)
+        return {name: mean, f"{name}_ci_low": centre - half, f"{name}_ci_high": centre + half}
+    half = 1.96 * float(arr.std(ddof=1)) / math.sqrt(n) if n > 1 else 0.0
     return {name: mean, f"{name}_ci_low": mean - half, f"{name}_ci_high": mean + half}
 
 
