@@ -126,3 +126,13 @@ def test_ema_update():
     ema_update(model, target, 0.01)
     for b, p, m in zip(before, target.parameters(), model.parameters(), strict=True):
         torch.testing.assert_close(p, 0.99 * b + 0.01 * m)
+
+
+def test_batched_policy_loss_equals_the_per_step_sum():
+    model = make_model()
+    latents = [torch.randn(5, 8) for _ in range(4)]
+    loss, _ = policy_loss(model, latents, rho=0.5, std=0.0)
+    expected = sum(
+        -(0.5**t) * torch.min(*model.q(z, model.pi(z))).mean() for t, z in enumerate(latents)
+    )
+    torch.testing.assert_close(loss, expected)

@@ -117,10 +117,11 @@ def policy_loss(
     for p in q_params:
         p.requires_grad_(False)
     try:
-        loss = torch.zeros((), device=latents[0].device)
-        for t, z in enumerate(latents):
-            q1, q2 = model.q(z, model.pi(z, std))
-            loss = loss - (rho**t) * torch.min(q1, q2).mean()
+        z = torch.cat(latents)  # one batched pass over all steps: (T*B, Z)
+        q1, q2 = model.q(z, model.pi(z, std))
+        per_step = torch.min(q1, q2).view(len(latents), -1).mean(dim=1)  # (T,)
+        weights = rho ** torch.arange(len(latents), device=z.device, dtype=z.dtype)
+        loss = -(weights * per_step).sum()
     finally:
         for p in q_params:
             p.requires_grad_(True)
