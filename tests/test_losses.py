@@ -130,9 +130,13 @@ def test_ema_update():
 
 def test_batched_policy_loss_equals_the_per_step_sum():
     model = make_model()
+    with torch.no_grad():  # fresh Q heads output zero; give them weights so the test bites
+        for head in (model.q1, model.q2):
+            head[-1].weight.normal_()
     latents = [torch.randn(5, 8) for _ in range(4)]
     loss, _ = policy_loss(model, latents, rho=0.5, std=0.0)
     expected = sum(
         -(0.5**t) * torch.min(*model.q(z, model.pi(z))).mean() for t, z in enumerate(latents)
     )
+    assert abs(float(expected)) > 1e-3
     torch.testing.assert_close(loss, expected)
