@@ -1,7 +1,7 @@
-"""The ``modem`` command: ``modem envs [show TASK | smoke] [key=value ...]``.
+"""The ``modem`` command: ``train``, ``eval``, ``envs``, ``demos`` (see ``modem --help``).
 
 User mistakes (unknown task, bad value, missing package) print one message and exit with
-status 2, without a traceback. Later issues add ``train``, ``eval``, ``demos``, ``report``.
+status 2, without a traceback. ``report`` comes with issue 5.
 """
 
 from __future__ import annotations
