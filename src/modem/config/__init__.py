@@ -9,22 +9,6 @@ from typing import Any
 from modem.errors import ModemUserError
 
 
-def _schema(name: str) -> type:
-    from modem.config import schema
-    from modem.config.train import TrainConfig
-
-    return {
-        "train": TrainConfig,
-        "eval": schema.EvalConfig,
-        "envs_show": schema.EnvShowConfig,
-        "envs_smoke": schema.EnvSmokeConfig,
-        "demos_collect": schema.DemosCollectConfig,
-        "demos_show": schema.DemosShowConfig,
-        "demos_check": schema.DemosCheckConfig,
-        "demos_convert": schema.DemosConvertConfig,
-    }[name]
-
-
 def compose(name: str, overrides: list[str]) -> Any:
     """Compose the structured config ``name`` with Hydra-style ``key=value`` overrides.
 
@@ -38,9 +22,9 @@ def compose(name: str, overrides: list[str]) -> Any:
     from omegaconf import OmegaConf
     from omegaconf.errors import OmegaConfBaseException
 
-    from modem.config.schema import register_configs
+    from modem.config.schema import register_configs, schemas
 
-    fields = {f.name: f for f in dataclasses.fields(_schema(name))}
+    fields = {f.name: f for f in dataclasses.fields(schemas()[name])}
     for item in overrides:
         key, sep, _ = item.partition("=")
         if not sep:

@@ -86,15 +86,23 @@ class DemosConvertConfig:
     dataset_action_repeat: int = 1  # simulator steps per recorded Minari action
 
 
-def register_configs() -> None:
-    cs = ConfigStore.instance()
-    cs.store(name="envs_show", node=EnvShowConfig)
-    cs.store(name="envs_smoke", node=EnvSmokeConfig)
-    cs.store(name="demos_collect", node=DemosCollectConfig)
-    cs.store(name="demos_show", node=DemosShowConfig)
-    cs.store(name="demos_check", node=DemosCheckConfig)
-    cs.store(name="demos_convert", node=DemosConvertConfig)
-    cs.store(name="eval", node=EvalConfig)
+def schemas() -> dict[str, type]:
+    """Every command's config schema, by config name (the one table of them)."""
     from modem.config.train import TrainConfig
 
-    cs.store(name="train", node=TrainConfig)
+    return {
+        "train": TrainConfig,
+        "eval": EvalConfig,
+        "envs_show": EnvShowConfig,
+        "envs_smoke": EnvSmokeConfig,
+        "demos_collect": DemosCollectConfig,
+        "demos_show": DemosShowConfig,
+        "demos_check": DemosCheckConfig,
+        "demos_convert": DemosConvertConfig,
+    }
+
+
+def register_configs() -> None:
+    cs = ConfigStore.instance()
+    for name, node in schemas().items():
+        cs.store(name=name, node=node)
