@@ -56,7 +56,7 @@ class TDMPCAgent:
             sizes=config.sizes,
             image_bf16=config.precision == "bf16",
         ).to(self.device)
-        self.target = self.copy_target()
+        self.copy_target()
         self.pad = shift_pad(image_size) if (image_size and config.augment) else 0
         model_params = [
             p for name, p in self.model.named_parameters() if not name.startswith("policy.")

@@ -3,7 +3,7 @@ defaults are resolved (REFERENCE.md). The trainer only reads the resolved, froze
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, field, fields, replace
+from dataclasses import asdict, dataclass, fields, replace
 from typing import Any
 
 from modem.errors import ModemUserError
@@ -178,7 +178,6 @@ class Derived:
     bc_updates: int
     pretrain_updates: int
     phases: Phases
-    extra: dict[str, Any] = field(default_factory=dict)
 
 
 def derive(cfg: TrainConfig, suite: str, episode_length: int) -> Derived:
