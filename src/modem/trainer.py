@@ -475,7 +475,9 @@ class Trainer:
         if self.progress.phase == "start":
             self.phase_1_pretrain_policy()
         if cfg.algo == "bc":
-            return self.evaluate(0, "bc")
+            result = self.evaluate(0, "bc")
+            self.runlog.close()
+            return result
         with tqdm(
             total=cfg.steps, initial=self.progress.step, unit="step", dynamic_ncols=True
         ) as bar:
