@@ -96,7 +96,7 @@ def main() -> None:
     print("|---|---|---|---|---|---|")
     rows = []
     for size in args.sizes:
-        for precision in args.precision if size else ["fp32"]:
+        for precision in args.precision:
             r = bench_size(size, args.batch, args.repeats, device, precision)
             rows.append(r)
             plans = " / ".join(f"{v:.0f}" for v in r["plan_ms"].values())

@@ -63,13 +63,23 @@ def test_reward_and_q_start_at_zero_and_policy_noise_is_clipped():
     assert (noisy - model.pi(z)).abs().max() <= 0.3 + 1e-6 and noisy.abs().max() <= 1
 
 
-def test_bf16_encoder_stays_close_to_fp32():
+def test_bf16_model_stays_close_to_fp32():
     torch.manual_seed(0)
     fp32 = WorldModel(action_dim=4, image_channels=6, image_size=64, state_dim=8)
-    bf16 = WorldModel(action_dim=4, image_channels=6, image_size=64, state_dim=8, image_bf16=True)
+    for module in fp32.modules():  # non-zero heads, so that their outputs can be compared
+        if isinstance(module, torch.nn.Linear):
+            torch.nn.init.normal_(module.weight, std=module.in_features**-0.5)
+    bf16 = WorldModel(action_dim=4, image_channels=6, image_size=64, state_dim=8, bf16=True)
     bf16.load_state_dict(fp32.state_dict())
     rgb = torch.randint(0, 256, (16, 6, 64, 64), dtype=torch.uint8)
-    state = torch.randn(16, 8)
-    a, b = fp32.encode(rgb, state), bf16.encode(rgb, state)
-    assert b.dtype == torch.float32
-    assert (a - b).norm() / a.norm() < 0.02
+    state, a = torch.randn(16, 8), torch.rand(16, 4) * 2 - 1
+    z32, z16 = fp32.encode(rgb, state), bf16.encode(rgb, state)
+    outputs = [
+        (z32, z16),
+        *zip(fp32.next(z32, a), bf16.next(z32, a), strict=True),
+        *zip(fp32.q(z32, a), bf16.q(z32, a), strict=True),
+        (fp32.pi(z32), bf16.pi(z32)),
+    ]
+    for x32, x16 in outputs:  # output layers run in float32: values keep float32 dtype
+        assert x16.dtype == torch.float32
+        assert (x32 - x16).norm() / x32.norm() < 0.02

@@ -27,7 +27,7 @@ class AgentConfig:
     tau: float = 0.01
     target_every: int = 2  # EMA update every N model updates
     augment: bool = True
-    precision: str = "fp32"  # fp32 | bf16 (bf16 autocast of the image encoder's convolutions)
+    precision: str = "fp32"  # fp32 | bf16 (autocast of convolutions and MLP hidden layers)
     sizes: ModelSizes = field(default_factory=ModelSizes)
     losses: LossWeights = field(default_factory=LossWeights)
     planner: PlannerConfig = field(default_factory=PlannerConfig)
@@ -54,7 +54,7 @@ class TDMPCAgent:
             image_size=image_size,
             state_dim=state_dim,
             sizes=config.sizes,
-            image_bf16=config.precision == "bf16",
+            bf16=config.precision == "bf16",
         ).to(self.device)
         self.copy_target()
         self.pad = shift_pad(image_size) if (image_size and config.augment) else 0

@@ -77,18 +77,19 @@ def tdmpc_loss(
         td_target = batch.reward + w.gamma * torch.min(q1t, q2t).view(horizon, -1)
 
     z = _encode_steps(model, batch, slice(0, 1))[0]
-    latents = [z.detach()]
-    consistency = reward_loss = value_loss = priority = torch.zeros_like(batch.weight)
+    rollout = [z]  # z_0..z_H; the latent rollout first, then every head once on all steps
     for t in range(horizon):
-        q1, q2 = model.q(z, batch.action[t])
-        z, r_hat = model.next(z, batch.action[t])
-        latents.append(z.detach())
-        rho = w.rho**t
-        y = td_target[t]
-        consistency = consistency + rho * F.mse_loss(z, next_target[t], reduction="none").mean(-1)
-        reward_loss = reward_loss + rho * (r_hat.squeeze(-1) - batch.reward[t]) ** 2
-        value_loss = value_loss + rho * ((q1.squeeze(-1) - y) ** 2 + (q2.squeeze(-1) - y) ** 2)
-        priority = priority + rho * ((q1.squeeze(-1) - y).abs() + (q2.squeeze(-1) - y).abs())
+        rollout.append(model.dynamics(torch.cat([rollout[-1], batch.action[t]], dim=-1)))
+    za = torch.cat([torch.stack(rollout[:-1]), batch.action], dim=-1)  # [H, B, Z+A]
+    r_hat = model.reward(za).squeeze(-1)  # [H, B]
+    q1, q2 = (head(za).squeeze(-1) for head in (model.q1, model.q2))
+    rho = w.rho ** torch.arange(horizon, device=za.device, dtype=za.dtype)[:, None]  # [H, 1]
+    errors = F.mse_loss(torch.stack(rollout[1:]), next_target, reduction="none").mean(-1)
+    consistency = (rho * errors).sum(0)
+    reward_loss = (rho * (r_hat - batch.reward) ** 2).sum(0)
+    value_loss = (rho * ((q1 - td_target) ** 2 + (q2 - td_target) ** 2)).sum(0)
+    priority = (rho * ((q1 - td_target).abs() + (q2 - td_target).abs())).sum(0)
+    latents = [z.detach() for z in rollout]
 
     total = (
         w.consistency * consistency.clamp(max=w.clamp)

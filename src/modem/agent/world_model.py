@@ -52,15 +52,31 @@ def conv_output_size(image_size: int) -> int:
     return size
 
 
-def mlp(in_dim: int, hidden: int, out_dim: int) -> nn.Sequential:
-    return nn.Sequential(
+class MLP(nn.Sequential):
+    """An ``nn.Sequential`` whose hidden layers can run under bf16 autocast (``bf16_hidden``,
+    set by ``precision=bf16``: about 2x faster on CPUs with AMX/AVX512-BF16); its output layer
+    always runs in float32, so latents, rewards and Q-values keep float32 precision."""
+
+    bf16_hidden = False
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if not self.bf16_hidden:
+            return super().forward(x)
+        with torch.autocast(device_type=x.device.type, dtype=torch.bfloat16):
+            for layer in list(self)[:-1]:
+                x = layer(x)
+        return self[-1](x.float())
+
+
+def mlp(in_dim: int, hidden: int, out_dim: int) -> MLP:
+    return MLP(
         nn.Linear(in_dim, hidden), nn.ELU(), nn.Linear(hidden, hidden), nn.ELU(),
         nn.Linear(hidden, out_dim),
     )  # fmt: skip
 
 
-def q_head(in_dim: int, hidden: int) -> nn.Sequential:
-    return nn.Sequential(
+def q_head(in_dim: int, hidden: int) -> MLP:
+    return MLP(
         nn.Linear(in_dim, hidden), nn.LayerNorm(hidden), nn.Tanh(),
         nn.Linear(hidden, hidden), nn.ELU(), nn.Linear(hidden, 1),
     )  # fmt: skip
@@ -88,8 +104,8 @@ class Encoder(nn.Module):
         if image_channels is None and state_dim is None:
             raise ValueError("the encoder needs images, a state vector, or both")
         self.image: nn.Sequential | None = None
-        self.state: nn.Sequential | None = None
-        self.fuse: nn.Sequential | None = None
+        self.state: MLP | None = None
+        self.fuse: MLP | None = None
         z = sizes.latent_dim
         if image_channels is not None:
             assert image_size is not None
@@ -102,13 +118,11 @@ class Encoder(nn.Module):
             layers += [nn.Flatten(), nn.Linear(sizes.num_channels * out * out, z)]
             self.image = nn.Sequential(*layers)
         if state_dim is not None:
-            self.state = nn.Sequential(
+            self.state = MLP(
                 nn.Linear(state_dim, sizes.enc_dim), nn.ELU(), nn.Linear(sizes.enc_dim, z)
             )
         if self.image is not None and self.state is not None:
-            self.fuse = nn.Sequential(
-                nn.Linear(z, sizes.enc_dim), nn.ELU(), nn.Linear(sizes.enc_dim, z)
-            )
+            self.fuse = MLP(nn.Linear(z, sizes.enc_dim), nn.ELU(), nn.Linear(sizes.enc_dim, z))
 
     def forward(self, rgb: torch.Tensor | None, state: torch.Tensor | None) -> torch.Tensor:
         parts = []
@@ -141,8 +155,9 @@ class WorldModel(nn.Module):
         image_size: int | None,
         state_dim: int | None,
         sizes: ModelSizes = ModelSizes(),
-        image_bf16: bool = False,
+        bf16: bool = False,
     ) -> None:
+        """``bf16``: bf16 autocast of the conv stack and of every MLP's hidden layers."""
         super().__init__()
         z, h = sizes.latent_dim, sizes.mlp_dim
         self.sizes = sizes
@@ -152,7 +167,7 @@ class WorldModel(nn.Module):
             image_size=image_size,
             state_dim=state_dim,
             sizes=sizes,
-            bf16=image_bf16,
+            bf16=bf16,
         )
         self.dynamics = mlp(z + action_dim, h, z)
         self.reward = mlp(z + action_dim, h, 1)
@@ -165,6 +180,9 @@ class WorldModel(nn.Module):
             nn.init.zeros_(head[-1].bias)
         if self.encoder.image is not None:  # NHWC convolutions: ~1.5x faster, same numbers
             self.encoder.image.to(memory_format=torch.channels_last)
+        for module in self.modules():
+            if isinstance(module, MLP):
+                module.bf16_hidden = bf16
 
     def encode(self, rgb: torch.Tensor | None, state: torch.Tensor | None) -> torch.Tensor:
         return self.encoder(rgb, state)
