@@ -51,8 +51,15 @@ def test_each_algo_runs_and_writes_its_run_directory(algo, tmp_path):
         assert [e["phase"] for e in evals] == ["bc"]
     else:
         steps = [int(e["step"]) for e in evals]
-        assert steps == sorted(steps) and steps[-1] == 300 and evals[-1]["phase"] == "final"
-        assert int(evals[0]["env_step"]) == 2 * int(evals[0]["step"])
+        assert steps == sorted(steps) and steps[-1] == 300  # the last eval is at the end
+        assert len(set(steps)) == len(steps)  # no second evaluation at the same step
+        assert int(evals[-1]["env_step"]) == 2 * int(evals[-1]["step"])
+        # phase 1 ends with an evaluation of the BC policy alone, the level to beat
+        bc_rows = [e for e in evals if e["phase"] == "bc"]
+        if algo == "modem":
+            assert len(bc_rows) == 1 and bc_rows[0] is evals[0] and evals[0]["step"] == "0"
+        else:
+            assert bc_rows == []
         train_rows = rows(run / "train.csv")
         assert any(r["phase"] == "interact" and r["value_loss"] for r in train_rows)
 
@@ -89,6 +96,7 @@ def test_demo_fraction_schedules(tmp_path):
         ({"steps": 0}, "steps=0 is not allowed"),
         ({"demo_fraction_start": 1.5}, "demo_fraction_start=1.5"),
         ({"preset": "huge"}, "preset='huge' is not allowed"),
+        ({"video": True, "obs": "state"}, "video=true needs image observations"),
     ],
 )
 def test_bad_config_values_fail_before_any_work(changes, message):
@@ -169,10 +177,13 @@ def test_image_run_with_disk_backed_frames_and_resume_of_a_finished_run(tmp_path
     from modem.trainer import resume_run
 
     cfg = TrainConfig(**{**TINY, "obs": "rgb+state", "steps": 200, "eval_episodes": 1},
-                      image_size=32, num_channels=4, run_dir=str(tmp_path / "r"))  # fmt: skip
+                      image_size=32, num_channels=4, video=True,
+                      run_dir=str(tmp_path / "r"))  # fmt: skip
     run = train(cfg)
     frames = run / "replay_frames.npy"
     assert frames.is_file() and frames.stat().st_size > 100 * 3 * 32 * 32
+    videos = sorted(p.name for p in (run / "videos").iterdir())  # one per evaluation
+    assert videos == ["eval-0000000-bc.gif", "eval-0000100-seed.gif", "eval-0000200-interact.gif"]
     before = rows(run / "eval.csv")
     resume_run(run)  # reopens the frame file; the run is complete, so nothing changes
     assert rows(run / "eval.csv") == before

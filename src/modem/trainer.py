@@ -209,6 +209,8 @@ class Trainer:
         )
         self._start = time.perf_counter()
         self._steps_at_start = 0
+        self.bc_eval: dict[str, float] = {}
+        self.last_eval: dict[str, float] = {}
 
     # -- schedules -------------------------------------------------------------------------
     def demo_fraction(self, step: int) -> float:
@@ -306,10 +308,14 @@ class Trainer:
             )
 
     # -- evaluation ------------------------------------------------------------------------
-    def evaluate(self, step: int, phase: str) -> dict[str, float]:
-        successes, returns, _ = eval_episodes(
-            self.agent, self.eval_env, self.cfg, step, self.cfg.eval_episodes
-        )
+    def evaluate(self, step: int, phase: str, *, plan: bool = True) -> dict[str, float]:
+        """``eval_episodes`` episodes planning without noise (``plan``) or with the policy."""
+        successes, returns, frames = eval_episodes(
+            self.agent, self.eval_env, self.cfg, step, self.cfg.eval_episodes,
+            video=self.cfg.video, plan=plan,
+        )  # fmt: skip
+        if frames:
+            write_video(frames, self.run_dir / "videos" / f"eval-{step:07d}-{phase}.gif")
         row = {
             "step": step,
             "env_step": step * self.cfg.action_repeat,
@@ -320,10 +326,12 @@ class Trainer:
             "wall_s": round(time.perf_counter() - self._start, 1),
         }
         self.runlog.log("eval", row)
+        self.last_eval = row
         self.progress.last_eval_step = step
         self.progress.last_success = row["success"]
+        how = "" if plan else ", policy only"
         self.print(
-            f"eval at step {step} ({phase}): success {row['success']:.2f} "
+            f"eval at step {step} ({phase}{how}): success {row['success']:.2f} "
             f"[{row['success_ci_low']:.2f}, {row['success_ci_high']:.2f}], "
             f"return {row['return']:.1f}"
         )
@@ -384,6 +392,8 @@ class Trainer:
             self.runlog.log("train", {"step": 0, "phase": "bc", **logs})
             if self.cfg.copy_target_after_bc:
                 self.agent.copy_target()  # fixes the reference's random target encoder
+            # the BC policy alone (no planning): the level the later phases must beat
+            self.bc_eval = self.evaluate(0, "bc", plan=False)
         self.progress.phase = "bc"
         self.checkpoint()
 
@@ -474,10 +484,9 @@ class Trainer:
         self._steps_at_start = self.progress.step
         if self.progress.phase == "start":
             self.phase_1_pretrain_policy()
-        if cfg.algo == "bc":
-            result = self.evaluate(0, "bc")
+        if cfg.algo == "bc":  # the BC policy's evaluation at the end of phase 1 is the result
             self.runlog.close()
-            return result
+            return self.bc_eval
         with tqdm(
             total=cfg.steps, initial=self.progress.step, unit="step", dynamic_ncols=True
         ) as bar:
@@ -485,7 +494,9 @@ class Trainer:
                 self.phase_2_seed(bar)
             if self.progress.phase == "seed":
                 self.phase_3_interact(bar)
-        final = self.evaluate(self.progress.step, "final")
+        final = self.last_eval
+        if self.progress.last_eval_step != self.progress.step or not final:
+            final = self.evaluate(self.progress.step, "final")  # unless just evaluated there
         self.runlog.close()
         return final
 
@@ -497,15 +508,17 @@ def eval_episodes(
     step: int,
     episodes: int,
     video: bool = False,
+    *,
+    plan: bool = True,
 ) -> tuple[list[float], list[float], list[np.ndarray]]:
-    """Evaluation episodes (fixed seeds, planning without noise; the policy for algo=bc).
-    Returns successes, returns, and the frames of the first episode when ``video``."""
+    """Evaluation episodes on fixed seeds, planning without noise (``plan``) or acting with
+    the policy. Returns successes, returns, and the frames of the first episode when ``video``."""
     successes, returns, frames = [], [], []
     for j in range(episodes):
         obs, _ = env.reset(seed=EVAL_SEED_BASE + cfg.seed * 1000 + j)
         ret, info = 0.0, {"success": False}
         for t in range(env.task_spec.episode_length):
-            action = agent.act(obs, step=step, first=t == 0, eval_mode=True, plan=cfg.algo != "bc")
+            action = agent.act(obs, step=step, first=t == 0, eval_mode=True, plan=plan)
             obs, reward, _, truncated, info = env.step(action)
             ret += reward
             if video and j == 0 and env.task_spec.has_rgb:
@@ -515,6 +528,17 @@ def eval_episodes(
         successes.append(float(info["success"]))
         returns.append(ret)
     return successes, returns, frames
+
+
+def write_video(frames: list[np.ndarray], path: Path) -> Path:
+    """An animated GIF of one episode's frames (H, W, 3), written atomically."""
+    import imageio.v3 as iio
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    iio.imwrite(tmp, np.stack(frames), extension=".gif", duration=50, loop=0)
+    tmp.replace(path)
+    return path
 
 
 def summarize(name: str, values: list[float]) -> dict[str, float]:
@@ -611,17 +635,23 @@ def plot_eval(run_dir: Path) -> Path | None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    steps = np.array([float(r["step"]) for r in rows])
-    sparse = any(float(r["success"]) > 0 for r in rows) or _read_config(run_dir).task.startswith(
-        ("mw-", "adroit-")
-    )
+    cfg = _read_config(run_dir)
+    sparse = any(float(r["success"]) > 0 for r in rows) or cfg.task.startswith(("mw-", "adroit-"))
     key = "success" if sparse else "return"
-    y = np.array([float(r[key]) for r in rows])
-    lo = np.array([float(r[f"{key}_ci_low"]) for r in rows])
-    hi = np.array([float(r[f"{key}_ci_high"]) for r in rows])
+    bc_rows = [r for r in rows if r["phase"] == "bc"]
+    rows = [r for r in rows if r["phase"] != "bc"]
     fig, ax = plt.subplots(figsize=(6, 4))
-    ax.plot(steps, y, marker="o")
-    ax.fill_between(steps, lo, hi, alpha=0.25)
+    if rows:
+        steps = np.array([float(r["step"]) for r in rows])
+        y = np.array([float(r[key]) for r in rows])
+        lo = np.array([float(r[f"{key}_ci_low"]) for r in rows])
+        hi = np.array([float(r[f"{key}_ci_high"]) for r in rows])
+        ax.plot(steps, y, marker="o", label=f"{cfg.algo} (planning)")
+        ax.fill_between(steps, lo, hi, alpha=0.25)
+    if bc_rows:  # the BC policy after phase 1, as a reference level
+        bc = float(bc_rows[-1][key])
+        ax.axhline(bc, color="grey", linestyle="--", label=f"BC policy after phase 1: {bc:.2f}")
+    ax.legend(loc="best", fontsize=8)
     ax.set_xlabel("interaction steps")
     ax.set_ylabel(f"eval {key}")
     ax.set_title(run_dir.as_posix()[-60:])
@@ -639,12 +669,16 @@ def evaluate_checkpoint(path: Path, episodes: int, video: bool = False, log=_wri
     ckpt = path if path.is_file() else path / "checkpoint.pt"
     cfg = _read_config(run_dir)
     state = load_checkpoint(ckpt)
+    if video and "rgb" not in cfg.obs:
+        raise ModemUserError(f"video=true needs an image run; {run_dir} has obs={cfg.obs}")
     env = make_train_env(cfg, EVAL_SEED_BASE + cfg.seed)
     d = derive(cfg, env.task_spec.suite, env.task_spec.episode_length)
     agent = build_agent(cfg, d, env, pick_device(cfg.device))
     agent.model.load_state_dict(state["model"])
     step = int(state["progress"]["step"])
-    successes, returns, frames = eval_episodes(agent, env, cfg, step, episodes, video)
+    successes, returns, frames = eval_episodes(
+        agent, env, cfg, step, episodes, video, plan=cfg.algo != "bc"
+    )
     result = {
         "step": step,
         "episodes": episodes,
@@ -652,11 +686,7 @@ def evaluate_checkpoint(path: Path, episodes: int, video: bool = False, log=_wri
         **summarize("return", returns),
     }
     if frames:
-        import imageio.v3 as iio
-
-        out = run_dir / f"eval-{step}.gif"
-        iio.imwrite(out, np.stack(frames), duration=50, loop=0)
-        result["video"] = str(out)
+        result["video"] = str(write_video(frames, run_dir / f"eval-{step}.gif"))
     log(
         f"{ckpt}: success {result['success']:.2f} [{result['success_ci_low']:.2f}, "
         f"{result['success_ci_high']:.2f}], return {result['return']:.1f} "

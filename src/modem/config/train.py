@@ -60,7 +60,7 @@ class TrainConfig:
     batch_size: int = 256
     horizon: int = 5
     lr: float = 3e-4
-    precision: str = "fp32"  # fp32 | bf16 (image encoder convolutions; ~2x faster on CPU)
+    precision: str = "fp32"  # fp32 | bf16 (convs + MLP hidden layers; ~2x on AMX/BF16 CPUs)
     # planner
     samples: int = 512
     elites: int = 64
@@ -69,7 +69,7 @@ class TrainConfig:
     # evaluation and logging
     eval_every: int = 1000  # interaction steps
     eval_episodes: int = 30
-    video: bool = False
+    video: bool = False  # a GIF of the first episode of each evaluation (image runs)
     checkpoint_every: int = 5000  # interaction steps (rounded to episode ends)
     run_dir: str | None = None  # null = runs/<task>/<algo>/<seed>-<time>
     resume: str | None = None  # a run directory to continue
@@ -80,13 +80,16 @@ class TrainConfig:
 
 
 # The reduced-compute preset: state input, smaller planner and networks, short seeding, so a
-# 2-core CPU finishes a run in minutes. Every other value stays the paper's.
+# 2-core CPU finishes a run in minutes; its task (unless you name one) is Meta-World drawer-close,
+# where 5 scripted demos give a BC policy of about 50% success that MoDem lifts to ~100% within
+# a few thousand steps (docs/training.md). Every other value stays the paper's.
 PRESETS: dict[str, dict[str, Any]] = {
     "paper": {},
     "quick": dict(
-        obs="state", steps=6000, seed_steps=1000, pretrain_updates=500, samples=128, elites=16,
-        iterations=2, batch_size=128, mlp_dim=256, enc_dim=128, eval_every=1000,
-        eval_episodes=10, demo_fraction_steps=5000, horizon_warmup=2000, checkpoint_every=1000,
+        task="mw-drawer-close", obs="state", steps=6000, seed_steps=1000, pretrain_updates=500,
+        samples=128, elites=16, iterations=2, batch_size=128, mlp_dim=256, enc_dim=128,
+        eval_every=1000, eval_episodes=20, demo_fraction_steps=5000, horizon_warmup=2000,
+        checkpoint_every=1000,
     ),
 }  # fmt: skip
 
@@ -134,6 +137,11 @@ def check(cfg: TrainConfig) -> None:
         value = getattr(cfg, key)
         if value is not None and not 0 <= value <= 1:
             raise ModemUserError(f"{key}={value} is not allowed; it must be in [0, 1]")
+    if cfg.video and "rgb" not in cfg.obs:
+        raise ModemUserError(
+            f"video=true needs image observations (obs=rgb+state or obs=rgb); obs={cfg.obs!r} "
+            "renders no frames"
+        )
     if cfg.algo in ("modem", "tdmpc-demos", "bc") and cfg.demos == 0:
         raise ModemUserError(
             f"algo={cfg.algo} needs demonstrations (demos >= 1); use algo=tdmpc for none"
