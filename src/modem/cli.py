@@ -1,7 +1,7 @@
 """The ``modem`` command: ``train``, ``eval``, ``envs``, ``demos`` (see ``modem --help``).
 
 User mistakes (unknown task, bad value, missing package) print one message and exit with
-status 2, without a traceback. ``report`` comes with issue 5.
+status 2, without a traceback.
 """
 
 from __future__ import annotations
@@ -21,6 +21,8 @@ commands:
                                 preset=quick (CPU-sized) | paper (default), obs=state, device=auto
   eval checkpoint=PATH [episodes=30] [video=true]
                            evaluate a run's checkpoint: success and return with 95% CIs
+  report RUN_DIR... [out=runs/report] [steps=[10000,50000,100000]]
+                           tables (per task, per suite IQM, 95% bootstrap CIs) and curves
   envs                     list tasks by suite (* = a task of the paper)
   envs show TASK [k=v ..]  save a frame and print the observation/action spec
                            keys: obs image_size frame_stack action_repeat seed camera
@@ -79,6 +81,20 @@ def cmd_eval(args: list[str]) -> int:
     if not cfg.checkpoint:
         raise ModemUserError("usage: modem eval checkpoint=RUN_DIR_OR_FILE [episodes=30]")
     evaluate_checkpoint(Path(cfg.checkpoint), cfg.episodes, cfg.video)
+    return 0
+
+
+def cmd_report(args: list[str]) -> int:
+    from modem.config import compose
+    from modem.report import write_report
+
+    paths = [a for a in args if "=" not in a]
+    if not paths:
+        raise ModemUserError("usage: modem report RUN_DIR... [out=DIR] [steps=[1000,5000]]")
+    cfg = compose("report", [a for a in args if "=" in a])
+    out = Path(cfg.out)
+    print(write_report(paths, out, list(cfg.steps) if cfg.steps else None))
+    print(f"report: {out / 'report.md'}")
     return 0
 
 
@@ -324,6 +340,8 @@ def main(argv: list[str] | None = None) -> int:
             return cmd_train(rest)
         if command == "eval":
             return cmd_eval(rest)
+        if command == "report":
+            return cmd_report(rest)
         if command == "demos":
             commands = {
                 "collect": cmd_demos_collect,

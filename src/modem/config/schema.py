@@ -86,6 +86,13 @@ class DemosConvertConfig:
     dataset_action_repeat: int = 1  # simulator steps per recorded Minari action
 
 
+@dataclass
+class ReportConfig:
+    paths: list[str] = field(default_factory=list)  # run directories or folders holding them
+    out: str = "runs/report"  # folder for report.md, tasks.csv, suites.csv and curves/
+    steps: list[int] | None = None  # interaction steps for the tables; null = 5 evenly spaced
+
+
 def schemas() -> dict[str, type]:
     """Every command's config schema, by config name (the one table of them)."""
     from modem.config.train import TrainConfig
@@ -99,6 +106,7 @@ def schemas() -> dict[str, type]:
         "demos_show": DemosShowConfig,
         "demos_check": DemosCheckConfig,
         "demos_convert": DemosConvertConfig,
+        "report": ReportConfig,
     }
 
 

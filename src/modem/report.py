@@ -1,0 +1,300 @@
+"""Aggregate training runs: tables per task and per suite, and paper-style curves.
+
+``modem report RUN_DIR...`` finds every run directory (one with ``config.yaml`` and
+``eval.csv``) under the given paths, groups runs by task and method, and reports the mean
+success (sparse tasks) or return (dense tasks) at chosen interaction steps with 95% percentile
+bootstrap confidence intervals over seeds; per suite, the interquartile mean (IQM) over all
+(task, seed) scores with a stratified bootstrap (seeds resampled within each task), as rliable
+(Agarwal et al., 2021) defines them. Partial and still-running runs count at the steps they
+have reached. The BC policy's evaluation at the end of phase 1 is reported as its own method,
+``bc-policy``, at every step.
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+import numpy as np
+
+from modem.errors import ModemUserError
+
+# config keys that tell methods apart when runs of one algo differ in them
+LABEL_KEYS = ("bc_pretrain", "bc_seeding", "oversample", "oversample_schedule", "augment",
+              "demos", "seed_steps", "obs", "image_size", "preset", "demo_source")  # fmt: skip
+BOOTSTRAP_SAMPLES = 2000
+
+
+@dataclass(frozen=True)
+class Run:
+    path: Path
+    task: str
+    suite: str
+    algo: str
+    seed: int
+    config: dict
+    metric: str  # "success" (sparse tasks) or "return"
+    steps: np.ndarray  # evaluation steps (interaction steps), BC row excluded
+    values: np.ndarray  # metric at those steps
+    bc_value: float | None  # the BC policy after phase 1, when evaluated
+    constant: bool = False  # the "bc-policy" pseudo-run: one value, valid at every step
+
+
+def suite_of(task: str) -> str:
+    if task.startswith("mw-"):
+        return "metaworld"
+    if task.startswith("adroit-"):
+        return "adroit"
+    if task.startswith("gym:"):
+        return "gym"
+    return "dmcontrol"
+
+
+def read_run(path: Path) -> Run | None:
+    """One run directory, or None when it has no evaluation yet."""
+    from omegaconf import OmegaConf
+
+    config = OmegaConf.to_container(OmegaConf.load(path / "config.yaml"), resolve=True)
+    eval_csv = path / "eval.csv"
+    if not eval_csv.is_file():
+        return None
+    with eval_csv.open() as f:
+        rows = list(csv.DictReader(f))
+    if not rows:
+        return None
+    if config.get("algo") == "tdmpc":
+        config["demos"] = 0  # plain TD-MPC ignores demos: not a distinguishing setting
+    task = str(config["task"])
+    metric = "success" if suite_of(task) in ("metaworld", "adroit") else "return"
+    bc = [float(r[metric]) for r in rows if r["phase"] == "bc"]
+    curve = sorted((int(float(r["step"])), float(r[metric])) for r in rows if r["phase"] != "bc")
+    steps = np.array([s for s, _ in curve], dtype=np.int64)
+    values = np.array([v for _, v in curve], dtype=np.float64)
+    return Run(path, task, suite_of(task), str(config["algo"]), int(config["seed"]), config,
+               metric, steps, values, bc[-1] if bc else None)  # fmt: skip
+
+
+def find_runs(paths: list[str | Path]) -> list[Run]:
+    """Every run directory at or under ``paths`` (sorted, each once)."""
+    found: set[Path] = set()
+    for p in map(Path, paths):
+        if not p.exists():
+            raise ModemUserError(f"{p} does not exist")
+        if (p / "config.yaml").is_file():
+            found.add(p.resolve())
+        found.update(c.parent.resolve() for c in p.rglob("config.yaml"))
+    runs = [r for r in (read_run(p) for p in sorted(found)) if r is not None]
+    if not any(len(r.steps) or r.bc_value is not None for r in runs):
+        raise ModemUserError(
+            f"no run with evaluations under {', '.join(map(str, paths))} "
+            "(a run directory holds config.yaml and eval.csv)"
+        )
+    return with_bc_policy(runs)
+
+
+# settings that change the BC policy: runs that share them (and the task and seed) share it
+BC_KEYS = ("demos", "demo_source", "obs", "image_size", "preset", "batch_size", "mlp_dim",
+           "bc_updates")  # fmt: skip
+
+
+def with_bc_policy(runs: list[Run]) -> list[Run]:
+    """Replace algo=bc runs by constant ``bc-policy`` runs, and add one for each MoDem run's
+    phase-1 evaluation that no algo=bc run with the same task, seed and BC settings gives."""
+    policies: dict[tuple, Run] = {}
+    for run in sorted(runs, key=lambda r: r.algo != "bc"):  # algo=bc runs first
+        if run.bc_value is None or run.algo not in ("bc", "modem"):
+            continue
+        key = (run.task, run.seed, *(str(run.config.get(k)) for k in BC_KEYS))
+        if key not in policies:
+            policies[key] = replace(run, algo="bc-policy", steps=np.array([0]),
+                                    values=np.array([run.bc_value]), constant=True)  # fmt: skip
+    return [r for r in runs if r.algo != "bc"] + list(policies.values())
+
+
+def method_labels(runs: list[Run]) -> list[str]:
+    """``algo``, plus ``key=value`` for each LABEL_KEYS setting that varies among runs of
+    that algo on one task (so ablations of one algo get distinct names)."""
+    labels = []
+    for run in runs:
+        peers = [r for r in runs if r.algo == run.algo and r.task == run.task]
+        extra = [
+            f"{k}={run.config.get(k)}"
+            for k in LABEL_KEYS
+            if len({str(r.config.get(k)) for r in peers}) > 1
+        ]
+        labels.append(" ".join([run.algo, *extra]))
+    return labels
+
+
+def value_at(run: Run, step: int) -> float | None:
+    """The run's last evaluation at or before ``step``, if the run has reached ``step``."""
+    if run.constant:
+        return float(run.values[0])
+    if len(run.steps) == 0 or run.steps[-1] < step:
+        return None
+    i = int(np.searchsorted(run.steps, step, side="right")) - 1
+    return float(run.values[i]) if i >= 0 else None
+
+
+def bootstrap_ci(
+    values: np.ndarray, rng: np.random.Generator, samples: int = BOOTSTRAP_SAMPLES
+) -> tuple[float, float]:
+    """95% percentile bootstrap interval of the mean (a single value: that value)."""
+    values = np.asarray(values, dtype=np.float64)
+    if len(values) < 2:
+        return float(values.mean()), float(values.mean())
+    means = values[rng.integers(0, len(values), (samples, len(values)))].mean(axis=1)
+    return float(np.percentile(means, 2.5)), float(np.percentile(means, 97.5))
+
+
+def iqm(values: np.ndarray) -> float:
+    """Interquartile mean: the mean of the middle 50% (rliable's ``trim_mean(x, 0.25)``)."""
+    x = np.sort(np.asarray(values, dtype=np.float64).ravel())
+    cut = math.floor(0.25 * len(x))
+    return float(x[cut : len(x) - cut].mean())
+
+
+def stratified_iqm_ci(
+    per_task: list[np.ndarray], rng: np.random.Generator, samples: int = BOOTSTRAP_SAMPLES
+) -> tuple[float, float, float]:
+    """IQM over all (task, seed) scores and its 95% stratified bootstrap interval."""
+    point = iqm(np.concatenate(per_task))
+    draws = np.empty(samples)
+    for b in range(samples):
+        draws[b] = iqm(np.concatenate([t[rng.integers(0, len(t), len(t))] for t in per_task]))
+    return point, float(np.percentile(draws, 2.5)), float(np.percentile(draws, 97.5))
+
+
+def default_steps(runs: list[Run]) -> list[int]:
+    """Up to five of the runs' evaluation steps, evenly spaced, the last one included."""
+    steps = np.unique(np.concatenate([r.steps for r in runs if not r.constant] or [[0]]))
+    picks = np.linspace(0, len(steps) - 1, min(5, len(steps))).round().astype(int)
+    return sorted({int(steps[i]) for i in picks})
+
+
+def task_table(runs: list[Run], steps: list[int], seed: int = 0) -> list[dict]:
+    """One row per (task, method, step): n, mean and 95% bootstrap CI over seeds."""
+    rng = np.random.default_rng(seed)
+    groups: dict[tuple[str, str], list[Run]] = {}
+    for run, label in zip(runs, method_labels(runs), strict=True):
+        groups.setdefault((run.task, label), []).append(run)
+    rows = []
+    for (task, label), members in sorted(groups.items()):
+        for step in [0] if members[0].constant else steps:
+            vals = np.array([v for r in members if (v := value_at(r, step)) is not None])
+            if len(vals) == 0:
+                continue
+            lo, hi = bootstrap_ci(vals, rng)
+            rows.append(dict(task=task, method=label, step=step, metric=members[0].metric,
+                             n=len(vals), mean=float(vals.mean()), ci_low=lo,
+                             ci_high=hi))  # fmt: skip
+    return rows
+
+
+def suite_table(runs: list[Run], steps: list[int], seed: int = 0) -> list[dict]:
+    """One row per (suite, method, step): IQM over tasks and seeds, stratified bootstrap CI;
+    only tasks where the method has a value at that step count (``tasks`` says how many)."""
+    rng = np.random.default_rng(seed)
+    labels = method_labels(runs)
+    rows = []
+    for suite in sorted({r.suite for r in runs}):
+        for label in sorted(set(labels)):
+            constant = any(r.constant for r, lab in zip(runs, labels, strict=True) if lab == label)
+            for step in [0] if constant else steps:
+                per_task: dict[str, list[float]] = {}
+                for run, lab in zip(runs, labels, strict=True):
+                    if run.suite == suite and lab == label:
+                        v = value_at(run, step)
+                        if v is not None:
+                            per_task.setdefault(run.task, []).append(v)
+                if not per_task:
+                    continue
+                arrays = [np.array(v) for v in per_task.values()]
+                point, lo, hi = stratified_iqm_ci(arrays, rng)
+                rows.append(dict(suite=suite, method=label, step=step, tasks=len(arrays),
+                                 n=sum(len(a) for a in arrays), iqm=point, ci_low=lo,
+                                 ci_high=hi))  # fmt: skip
+    return rows
+
+
+def plot_curves(runs: list[Run], out_dir: Path, seed: int = 0) -> list[Path]:
+    """One PNG per task: mean over seeds per method vs interaction steps, shaded 95% bootstrap
+    CI; the BC policy (after phase 1) as a dashed level."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rng = np.random.default_rng(seed)
+    labels = method_labels(runs)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    paths = []
+    for task in sorted({r.task for r in runs}):
+        fig, ax = plt.subplots(figsize=(6, 4))
+        members = [(r, lab) for r, lab in zip(runs, labels, strict=True) if r.task == task]
+        metric = members[0][0].metric
+        for label in sorted({lab for _, lab in members}):
+            group = [r for r, lab in members if lab == label]
+            if group[0].constant:  # the BC policy: a dashed level
+                level = float(np.mean([r.values[0] for r in group]))
+                ax.axhline(level, color="grey", linestyle="--",
+                           label=f"{label} after phase 1 (n={len(group)})")  # fmt: skip
+                continue
+            steps = np.unique(np.concatenate([r.steps for r in group]))
+            means, lows, highs, xs = [], [], [], []
+            for step in steps:
+                vals = np.array([v for r in group if (v := value_at(r, int(step))) is not None])
+                if len(vals) == 0:
+                    continue
+                lo, hi = bootstrap_ci(vals, rng)
+                xs.append(step), means.append(vals.mean()), lows.append(lo), highs.append(hi)
+            (line,) = ax.plot(
+                xs, means, marker="o", markersize=3, label=f"{label} (n={len(group)})"
+            )
+            ax.fill_between(xs, lows, highs, alpha=0.2, color=line.get_color())
+        ax.set_xlabel("interaction steps")
+        ax.set_ylabel(f"eval {metric}")
+        ax.set_title(task)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7, loc="best")
+        fig.tight_layout()
+        path = out_dir / f"{task}.png"
+        fig.savefig(path, dpi=110)
+        plt.close(fig)
+        paths.append(path)
+    return paths
+
+
+def markdown(rows: list[dict], columns: list[str]) -> str:
+    def fmt(v):
+        return f"{v:.3g}" if isinstance(v, float) else str(v)
+
+    lines = ["| " + " | ".join(columns) + " |", "|" + "---|" * len(columns)]
+    lines += ["| " + " | ".join(fmt(r[c]) for c in columns) + " |" for r in rows]
+    return "\n".join(lines)
+
+
+def write_report(paths: list[str], out: Path, steps: list[int] | None = None) -> str:
+    """Tables (markdown + CSV) and curves for the runs under ``paths``; returns the markdown."""
+    runs = find_runs(paths)
+    steps = steps or default_steps(runs)
+    tasks = task_table(runs, steps)
+    suites = suite_table(runs, steps)
+    out.mkdir(parents=True, exist_ok=True)
+    for name, rows in (("tasks.csv", tasks), ("suites.csv", suites)):
+        with (out / name).open("w", newline="") as f:
+            writer = csv.DictWriter(f, fieldnames=list(rows[0]) if rows else ["empty"])
+            writer.writeheader()
+            writer.writerows(rows)
+    plots = plot_curves(runs, out / "curves")
+    text = "\n\n".join([
+        f"{len(runs)} runs; mean over seeds, 95% bootstrap CI (n = seeds that reached the step)",
+        markdown(tasks, ["task", "method", "step", "metric", "n", "mean", "ci_low", "ci_high"]),
+        "IQM over tasks and seeds per suite, 95% stratified bootstrap CI",
+        markdown(suites, ["suite", "method", "step", "tasks", "n", "iqm", "ci_low", "ci_high"]),
+        "curves: " + ", ".join(str(p) for p in plots),
+    ])  # fmt: skip
+    (out / "report.md").write_text(text + "\n")
+    return text

@@ -1,0 +1,107 @@
+"""`modem report`: run discovery, method labels, values at steps, bootstrap CIs, IQM and the
+stratified bootstrap, on synthetic run directories."""
+
+from __future__ import annotations
+
+import csv
+from pathlib import Path
+
+import numpy as np
+import pytest
+from omegaconf import OmegaConf
+
+from modem.cli import main
+from modem.errors import ModemUserError
+from modem.report import (
+    bootstrap_ci,
+    find_runs,
+    iqm,
+    method_labels,
+    stratified_iqm_ci,
+    suite_table,
+    task_table,
+    value_at,
+    write_report,
+)
+
+
+def make_run(root: Path, name: str, curve: list[tuple[int, float]], *, bc: float | None = None,
+             **config) -> Path:  # fmt: skip
+    run = root / name
+    run.mkdir(parents=True)
+    cfg = {"task": "mw-drawer-close", "algo": "modem", "seed": 1, "demos": 5, **config}
+    OmegaConf.save(OmegaConf.create(cfg), run / "config.yaml")
+    rows = [] if bc is None else [{"step": 0, "phase": "bc", "success": bc, "return": -50.0}]
+    rows += [{"step": s, "phase": "interact", "success": v, "return": -100 + 100 * v}
+             for s, v in curve]  # fmt: skip
+    with (run / "eval.csv").open("w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=["step", "phase", "success", "return"])
+        writer.writeheader()
+        writer.writerows(rows)
+    return run
+
+
+def test_iqm_is_the_mean_of_the_middle_half():
+    assert iqm(np.arange(1, 9)) == pytest.approx(4.5)  # drops 1, 2 and 7, 8
+    assert iqm([0.0, 0.0, 0.0, 100.0]) == 0.0  # robust to one outlier
+    assert iqm([3.0]) == 3.0
+
+
+def test_bootstrap_ci_brackets_the_mean_and_shrinks_with_more_seeds():
+    rng = np.random.default_rng(0)
+    values = np.array([0.2, 0.4, 0.6, 0.8])
+    lo, hi = bootstrap_ci(values, rng)
+    assert lo < values.mean() < hi and lo >= 0.2 and hi <= 0.8
+    wide = np.diff(bootstrap_ci(np.tile(values, 1), rng))[0]
+    narrow = np.diff(bootstrap_ci(np.tile(values, 25), rng))[0]
+    assert narrow < wide / 3
+    assert bootstrap_ci(np.array([0.7]), rng) == (0.7, 0.7)
+
+
+def test_stratified_bootstrap_resamples_seeds_within_tasks():
+    rng = np.random.default_rng(0)
+    point, lo, hi = stratified_iqm_ci([np.array([1.0, 1.0]), np.array([0.0, 0.0])], rng)
+    assert (point, lo, hi) == (0.5, 0.5, 0.5)  # no spread within a task: no spread at all
+    point, lo, hi = stratified_iqm_ci([np.array([0.0, 1.0, 0.5, 0.5])] * 2, rng)
+    assert lo < point < hi
+
+
+def test_values_at_steps_labels_and_the_bc_policy(tmp_path):
+    make_run(tmp_path, "m1", [(1000, 0.5), (2000, 1.0)], bc=0.4)
+    make_run(tmp_path, "m2", [(1000, 0.7)], bc=0.6, seed=2)  # still running: only step 1000
+    make_run(tmp_path, "t1", [(1000, 0.0), (2000, 0.5)], algo="tdmpc", demos=5)
+    make_run(tmp_path, "a1", [(1000, 0.9), (2000, 0.9)], oversample=False)
+    make_run(tmp_path / "nested", "bc1", [], bc=0.4, algo="bc")  # same BC as m1's phase 1
+    runs = find_runs([tmp_path])
+    by_path = {r.path.name: r for r in runs if r.algo != "bc-policy"}
+    assert value_at(by_path["m1"], 1500) == 0.5 and value_at(by_path["m1"], 2000) == 1.0
+    assert value_at(by_path["m2"], 2000) is None  # not reached yet
+    labels = {r.path.name: lab for r, lab in zip(runs, method_labels(runs), strict=True)
+              if r.algo != "bc-policy"}  # fmt: skip
+    assert labels["t1"] == "tdmpc"  # demos do not matter to plain TD-MPC
+    assert labels["a1"] == "modem oversample=False" and labels["m1"] == "modem oversample=None"
+    # one BC policy per (task, seed): the algo=bc run replaces m1's phase-1 evaluation
+    policies = [r for r in runs if r.algo == "bc-policy"]
+    assert sorted(r.seed for r in policies) == [1, 2] and len(runs) == 6
+    rows = {(r["method"], r["step"]): r for r in task_table(runs, [1000, 2000])}
+    assert rows[("bc-policy", 0)]["mean"] == pytest.approx(0.5) and rows[("bc-policy", 0)]["n"] == 2
+    assert rows[("modem oversample=None", 1000)]["n"] == 2
+    assert rows[("modem oversample=None", 2000)]["n"] == 1
+    assert rows[("modem oversample=None", 1000)]["mean"] == pytest.approx(0.6)
+    suites = {(r["method"], r["step"]): r for r in suite_table(runs, [2000])}
+    assert suites[("tdmpc", 2000)]["iqm"] == 0.5 and suites[("tdmpc", 2000)]["tasks"] == 1
+
+
+def test_write_report_and_cli(tmp_path, capsys):
+    make_run(tmp_path / "runs", "m1", [(1000, 0.5), (2000, 1.0)], bc=0.4)
+    make_run(tmp_path / "runs", "w1", [(1000, 0.3)], task="walker-run", algo="tdmpc")
+    text = write_report([str(tmp_path / "runs")], tmp_path / "out")
+    assert "| mw-drawer-close | modem | 2000 | success |" in text
+    assert "| walker-run | tdmpc | 1000 | return |" in text  # dense task: return
+    for name in ("report.md", "tasks.csv", "suites.csv", "curves/mw-drawer-close.png"):
+        assert (tmp_path / "out" / name).is_file()
+    assert main(["report", str(tmp_path / "runs"), f"out={tmp_path / 'o2'}", "steps=[1000]"]) == 0
+    assert "report:" in capsys.readouterr().out
+    with pytest.raises(ModemUserError, match="no run with evaluations"):
+        find_runs([tmp_path / "out"])
+    assert main(["report"]) == 2
