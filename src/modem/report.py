@@ -69,7 +69,10 @@ def read_run(path: Path) -> Run | None:
     task = str(config["task"])
     metric = "success" if suite_of(task) in ("metaworld", "adroit") else "return"
     bc = [float(r[metric]) for r in rows if r["phase"] == "bc"]
-    curve = sorted((int(float(r["step"])), float(r[metric])) for r in rows if r["phase"] != "bc")
+    curve = sorted(  # by step; at equal steps the later row (e.g. "final") wins in value_at
+        ((int(float(r["step"])), float(r[metric])) for r in rows if r["phase"] != "bc"),
+        key=lambda row: row[0],
+    )
     steps = np.array([s for s, _ in curve], dtype=np.int64)
     values = np.array([v for _, v in curve], dtype=np.float64)
     return Run(path, task, suite_of(task), str(config["algo"]), int(config["seed"]), config,

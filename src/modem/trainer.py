@@ -654,7 +654,7 @@ def plot_eval(run_dir: Path) -> Path | None:
     ax.legend(loc="best", fontsize=8)
     ax.set_xlabel("interaction steps")
     ax.set_ylabel(f"eval {key}")
-    ax.set_title(run_dir.as_posix()[-60:])
+    ax.set_title(f"{cfg.task}, algo={cfg.algo}, seed {cfg.seed}")
     ax.grid(alpha=0.3)
     out = run_dir / "eval.png"
     fig.tight_layout()

@@ -1,0 +1,30 @@
+"""End-to-end learning on a real task, on CPU in a few minutes: MoDem (quick preset, state
+input) must end clearly above the success of its own BC policy, which phase 1 evaluates."""
+
+from __future__ import annotations
+
+import csv
+
+import pytest
+
+from modem.config.train import TrainConfig
+from modem.trainer import train
+
+
+@pytest.fixture(autouse=True)
+def demo_cache(tmp_path_factory, monkeypatch):
+    monkeypatch.setenv("MODEM_CACHE", str(tmp_path_factory.getbasetemp() / "modem-cache"))
+
+
+def test_modem_rises_above_its_bc_policy_on_drawer_close(tmp_path):
+    overrides = dict(steps=3000, tensorboard=False, run_dir=str(tmp_path / "run"))
+    cfg = TrainConfig(preset="quick", task="mw-drawer-close", **overrides)
+    run = train(cfg, frozenset({"preset", "task", *overrides}))
+    with (run / "eval.csv").open() as f:
+        evals = list(csv.DictReader(f))
+    assert evals[0]["phase"] == "bc" and evals[-1]["step"] == "3000"
+    bc, final = float(evals[0]["success"]), float(evals[-1]["success"])
+    episodes = int(evals[-1]["episodes"])
+    assert episodes >= 20
+    # 20 evaluation episodes: a gain of 0.25 is beyond the noise of either estimate
+    assert final >= 0.8 and final >= bc + 0.25, f"BC policy {bc:.2f}, MoDem {final:.2f}"
