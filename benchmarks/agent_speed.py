@@ -5,7 +5,7 @@
 
 Per input size: median milliseconds (after one warm-up) of (a) sampling a batch of 256
 sub-trajectories (H=5) from a prioritised buffer holding 20 episodes of 100 steps, (b) one
-world-model + policy update on it, (c) one BC iteration (sample + step); and planning time per
+world-model + policy update on it, (c) one BC iteration (sampling (o_0, a_0) + step); and planning time per
 action at 4/6/8 MPPI iterations (512 samples, 64 elites). Peak RSS of the process is printed at
 the end. Size 0 means state input (Meta-World's 39-dim state). Prints a table, writes JSON.
 """
@@ -59,8 +59,8 @@ def bench_size(
                        image_size=size or None, state_dim=state_dim, device=device,
                        config=AgentConfig(precision=precision))  # fmt: skip
 
-    def sample():
-        return sample_mixed(buf, None, batch, 0.0, rng, device)[0]
+    def sample(horizon=None):
+        return sample_mixed(buf, None, batch, 0.0, rng, device, horizon)[0]
 
     obs = {"state": np.zeros(state_dim, np.float32)}
     if images:
@@ -70,7 +70,7 @@ def bench_size(
         "params": agent.model.parameter_count(),
         "sample_ms": timed(sample, repeats),
         "update_ms": timed(lambda: agent.update(sample()), repeats),
-        "bc_ms": timed(lambda: agent.bc_update(sample()), repeats),
+        "bc_ms": timed(lambda: agent.bc_update(sample(horizon=1)), repeats),
         "plan_ms": {},
     }
     for iterations in (4, 6, 8):

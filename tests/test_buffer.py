@@ -85,6 +85,9 @@ def test_gather_rebuilds_frame_stacks_clamped_at_the_episode_start():
     assert batch.state[:, 1, 0].tolist() == [102, 103, 104, 105]  # o_t .. o_{t+H}
     assert batch.reward[:, 1].tolist() == [102, 103, 104]  # r_t .. r_{t+H-1}
     assert batch.action.shape == (H, 2, 2)
+    short = buf.gather(idx, np.ones(2, np.float32), torch.device("cpu"), horizon=1)  # for BC
+    assert short.rgb.shape == (2, 2, 6, 8, 8) and short.action.shape == (1, 2, 2)
+    assert torch.equal(short.rgb, batch.rgb[:2]) and torch.equal(short.action, batch.action[:1])
 
 
 def test_mixed_batches_follow_the_oversampling_ratio():

@@ -21,6 +21,9 @@ commands:
                                 preset=quick (CPU-sized) | paper (default), obs=state, device=auto
   eval checkpoint=PATH [episodes=30] [video=true]
                            evaluate a run's checkpoint: success and return with 95% CIs
+  sweep k=a,b [k=v ..] [jobs=N] [name=NAME] [launcher=local|sequential|slurm]
+                           one train run per combination (Hydra multirun) in runs/sweeps/NAME;
+                           the same command again continues the sweep
   report RUN_DIR... [out=runs/report] [steps=[10000,50000,100000]]
                            tables (per task, per suite IQM, 95% bootstrap CIs) and curves
   envs                     list tasks by suite (* = a task of the paper)
@@ -81,6 +84,13 @@ def cmd_eval(args: list[str]) -> int:
     if not cfg.checkpoint:
         raise ModemUserError("usage: modem eval checkpoint=RUN_DIR_OR_FILE [episodes=30]")
     evaluate_checkpoint(Path(cfg.checkpoint), cfg.episodes, cfg.video)
+    return 0
+
+
+def cmd_sweep(args: list[str]) -> int:
+    from modem.sweep import run_sweep
+
+    run_sweep(args)
     return 0
 
 
@@ -342,6 +352,8 @@ def main(argv: list[str] | None = None) -> int:
             return cmd_eval(rest)
         if command == "report":
             return cmd_report(rest)
+        if command == "sweep":
+            return cmd_sweep(rest)
         if command == "demos":
             commands = {
                 "collect": cmd_demos_collect,

@@ -384,8 +384,8 @@ class Trainer:
             self.print(f"phase 1: policy pretraining, {self.d.bc_updates} BC updates")
             logs: dict[str, float] = {}
             for i in range(self.d.bc_updates):
-                batch, _ = sample_mixed(
-                    None, self.demo_buffer, self.cfg.batch_size, 1.0, self.rng, self.device
+                batch, _ = sample_mixed(  # BC uses (o_0, a_0) only: gather one step
+                    None, self.demo_buffer, self.cfg.batch_size, 1.0, self.rng, self.device, 1
                 )
                 logs = self.agent.bc_update(batch)
                 self._check_finite(logs, i)

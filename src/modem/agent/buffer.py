@@ -206,9 +206,13 @@ class EpisodeBuffer:
         s = self.spec.image_size
         return frames.reshape(*frame_idx.shape, 3 * k, s, s)
 
-    def gather(self, idx: np.ndarray, weights: np.ndarray, device: torch.device) -> Batch:
-        """The sub-trajectories starting at ``idx`` as a :class:`Batch` on ``device``."""
-        t, h = self.spec.episode_length, self.spec.horizon
+    def gather(
+        self, idx: np.ndarray, weights: np.ndarray, device: torch.device, horizon: int | None = None
+    ) -> Batch:
+        """The sub-trajectories starting at ``idx`` as a :class:`Batch` on ``device``, of
+        ``horizon`` steps (default the buffer's H; BC needs only 1)."""
+        t = self.spec.episode_length
+        h = self.spec.horizon if horizon is None else min(horizon, self.spec.horizon)
         episode, step = np.divmod(idx, t)
         first_frame = episode * (t + 1)
         frame_idx = first_frame[None] + step[None] + np.arange(h + 1)[:, None]  # (H+1, B)
@@ -252,10 +256,12 @@ def sample_mixed(
     demo_fraction: float,
     rng: np.random.Generator,
     device: torch.device,
+    horizon: int | None = None,
 ) -> tuple[Batch, dict[str, np.ndarray]]:
     """A batch of ``round(demo_fraction * batch_size)`` demo samples followed by replay
-    samples, each part with its own importance weights. Returns the batch and the sampled
-    indices per buffer (for priority updates, in batch order)."""
+    samples, each part with its own importance weights, of ``horizon`` steps (default the
+    buffers' H). Returns the batch and the sampled indices per buffer (for priority updates,
+    in batch order)."""
     n_demo = round(demo_fraction * batch_size) if demos is not None else 0
     if replay is None or len(replay) == 0:
         n_demo = batch_size
@@ -263,11 +269,11 @@ def sample_mixed(
     if n_demo > 0:
         assert demos is not None
         idx, w = demos.sample_indices(n_demo, rng)
-        parts.append(demos.gather(idx, w, device))
+        parts.append(demos.gather(idx, w, device, horizon))
         indices["demos"] = idx
     if batch_size - n_demo > 0:
         assert replay is not None
         idx, w = replay.sample_indices(batch_size - n_demo, rng)
-        parts.append(replay.gather(idx, w, device))
+        parts.append(replay.gather(idx, w, device, horizon))
         indices["replay"] = idx
     return concat_batches(parts), indices

@@ -50,14 +50,17 @@ class LossWeights:
 
 
 def _encode_steps(model: WorldModel, batch: Batch, steps: slice) -> torch.Tensor:
-    """Encode o_t for t in ``steps`` in one pass: [T, B, Z]."""
+    """Encode o_t for t in ``steps``: [T, B, Z]. State inputs go in one pass; images one time
+    step at a time, so that only B frames at a time are ever converted to float."""
     rgb = batch.rgb[steps] if batch.rgb is not None else None
     state = batch.state[steps] if batch.state is not None else None
-    t = (rgb if rgb is not None else state).shape[0]
-    flat_rgb = rgb.flatten(0, 1) if rgb is not None else None
-    flat_state = state.flatten(0, 1) if state is not None else None
-    z = model.encode(flat_rgb, flat_state)
-    return z.view(t, -1, z.shape[-1])
+    if rgb is None:
+        assert state is not None
+        z = model.encode(None, state.flatten(0, 1))
+        return z.view(state.shape[0], -1, z.shape[-1])
+    return torch.stack(
+        [model.encode(rgb[t], None if state is None else state[t]) for t in range(len(rgb))]
+    )
 
 
 def tdmpc_loss(
