@@ -5,9 +5,10 @@
 
 Per input size: median milliseconds (after one warm-up) of (a) sampling a batch of 256
 sub-trajectories (H=5) from a prioritised buffer holding 20 episodes of 100 steps, (b) one
-world-model + policy update on it, (c) one BC iteration (sampling (o_0, a_0) + step); and planning time per
-action at 4/6/8 MPPI iterations (512 samples, 64 elites). Peak RSS of the process is printed at
-the end. Size 0 means state input (Meta-World's 39-dim state). Prints a table, writes JSON.
+world-model + policy update on it, (c) one BC iteration (sampling (o_0, a_0) + step); and
+planning time per action at 4/6/8 MPPI iterations (512 samples, 64 elites). Peak RSS of the
+process is printed at the end. Size 0 means state input (Meta-World's 39-dim state). Prints a
+table, writes JSON.
 """
 
 from __future__ import annotations

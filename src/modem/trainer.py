@@ -404,6 +404,7 @@ class Trainer:
             how = "BC policy + noise" if self.d.phases.bc_seeding else "random actions"
             self.print(f"phase 2: seeding {cfg.seed_steps} steps ({how})")
         last_ckpt = self.progress.step
+        bar.set_postfix(phase="seed")
         while self.progress.step < min(cfg.seed_steps, cfg.steps):
             if self.d.phases.bc_seeding:
 
@@ -435,6 +436,7 @@ class Trainer:
         cfg = self.cfg
         self.print("phase 3: interactive learning")
         last_ckpt = self.progress.step
+        bar.set_postfix(phase="interact", success=f"{self.progress.last_success:.2f}")
         while self.progress.step < cfg.steps:
             start_step = self.progress.step
 

@@ -1,0 +1,49 @@
+"""Smoke test of every benchmark script at tiny sizes: it runs, prints its table and writes its
+JSON. (The benchmarks themselves are measurements and never run in the test suite.)"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+BENCH = Path(__file__).resolve().parents[1] / "benchmarks"
+TINY_TRAIN = ["task=mw-reach", "steps=150", "seed_steps=100", "pretrain_updates=5", "demos=1",
+              "bc_updates=5", "batch_size=16", "samples=16", "elites=4", "iterations=1",
+              "mlp_dim=32", "enc_dim=16", "latent_dim=8", "eval_every=100", "eval_episodes=1",
+              "checkpoint_every=100"]  # fmt: skip
+
+AGENT_ARGS = ["--sizes", "0", "--repeats", "1", "--batch", "16", "--precision", "fp32"]
+
+
+@pytest.mark.parametrize(
+    ("script", "args", "table"),
+    [
+        ("env_fps.py", ["--tasks", "mw-reach", "--frames", "2", "--steps", "10"], "| task |"),
+        ("demo_collection.py", ["--tasks", "mw-reach", "--sizes", "32", "--n", "1"], "mw-reach"),
+        ("agent_speed.py", AGENT_ARGS, "| state |"),
+        ("replay_memory.py", ["--steps", "1000", "--sizes", "32", "--repeats", "2"], "| 32 |"),
+        ("train_loop.py", TINY_TRAIN, "| part | seconds | share |"),
+    ],
+)
+def test_benchmark_runs_at_tiny_size(script, args, table, tmp_path):
+    out = tmp_path / "result.json"
+    extra = {
+        "env_fps.py": ["--out", str(out)],
+        "demo_collection.py": ["--out", str(tmp_path / "demos"), "--json", str(out)],
+        "agent_speed.py": ["--out", str(out)],
+        "replay_memory.py": ["--out", str(out), "--dir", str(tmp_path)],
+        "train_loop.py": [],
+    }[script]
+    env = {**os.environ, "MODEM_CACHE": str(tmp_path / "cache")}
+    proc = subprocess.run([sys.executable, str(BENCH / script), *args, *extra], cwd=tmp_path,
+                          env=env, capture_output=True, text=True, timeout=300)  # fmt: skip
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert table in proc.stdout
+    if script == "train_loop.py":
+        out = tmp_path / "runs" / "benchmarks" / "train_loop.json"
+    assert json.loads(out.read_text())
