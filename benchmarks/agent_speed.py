@@ -1,6 +1,6 @@
 """Agent speed: world-model update, BC iteration and planning time, paper-size networks.
 
-    python benchmarks/agent_speed.py                    # state, 64 and 224 px, batch 256
+    python benchmarks/agent_speed.py                    # state, 64, 84 and 224 px, batch 256
     python benchmarks/agent_speed.py --sizes 0 64 --repeats 5 --device cpu
 
 Per input size: median milliseconds (after one warm-up) of (a) sampling a batch of 256
@@ -31,11 +31,17 @@ T, A = 100, 4
 
 
 def timed(fn, repeats: int) -> float:
+    def sync() -> None:  # GPU work is asynchronous: time it to completion
+        if torch.cuda.is_available():
+            torch.cuda.synchronize()
+
     fn()  # warm-up
     times = []
     for _ in range(repeats):
+        sync()
         start = time.perf_counter()
         fn()
+        sync()
         times.append(time.perf_counter() - start)
     return 1000 * statistics.median(times)
 
@@ -84,7 +90,7 @@ def bench_size(
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--sizes", nargs="+", type=int, default=[0, 64, 224])
+    parser.add_argument("--sizes", nargs="+", type=int, default=[0, 64, 84, 224])
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--batch", type=int, default=256)
     parser.add_argument("--device", default="cpu")

@@ -21,9 +21,11 @@ import numpy as np
 
 from modem.errors import ModemUserError
 
-# config keys that tell methods apart when runs of one algo differ in them
-LABEL_KEYS = ("bc_pretrain", "bc_seeding", "oversample", "oversample_schedule", "augment",
-              "demos", "seed_steps", "obs", "image_size", "preset", "demo_source")  # fmt: skip
+# config keys that never tell methods apart (every other key that varies between runs of one
+# algo on one task becomes part of the method's name)
+NOT_A_METHOD = ("task", "algo", "seed", "run_dir", "resume", "threads", "device", "tensorboard",
+                "wandb", "checkpoint_every", "video", "data_dir", "demo_dir", "eval_every",
+                "eval_episodes")  # fmt: skip
 BOOTSTRAP_SAMPLES = 2000
 
 
@@ -98,8 +100,9 @@ def find_runs(paths: list[str | Path]) -> list[Run]:
 
 
 # settings that change the BC policy: runs that share them (and the task and seed) share it
-BC_KEYS = ("demos", "demo_source", "obs", "image_size", "preset", "batch_size", "mlp_dim",
-           "bc_updates")  # fmt: skip
+BC_KEYS = ("demos", "demo_source", "obs", "image_size", "frame_stack", "action_repeat",
+           "render_quality", "preset", "bc_updates", "batch_size", "mlp_dim", "enc_dim",
+           "latent_dim", "num_channels", "lr", "precision", "augment")  # fmt: skip
 
 
 def with_bc_policy(runs: list[Run]) -> list[Run]:
@@ -122,9 +125,10 @@ def method_labels(runs: list[Run]) -> list[str]:
     labels = []
     for run in runs:
         peers = [r for r in runs if r.algo == run.algo and r.task == run.task]
+        keys = sorted({k for r in peers for k in r.config} - set(NOT_A_METHOD))
         extra = [
             f"{k}={run.config.get(k)}"
-            for k in LABEL_KEYS
+            for k in keys
             if len({str(r.config.get(k)) for r in peers}) > 1
         ]
         labels.append(" ".join([run.algo, *extra]))
