@@ -3,10 +3,13 @@ a real two-run sweep with the joblib launcher (threads split), its layout, and c
 
 from __future__ import annotations
 
+import os
+import subprocess
+import sys
+
 import pytest
 from omegaconf import OmegaConf
 
-from modem.cli import main
 from modem.errors import ModemUserError
 from modem.sweep import expand, run_sweep
 
@@ -46,17 +49,26 @@ def test_bad_sweeps_fail_before_any_work(args, message, tmp_path):
     assert not any(tmp_path.iterdir())
 
 
-def test_a_local_sweep_runs_in_parallel_and_continues(tmp_path, capfd, monkeypatch):
-    monkeypatch.chdir(tmp_path)  # a folder named like a setting must not confuse Hydra
-    (tmp_path / "demos").mkdir()
+def sweep_cli(args: list[str], cwd) -> subprocess.CompletedProcess:
+    """``modem sweep`` in its own process, as a user runs it (Hydra reconfigures logging in
+    the process it runs in, which would close handlers other tests left behind)."""
+    return subprocess.run([sys.executable, "-m", "modem.cli", "sweep", *args], cwd=cwd,
+                          capture_output=True, text=True, timeout=600)  # fmt: skip
+
+
+def test_a_local_sweep_runs_in_parallel_and_continues(tmp_path):
+    (tmp_path / "demos").mkdir()  # a folder named like a setting must not confuse Hydra
     args = [*TINY, "algo=modem,tdmpc", "jobs=2", "name=s", f"root={tmp_path / 'sweeps'}"]
-    root = run_sweep(args)
+    first = sweep_cli(args, tmp_path)
+    assert first.returncode == 0, first.stderr[-3000:]
+    root = tmp_path / "sweeps" / "s"
     runs = sorted(p.name for p in root.iterdir() if (p / "config.yaml").is_file())
-    assert len(runs) == 2 and all(name.startswith("algo=") for name in runs)
+    assert runs == ["algo=modem", "algo=tdmpc"]  # named by the swept setting only
     for name in runs:
         cfg = OmegaConf.load(root / name / "config.yaml")
-        assert cfg.threads == 1 and cfg.run_dir == str(root / name)  # 2 cores / 2 jobs
+        assert cfg.threads == max(1, (os.cpu_count() or 1) // 2)  # cores split over 2 jobs
+        assert cfg.run_dir == str(root / name)
         assert (root / name / "eval.csv").is_file() and (root / name / "checkpoint.pt").is_file()
-    capfd.readouterr()
-    assert main(["sweep", *args]) == 0  # the same sweep again: everything is already done
-    assert capfd.readouterr().out.count("already complete") == 2
+    again = sweep_cli(args, tmp_path)  # the same sweep again: everything is already done
+    assert again.returncode == 0, again.stderr[-3000:]
+    assert (again.stdout + again.stderr).count("already complete") == 2
