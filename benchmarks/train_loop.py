@@ -76,11 +76,8 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         trainer = Trainer(cfg, Path(tmp) / "run")
         t = trainer
-        for env_name in ("env", "eval_env"):
-            env = getattr(t, env_name)
-            if env_name == "env":
-                wrap(env, "step", "env step (simulation)")
-                wrap(env, "reset", "env step (simulation)")
+        wrap(t.env, "step", "env step (simulation)")
+        wrap(t.env, "reset", "env step (simulation)")
         wrap(t.agent, "act", "acting (plan / policy)")
         wrap(t.agent, "update", "model + policy updates")
         wrap(t.agent, "bc_update", "BC updates")

@@ -37,7 +37,8 @@ def test_finds_the_optimum_of_a_known_reward():
     planner = MPPIPlanner(QuadraticModel(), 3, cfg, generator=torch.Generator().manual_seed(0))
     action = planner.plan(torch.zeros(4), step=10_000, first=True, eval_mode=True)
     # the refitted mean converges to the optimum; the action is one elite drawn by score
-    assert torch.allclose(planner._prev_mean, TARGET.expand(5, 3), atol=0.05), planner._prev_mean
+    prev = planner._prev_mean  # (H, N=1, A)
+    assert torch.allclose(prev, TARGET.expand(5, 1, 3), atol=0.05), prev
     assert torch.allclose(action, TARGET, atol=0.2), action
 
 
@@ -72,12 +73,12 @@ def test_schedules():
 def test_warm_start_shifts_the_previous_mean():
     cfg = PlannerConfig(iterations=1, horizon_warmup=1, momentum=1.0)  # mean stays at the init
     planner = MPPIPlanner(QuadraticModel(), 3, cfg, torch.Generator().manual_seed(0))
-    planner._prev_mean = torch.arange(15, dtype=torch.float32).view(5, 3)
+    planner._prev_mean = torch.arange(15, dtype=torch.float32).view(5, 1, 3)
     planner.plan(torch.zeros(4), step=30_000, first=False, eval_mode=True)
     expected = torch.cat([torch.arange(3, 15, dtype=torch.float32).view(4, 3), torch.zeros(1, 3)])
-    torch.testing.assert_close(planner._prev_mean, expected)
+    torch.testing.assert_close(planner._prev_mean, expected[:, None])
     planner.plan(torch.zeros(4), step=30_000, first=True, eval_mode=True)  # new episode: reset
-    torch.testing.assert_close(planner._prev_mean, torch.zeros(5, 3))
+    torch.testing.assert_close(planner._prev_mean, torch.zeros(5, 1, 3))
 
 
 def test_runs_on_the_real_world_model():
@@ -86,3 +87,24 @@ def test_runs_on_the_real_world_model():
     z = model.encode(None, torch.randn(1, 8))
     action = planner.plan(z, step=30_000, first=True, eval_mode=False)
     assert action.shape == (4,) and action.abs().max() <= 1
+
+
+class PerStateTarget(QuadraticModel):
+    """The optimum depends on the latent: reward -||a - z[:3]||^2."""
+
+    def next(self, z, a):
+        return z, -((a - z[:, :3]) ** 2).sum(-1, keepdim=True)
+
+
+def test_batched_planning_solves_each_state_and_matches_single_planning():
+    cfg = PlannerConfig(iterations=6, horizon_warmup=1, policy_fraction=0.0)
+    targets = torch.tensor([[0.6, -0.3, 0.1, 0.0], [-0.5, 0.4, 0.2, 0.0]])
+    planner = MPPIPlanner(PerStateTarget(), 3, cfg, torch.Generator().manual_seed(0))
+    actions = planner.plan_batch(targets, step=10_000, first=True, eval_mode=True)
+    assert actions.shape == (2, 3) and planner._prev_mean.shape == (5, 2, 3)
+    assert torch.allclose(planner._prev_mean, targets[None, :, :3].expand(5, 2, 3), atol=0.05)
+    # warm start per state; a different number of states starts from scratch
+    again = planner.plan_batch(targets, step=10_000, first=False, eval_mode=True)
+    assert torch.allclose(again, targets[:, :3], atol=0.2)
+    single = planner.plan(targets[1], step=10_000, first=False, eval_mode=True)
+    assert single.shape == (3,) and planner._prev_mean.shape == (5, 1, 3)

@@ -9,6 +9,7 @@ import signal
 import subprocess
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import pytest
@@ -204,3 +205,21 @@ def test_confidence_intervals():
     assert summarize("success", [0.0] * 10)["success_ci_low"] == pytest.approx(0.0, abs=1e-12)
     r = summarize("return", [1.0, 3.0])
     assert r["return"] == 2.0 and r["return_ci_low"] < 2.0 < r["return_ci_high"]
+
+
+def test_side_by_side_evaluation_equals_one_episode_at_a_time(tmp_path):
+    """The BC policy is deterministic: batched evaluation over parallel envs must give exactly
+    the episodes of sequential evaluation (same seeds, same order)."""
+    from modem.trainer import eval_episodes, make_eval_envs
+
+    cfg = TrainConfig(**{**TINY, "eval_episodes": 5}, algo="bc", run_dir=str(tmp_path / "r"))
+    trainer = Trainer(cfg, tmp_path / "r")
+    trainer.phase_1_pretrain_policy()
+    results = {}
+    for parallel in (1, 3):
+        envs = make_eval_envs(replace(cfg, eval_parallel=parallel))
+        assert len(envs) == parallel
+        results[parallel] = eval_episodes(trainer.agent, envs, cfg, 0, 5, plan=False)[:2]
+    assert results[1] == results[3] and len(results[1][0]) == 5
+    planned = eval_episodes(trainer.agent, make_eval_envs(cfg), cfg, 0, 5, plan=True)
+    assert len(planned[0]) == 5 and all(s in (0.0, 1.0) for s in planned[0])

@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -73,6 +73,13 @@ def make_train_env(cfg: TrainConfig, seed: int) -> ModemEnv:
         seed=seed,
         render_quality=cfg.render_quality,
     )
+
+
+def make_eval_envs(cfg: TrainConfig) -> list[ModemEnv]:
+    """``eval_parallel`` evaluation envs (at most one per evaluation episode); every episode is
+    reset with its own seed, so their construction seed does not matter."""
+    count = max(1, min(cfg.eval_parallel, cfg.eval_episodes))
+    return [make_train_env(cfg, EVAL_SEED_BASE + cfg.seed) for _ in range(count)]
 
 
 def build_agent(cfg: TrainConfig, d: Derived, env: ModemEnv, device: torch.device) -> TDMPCAgent:
@@ -182,7 +189,7 @@ class Trainer:
             torch.set_num_threads(cfg.threads)
         self.device = pick_device(cfg.device)
         self.env = make_train_env(cfg, cfg.seed)
-        self.eval_env = make_train_env(cfg, EVAL_SEED_BASE + cfg.seed)
+        self.eval_envs = make_eval_envs(cfg)
         spec = self.env.task_spec
         self.d = derive(cfg, spec.suite, spec.episode_length)
         self.agent = build_agent(cfg, self.d, self.env, self.device)
@@ -311,7 +318,7 @@ class Trainer:
     def evaluate(self, step: int, phase: str, *, plan: bool = True) -> dict[str, float]:
         """``eval_episodes`` episodes planning without noise (``plan``) or with the policy."""
         successes, returns, frames = eval_episodes(
-            self.agent, self.eval_env, self.cfg, step, self.cfg.eval_episodes,
+            self.agent, self.eval_envs, self.cfg, step, self.cfg.eval_episodes,
             video=self.cfg.video, plan=plan,
         )  # fmt: skip
         if frames:
@@ -505,7 +512,7 @@ class Trainer:
 
 def eval_episodes(
     agent: TDMPCAgent,
-    env: ModemEnv,
+    envs: list[ModemEnv],
     cfg: TrainConfig,
     step: int,
     episodes: int,
@@ -513,22 +520,32 @@ def eval_episodes(
     *,
     plan: bool = True,
 ) -> tuple[list[float], list[float], list[np.ndarray]]:
-    """Evaluation episodes on fixed seeds, planning without noise (``plan``) or acting with
+    """Evaluation episodes on fixed seeds (episode j: ``EVAL_SEED_BASE + 1000 seed + j``),
+    ``len(envs)`` at a time side by side with batched planning without noise (``plan``) or
     the policy. Returns successes, returns, and the frames of the first episode when ``video``."""
-    successes, returns, frames = [], [], []
-    for j in range(episodes):
-        obs, _ = env.reset(seed=EVAL_SEED_BASE + cfg.seed * 1000 + j)
-        ret, info = 0.0, {"success": False}
-        for t in range(env.task_spec.episode_length):
-            action = agent.act(obs, step=step, first=t == 0, eval_mode=True, plan=plan)
-            obs, reward, _, truncated, info = env.step(action)
-            ret += reward
-            if video and j == 0 and env.task_spec.has_rgb:
-                frames.append(env.render())
-            if truncated:
+    successes: list[float] = []
+    returns: list[float] = []
+    frames: list[np.ndarray] = []
+    for first_episode in range(0, episodes, len(envs)):
+        group = envs[: min(len(envs), episodes - first_episode)]
+        obs = [env.reset(seed=EVAL_SEED_BASE + cfg.seed * 1000 + first_episode + k)[0]
+               for k, env in enumerate(group)]  # fmt: skip
+        ret, success, done = [0.0] * len(group), [False] * len(group), [False] * len(group)
+        for t in range(group[0].task_spec.episode_length):
+            actions = agent.act_batch(obs, step=step, first=t == 0, eval_mode=True, plan=plan)
+            for k, env in enumerate(group):
+                if done[k]:  # ended early (simulator instability): its last obs stands in
+                    continue
+                obs[k], reward, _, truncated, info = env.step(actions[k])
+                ret[k] += reward
+                success[k] = bool(info["success"])
+                done[k] = truncated
+                if video and first_episode == 0 and k == 0 and env.task_spec.has_rgb:
+                    frames.append(env.render())
+            if all(done):
                 break
-        successes.append(float(info["success"]))
-        returns.append(ret)
+        successes += [float(s) for s in success]
+        returns += ret
     return successes, returns, frames
 
 
@@ -673,13 +690,13 @@ def evaluate_checkpoint(path: Path, episodes: int, video: bool = False, log=_wri
     state = load_checkpoint(ckpt)
     if video and "rgb" not in cfg.obs:
         raise ModemUserError(f"video=true needs an image run; {run_dir} has obs={cfg.obs}")
-    env = make_train_env(cfg, EVAL_SEED_BASE + cfg.seed)
-    d = derive(cfg, env.task_spec.suite, env.task_spec.episode_length)
-    agent = build_agent(cfg, d, env, pick_device(cfg.device))
+    envs = make_eval_envs(replace(cfg, eval_episodes=episodes))
+    d = derive(cfg, envs[0].task_spec.suite, envs[0].task_spec.episode_length)
+    agent = build_agent(cfg, d, envs[0], pick_device(cfg.device))
     agent.model.load_state_dict(state["model"])
     step = int(state["progress"]["step"])
     successes, returns, frames = eval_episodes(
-        agent, env, cfg, step, episodes, video, plan=cfg.algo != "bc"
+        agent, envs, cfg, step, episodes, video, plan=cfg.algo != "bc"
     )
     result = {
         "step": step,

@@ -106,6 +106,30 @@ class TDMPCAgent:
             action = self.model.pi(z, policy_std)[0]
         return action.cpu().numpy().astype(np.float32)
 
+    @torch.no_grad()
+    def act_batch(
+        self,
+        observations: list[dict[str, np.ndarray]],
+        *,
+        step: int,
+        first: bool,
+        eval_mode: bool,
+        plan: bool = True,
+    ) -> np.ndarray:
+        """Actions (N, A) for N environments side by side: one encoder pass and one batched
+        planning call (each environment keeps its own samples, elites and warm start)."""
+        rgb = state = None
+        if "rgb" in observations[0]:
+            rgb = torch.from_numpy(np.stack([o["rgb"] for o in observations])).to(self.device)
+        if "state" in observations[0]:
+            state = torch.from_numpy(np.stack([o["state"] for o in observations])).to(self.device)
+        z = self.model.encode(rgb, state)
+        if plan:
+            actions = self.planner.plan_batch(z, step=step, first=first, eval_mode=eval_mode)
+        else:
+            actions = self.model.pi(z)
+        return actions.cpu().numpy().astype(np.float32)
+
     # -- learning ----------------------------------------------------------------------------
     def augment(self, batch: Batch, steps: int | None = None) -> Batch:
         """Image shift on the first ``steps`` (default all) observations (training only)."""

@@ -79,51 +79,64 @@ class MPPIPlanner:
 
     @torch.no_grad()
     def plan(self, z: torch.Tensor, *, step: int, first: bool, eval_mode: bool) -> torch.Tensor:
-        """Plan from one latent state ``z`` (1, Z) or (Z,)."""
+        """Plan from one latent state ``z`` (1, Z) or (Z,): the action (A,)."""
+        return self.plan_batch(z.reshape(1, -1), step=step, first=first, eval_mode=eval_mode)[0]
+
+    @torch.no_grad()
+    def plan_batch(
+        self, z: torch.Tensor, *, step: int, first: bool, eval_mode: bool
+    ) -> torch.Tensor:
+        """Plan from N latent states ``z`` (N, Z) at once, each with its own samples, elites and
+        warm start (N environments side by side): actions (N, A). For N = 1 it draws the same
+        random numbers as planning one state."""
         cfg = self.cfg
-        z = z.reshape(1, -1)
-        dev = z.device
+        n, dev, a_dim = z.shape[0], z.device, self.action_dim
         horizon = cfg.horizon_at(step)
         num_pi = int(cfg.policy_fraction * cfg.samples)
+        per_state = cfg.samples + num_pi
         pi_actions = None
         if num_pi > 0:
-            pi_actions = torch.empty(horizon, num_pi, self.action_dim, device=dev)
-            zp = z.repeat(num_pi, 1)
+            pi_actions = torch.empty(horizon, n, num_pi, a_dim, device=dev)
+            zp = z.repeat_interleave(num_pi, dim=0)
             for t in range(horizon):
-                pi_actions[t] = self.model.pi(zp, cfg.policy_std)
-                zp, _ = self.model.next(zp, pi_actions[t])
+                action_t = self.model.pi(zp, cfg.policy_std)
+                pi_actions[t] = action_t.view(n, num_pi, a_dim)
+                zp, _ = self.model.next(zp, action_t)
 
-        z_all = z.repeat(cfg.samples + num_pi, 1)
-        mean = torch.zeros(horizon, self.action_dim, device=dev)
-        std = torch.full((horizon, self.action_dim), cfg.max_std, device=dev)
-        if not first and self._prev_mean is not None and self._prev_mean.shape[0] > 1:
-            n = min(horizon - 1, self._prev_mean.shape[0] - 1)
-            mean[:n] = self._prev_mean[1 : n + 1]
+        z_all = z.repeat_interleave(per_state, dim=0)  # (N * per_state, Z)
+        mean = torch.zeros(horizon, n, a_dim, device=dev)
+        std = torch.full((horizon, n, a_dim), cfg.max_std, device=dev)
+        prev = self._prev_mean
+        if not first and prev is not None and prev.shape[0] > 1 and prev.shape[1] == n:
+            k = min(horizon - 1, prev.shape[0] - 1)
+            mean[:k] = prev[1 : k + 1]
         min_std = cfg.min_std_at(step)
         for _ in range(cfg.iterations):
-            noise = self._randn(horizon, cfg.samples, self.action_dim, device=dev)
-            actions = (mean[:, None] + std[:, None] * noise).clamp(-1, 1)
+            noise = self._randn(horizon, n, cfg.samples, a_dim, device=dev)
+            actions = (mean[:, :, None] + std[:, :, None] * noise).clamp(-1, 1)
             if pi_actions is not None:
-                actions = torch.cat([actions, pi_actions], dim=1)
-            value = self.value(z_all, actions, horizon).nan_to_num_(0.0)
-            elite_idx = torch.topk(value.squeeze(1), cfg.elites, dim=0).indices
-            elite_value, elite_actions = value[elite_idx], actions[:, elite_idx]
-            score = torch.exp(cfg.temperature * (elite_value - elite_value.max()))
-            score = score / score.sum()
-            new_mean = (score[None] * elite_actions).sum(dim=1) / (score.sum() + 1e-9)
-            new_std = torch.sqrt(
-                (score[None] * (elite_actions - new_mean[:, None]) ** 2).sum(dim=1)
-                / (score.sum() + 1e-9)
-            ).clamp(min_std, cfg.max_std)
+                actions = torch.cat([actions, pi_actions], dim=2)  # (H, N, per_state, A)
+            flat = actions.reshape(horizon, n * per_state, a_dim)
+            value = self.value(z_all, flat, horizon).nan_to_num_(0.0).view(n, per_state)
+            elite_value, elite_idx = torch.topk(value, cfg.elites, dim=1)  # (N, E)
+            index = elite_idx[None, :, :, None].expand(horizon, n, cfg.elites, a_dim)
+            elite_actions = actions.gather(2, index)  # (H, N, E, A)
+            score = torch.exp(cfg.temperature * (elite_value - elite_value.max(1, True).values))
+            score = score / score.sum(1, keepdim=True)
+            weight = score[None, :, :, None]
+            total = score.sum(1)[None, :, None] + 1e-9
+            new_mean = (weight * elite_actions).sum(dim=2) / total
+            spread = (weight * (elite_actions - new_mean[:, :, None]) ** 2).sum(dim=2) / total
+            new_std = torch.sqrt(spread).clamp(min_std, cfg.max_std)
             mean = cfg.momentum * mean + (1 - cfg.momentum) * new_mean
             std = new_std
 
-        # one elite, drawn by score; its first action (plus noise in training)
-        choice = torch.multinomial(score.squeeze(1), 1, generator=self._gen_for(dev)).item()
+        # per state: one elite, drawn by score; its first action (plus noise in training)
+        choice = torch.multinomial(score, 1, generator=self._gen_for(dev))[:, 0]  # (N,)
         self._prev_mean = mean
-        action = elite_actions[0, choice]
+        action = elite_actions[0, torch.arange(n, device=dev), choice]  # (N, A)
         if not eval_mode:
-            action = action + std[0] * self._randn(self.action_dim, device=dev)
+            action = action + std[0] * self._randn(n, a_dim, device=dev)
         return action.clamp(-1, 1)
 
     def _gen_for(self, device: torch.device) -> torch.Generator | None:

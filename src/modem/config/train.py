@@ -69,6 +69,7 @@ class TrainConfig:
     # evaluation and logging
     eval_every: int = 1000  # interaction steps
     eval_episodes: int = 30
+    eval_parallel: int = 10  # evaluation episodes run side by side (batched planning)
     video: bool = False  # a GIF of the first episode of each evaluation (image runs)
     checkpoint_every: int = 5000  # interaction steps (rounded to episode ends)
     run_dir: str | None = None  # null = runs/<task>/<algo>/<seed>-<time>
@@ -123,8 +124,8 @@ def check(cfg: TrainConfig) -> None:
     allowed("device", DEVICES)
     allowed("precision", ("fp32", "bf16"))
     positive = ("steps", "batch_size", "horizon", "samples", "elites", "eval_every",
-                "eval_episodes", "checkpoint_every", "mlp_dim", "enc_dim", "num_channels",
-                "frame_stack", "action_repeat", "image_size")  # fmt: skip
+                "eval_episodes", "eval_parallel", "checkpoint_every", "mlp_dim", "enc_dim",
+                "num_channels", "frame_stack", "action_repeat", "image_size")  # fmt: skip
     for key in positive:
         if getattr(cfg, key) < 1:
             raise ModemUserError(f"{key}={getattr(cfg, key)} is not allowed; it must be >= 1")
