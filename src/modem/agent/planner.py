@@ -87,8 +87,7 @@ class MPPIPlanner:
         self, z: torch.Tensor, *, step: int, first: bool, eval_mode: bool
     ) -> torch.Tensor:
         """Plan from N latent states ``z`` (N, Z) at once, each with its own samples, elites and
-        warm start (N environments side by side): actions (N, A). For N = 1 it draws the same
-        random numbers as planning one state."""
+        warm start (N environments side by side): actions (N, A). N = 1 is TD-MPC's planner."""
         cfg = self.cfg
         n, dev, a_dim = z.shape[0], z.device, self.action_dim
         horizon = cfg.horizon_at(step)
