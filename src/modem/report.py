@@ -27,6 +27,7 @@ NOT_A_METHOD = ("task", "algo", "seed", "run_dir", "resume", "threads", "device"
                 "wandb", "checkpoint_every", "video", "data_dir", "demo_dir", "eval_every",
                 "eval_episodes")  # fmt: skip
 BOOTSTRAP_SAMPLES = 2000
+LEVEL_STYLES = (("dimgrey", "--"), ("darkgrey", ":"), ("black", "-."))  # constant levels
 
 
 @dataclass(frozen=True)
@@ -242,11 +243,14 @@ def plot_curves(runs: list[Run], out_dir: Path, seed: int = 0) -> list[Path]:
         fig, ax = plt.subplots(figsize=(6, 4))
         members = [(r, lab) for r, lab in zip(runs, labels, strict=True) if r.task == task]
         metric = members[0][0].metric
+        levels = 0
         for label in sorted({lab for _, lab in members}):
             group = [r for r, lab in members if lab == label]
-            if group[0].constant:  # the BC policy: a dashed level
+            if group[0].constant:  # the BC policy: a dashed level (one style per variant)
                 level = float(np.mean([r.values[0] for r in group]))
-                ax.axhline(level, color="grey", linestyle="--",
+                style = LEVEL_STYLES[levels % len(LEVEL_STYLES)]
+                levels += 1
+                ax.axhline(level, color=style[0], linestyle=style[1],
                            label=f"{label} after phase 1 (n={len(group)})")  # fmt: skip
                 continue
             steps = np.unique(np.concatenate([r.steps for r in group]))
