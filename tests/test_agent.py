@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import torch
 
+from batches import random_batch
 from modem.agent.agent import AgentConfig, TDMPCAgent
-from modem.agent.losses import Batch
 from modem.agent.planner import PlannerConfig
 from modem.agent.world_model import ModelSizes
 
@@ -26,17 +26,9 @@ def agent(images: bool) -> TDMPCAgent:
     )
 
 
-def batch(images: bool, h=3, b=32) -> Batch:
-    g = torch.Generator().manual_seed(0)
-    return Batch(
-        rgb=torch.randint(0, 256, (h + 1, b, 6, 32, 32), dtype=torch.uint8, generator=g)
-        if images
-        else None,
-        state=torch.randn(h + 1, b, 3, generator=g),
-        action=torch.rand(h, b, 2, generator=g) * 2 - 1,
-        reward=torch.randn(h, b, generator=g).clamp(-1, 1),
-        weight=torch.ones(b),
-    )
+def batch(images: bool, h=3, b=32):
+    fixed = random_batch(h, b, images=images, seed=0)
+    return fixed._replace(reward=fixed.reward.clamp(-1, 1))
 
 
 def test_updates_reduce_the_loss_on_a_fixed_batch():

@@ -7,7 +7,8 @@ import copy
 import pytest
 import torch
 
-from modem.agent.losses import Batch, LossWeights, bc_loss, ema_update, policy_loss, tdmpc_loss
+from batches import random_batch
+from modem.agent.losses import LossWeights, bc_loss, ema_update, policy_loss, tdmpc_loss
 from modem.agent.world_model import ModelSizes, WorldModel
 
 SIZES = ModelSizes(latent_dim=8, mlp_dim=32, enc_dim=16, num_channels=4)
@@ -24,24 +25,11 @@ def make_model(images=False):
     )
 
 
-def make_batch(h=3, b=5, images=False, weight=None):
-    g = torch.Generator().manual_seed(1)
-    return Batch(
-        rgb=torch.randint(0, 256, (h + 1, b, 6, 32, 32), dtype=torch.uint8, generator=g)
-        if images
-        else None,
-        state=torch.randn(h + 1, b, 3, generator=g),
-        action=torch.rand(h, b, 2, generator=g) * 2 - 1,
-        reward=torch.randn(h, b, generator=g),
-        weight=torch.ones(b) if weight is None else weight,
-    )
-
-
 @pytest.mark.parametrize("images", [False, True])
 def test_tdmpc_loss_shapes_and_gradients(images):
     model = make_model(images)
     target = copy.deepcopy(model)
-    loss, prio, latents, logs = tdmpc_loss(model, target, make_batch(images=images))
+    loss, prio, latents, logs = tdmpc_loss(model, target, random_batch(images=images))
     assert loss.ndim == 0 and prio.shape == (5,) and len(latents) == 4
     assert torch.all(prio >= 0) and not prio.requires_grad
     loss.backward()
@@ -54,7 +42,7 @@ def test_value_and_reward_terms_by_hand():
     # fresh model: R and Q output 0, so reward loss = sum_t rho^t r_t^2 and the TD target is
     # r_t + gamma * 0; value loss = sum_t rho^t * 2 * r_t^2
     model = make_model()
-    batch = make_batch(h=2, b=4)
+    batch = random_batch(h=2, b=4)
     _, prio, _, logs = tdmpc_loss(model, copy.deepcopy(model), batch)
     r = batch.reward
     expected_reward = (r[0] ** 2 + 0.5 * r[1] ** 2).mean()
@@ -66,27 +54,27 @@ def test_value_and_reward_terms_by_hand():
 def test_importance_weights_scale_the_loss():
     model = make_model()
     target = copy.deepcopy(model)
-    ones = tdmpc_loss(model, target, make_batch())[0]
-    double = tdmpc_loss(model, target, make_batch(weight=torch.full((5,), 2.0)))[0]
+    ones = tdmpc_loss(model, target, random_batch())[0]
+    double = tdmpc_loss(model, target, random_batch(weight=torch.full((5,), 2.0)))[0]
     assert float(double) == pytest.approx(2 * float(ones), rel=1e-5)
 
 
 def test_gradient_is_divided_by_the_horizon(monkeypatch):
     model = make_model()
     target = copy.deepcopy(model)
-    loss, *_ = tdmpc_loss(model, target, make_batch(h=3))
+    loss, *_ = tdmpc_loss(model, target, random_batch(h=3))
     loss.backward()
     scaled = model.dynamics[0].weight.grad.clone()
     model.zero_grad()
     monkeypatch.setattr(torch.Tensor, "register_hook", lambda self, hook: None)
-    loss, *_ = tdmpc_loss(model, target, make_batch(h=3))
+    loss, *_ = tdmpc_loss(model, target, random_batch(h=3))
     loss.backward()
     torch.testing.assert_close(scaled, model.dynamics[0].weight.grad / 3)
 
 
 def test_losses_are_clamped():
     model = make_model()
-    batch = make_batch()._replace(reward=torch.full((3, 5), 1e4))
+    batch = random_batch()._replace(reward=torch.full((3, 5), 1e4))
     _, prio, _, logs = tdmpc_loss(model, copy.deepcopy(model), batch, LossWeights())
     assert float(prio.max()) <= 1e4
     assert logs["total_loss"] <= 2 * 1e4 + 0.5 * 1e4 + 0.1 * 1e4
@@ -104,7 +92,7 @@ def test_policy_loss_only_trains_the_policy():
 
 def test_bc_loss_is_mse_to_demo_actions_and_decreases():
     model = make_model()
-    batch = make_batch(h=4, b=16)
+    batch = random_batch(h=4, b=16)
     opt = torch.optim.Adam([*model.encoder.parameters(), *model.policy.parameters()], lr=1e-2)
     first = None
     for _ in range(300):
