@@ -216,7 +216,6 @@ class Trainer:
         )
         self._start = time.perf_counter()
         self._steps_at_start = 0
-        self.bc_eval: dict[str, float] = {}
         self.last_eval: dict[str, float] = {}
 
     # -- schedules -------------------------------------------------------------------------
@@ -400,7 +399,7 @@ class Trainer:
             if self.cfg.copy_target_after_bc:
                 self.agent.copy_target()  # fixes the reference's random target encoder
             # the BC policy alone (no planning): the level the later phases must beat
-            self.bc_eval = self.evaluate(0, "bc", plan=False)
+            self.evaluate(0, "bc", plan=False)
         self.progress.phase = "bc"
         self.checkpoint()
 
@@ -495,7 +494,7 @@ class Trainer:
             self.phase_1_pretrain_policy()
         if cfg.algo == "bc":  # the BC policy's evaluation at the end of phase 1 is the result
             self.runlog.close()
-            return self.bc_eval
+            return self.last_eval
         with tqdm(
             total=cfg.steps, initial=self.progress.step, unit="step", dynamic_ncols=True
         ) as bar:
