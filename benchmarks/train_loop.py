@@ -56,19 +56,14 @@ def wrap(obj, attr: str, name: str) -> None:
 
 
 def main() -> None:
-    from omegaconf import OmegaConf
-
-    from modem.config import compose
-    from modem.config.train import TrainConfig, apply_preset, check
+    from modem.config.train import resolve
     from modem.envs.rendering import FrameRenderer
     from modem.runlog import RunLog
     from modem.trainer import Trainer
 
     args = sys.argv[1:]
     user = ["preset=quick", "tensorboard=false", *args]
-    cfg = TrainConfig(**OmegaConf.to_container(compose("train", user), resolve=True))
-    cfg = apply_preset(cfg, {a.partition("=")[0] for a in user})
-    check(cfg)
+    cfg = resolve(user)
     wrap(FrameRenderer, "render", "render")
     wrap(RunLog, "log", "logging + checkpoints")
     phase_time: dict[str, float] = {}

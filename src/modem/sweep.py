@@ -55,16 +55,11 @@ def _is_swept(key: str, combinations: list[list[str]]) -> bool:
 
 def check_all(combinations: list[list[str]]) -> None:
     """Compose and check every run's config; raise on the first bad one, naming it."""
-    from omegaconf import OmegaConf
-
-    from modem.config import compose
-    from modem.config.train import TrainConfig, apply_preset, check
+    from modem.config.train import resolve
 
     for combo in combinations:
         try:
-            values = OmegaConf.to_container(compose("train", combo), resolve=True)
-            cfg = apply_preset(TrainConfig(**values), {c.partition("=")[0] for c in combo})
-            check(cfg)
+            resolve(combo)
         except ModemUserError as exc:
             raise ModemUserError(f"in the sweep run {' '.join(combo)}: {exc}") from None
 

@@ -111,6 +111,19 @@ def apply_preset(cfg: TrainConfig, overrides: set[str]) -> TrainConfig:
     return replace(cfg, **values)
 
 
+def resolve(overrides: list[str]) -> TrainConfig:
+    """``modem train`` settings (``key=value``) -> the config a run would use: composed, the
+    preset applied under the settings given, checked (ModemUserError on a bad value)."""
+    from omegaconf import OmegaConf
+
+    from modem.config import compose
+
+    cfg = TrainConfig(**OmegaConf.to_container(compose("train", overrides), resolve=True))
+    cfg = apply_preset(cfg, {o.partition("=")[0] for o in overrides})
+    check(cfg)
+    return cfg
+
+
 def check(cfg: TrainConfig) -> None:
     """Raise ModemUserError for values that cannot work, before any work starts."""
 
