@@ -540,7 +540,7 @@ def eval_episodes(
                 success[k] = bool(info["success"])
                 done[k] = truncated
                 if video and first_episode == 0 and k == 0 and env.task_spec.has_rgb:
-                    frames.append(env.render())
+                    frames.append(obs[k]["rgb"][-3:].transpose(1, 2, 0))  # the frame just rendered
             if all(done):
                 break
         successes += [float(s) for s in success]
