@@ -121,8 +121,8 @@ def with_bc_policy(runs: list[Run]) -> list[Run]:
 
 
 def method_labels(runs: list[Run]) -> list[str]:
-    """``algo``, plus ``key=value`` for each LABEL_KEYS setting that varies among runs of
-    that algo on one task (so ablations of one algo get distinct names)."""
+    """``algo``, plus ``key=value`` for each setting (outside NOT_A_METHOD) that varies among
+    runs of that algo on one task (so ablations of one algo get distinct names)."""
     labels = []
     for run in runs:
         peers = [r for r in runs if r.algo == run.algo and r.task == run.task]

@@ -592,6 +592,12 @@ def _read_config(run_dir: Path) -> TrainConfig:
     return from_dict(OmegaConf.to_container(OmegaConf.load(path), resolve=True))
 
 
+def _finish(run_dir: Path, log) -> Path:
+    png = plot_eval(run_dir)
+    log(f"done: {run_dir}" + (f"; eval curve {png}" if png else ""))
+    return run_dir
+
+
 def train(cfg: TrainConfig, user_keys: frozenset[str] = frozenset(), log=_write) -> Path:
     """Run (or, with ``cfg.resume``, continue) a training run; returns its run directory."""
     from modem.config.train import apply_preset, check
@@ -610,9 +616,7 @@ def train(cfg: TrainConfig, user_keys: frozenset[str] = frozenset(), log=_write)
     _save_config(cfg, run_dir)
     trainer = Trainer(cfg, run_dir, log)
     trainer.run()
-    png = plot_eval(run_dir)
-    log(f"done: {run_dir}" + (f"; eval curve {png}" if png else ""))
-    return run_dir
+    return _finish(run_dir, log)
 
 
 def resume_run(run_dir: Path, log=_write) -> Path:
@@ -636,9 +640,7 @@ def resume_run(run_dir: Path, log=_write) -> Path:
         f"{max(0, reached - step)} steps logged after the checkpoint are redone"
     )
     trainer.run()
-    png = plot_eval(run_dir)
-    log(f"done: {run_dir}" + (f"; eval curve {png}" if png else ""))
-    return run_dir
+    return _finish(run_dir, log)
 
 
 def plot_eval(run_dir: Path) -> Path | None:
