@@ -148,7 +148,7 @@ def test_existing_run_dir_is_not_overwritten(tmp_path):
 def test_non_finite_loss_stops_with_a_message_and_saves(tmp_path, monkeypatch):
     from modem.agent.agent import TDMPCAgent
 
-    def broken(self, batch):
+    def broken(self, batch, **_):
         return torch.zeros(batch.weight.shape[0]).numpy(), {"value_loss": float("nan")}
 
     monkeypatch.setattr(TDMPCAgent, "update", broken)

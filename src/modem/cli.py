@@ -1,4 +1,5 @@
-"""The ``modem`` command: ``train``, ``eval``, ``envs``, ``demos`` (see ``modem --help``).
+"""The ``modem`` command: ``train``, ``eval``, ``diagnose``, ``sweep``, ``report``, ``envs``,
+``demos`` (see ``modem --help``).
 
 User mistakes (unknown task, bad value, missing package) print one message and exit with
 status 2, without a traceback.
@@ -20,8 +21,12 @@ commands:
                            resume=RUN_DIR continues
                            e.g. task=mw-assembly seed=1 demos=5 steps=100000 image_size=224
                                 preset=quick (CPU-sized) | paper (default), obs=state, device=auto
-  eval checkpoint=PATH [episodes=30] [video=true]
-                           evaluate a run's checkpoint: success and return with 95% CIs
+  eval checkpoint=PATH [episodes=30] [video=true] [plan=false]
+                           evaluate a run's checkpoint: success and return with 95% CIs;
+                           plan=false: the policy alone, without planning
+  diagnose checkpoint=PATH [states=512] [episodes=2]
+                           a MoDem / TD-MPC checkpoint on its demos: BC error, latent drift
+                           since phase 1, planner statistics, Q of demo vs planned actions
   sweep k=a,b [k=v ..] [jobs=N] [name=NAME] [launcher=local|sequential|slurm]
                            one train run per combination (Hydra multirun) in runs/sweeps/NAME;
                            the same command again continues the sweep
@@ -83,8 +88,23 @@ def cmd_eval(args: list[str]) -> int:
 
     cfg = compose("eval", args)
     if not cfg.checkpoint:
-        raise ModemUserError("usage: modem eval checkpoint=RUN_DIR_OR_FILE [episodes=30]")
-    evaluate_checkpoint(Path(cfg.checkpoint), cfg.episodes, cfg.video)
+        raise ModemUserError(
+            "usage: modem eval checkpoint=RUN_DIR_OR_FILE [episodes=30] [plan=false]"
+        )
+    evaluate_checkpoint(Path(cfg.checkpoint), cfg.episodes, cfg.video, plan=cfg.plan)
+    return 0
+
+
+def cmd_diagnose(args: list[str]) -> int:
+    from modem.config import compose
+    from modem.diagnose import diagnose
+
+    cfg = compose("diagnose", args)
+    if not cfg.checkpoint:
+        raise ModemUserError(
+            "usage: modem diagnose checkpoint=RUN_DIR_OR_FILE [states=512] [episodes=2]"
+        )
+    diagnose(Path(cfg.checkpoint), states=cfg.states, episodes=cfg.episodes)
     return 0
 
 
@@ -352,6 +372,8 @@ def main(argv: list[str] | None = None) -> int:
             return cmd_train(rest)
         if command == "eval":
             return cmd_eval(rest)
+        if command == "diagnose":
+            return cmd_diagnose(rest)
         if command == "report":
             return cmd_report(rest)
         if command == "sweep":

@@ -22,7 +22,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from modem.agent.agent import AgentConfig, TDMPCAgent
+from modem.agent.agent import AgentConfig, AnchorConfig, TDMPCAgent
 from modem.agent.buffer import BufferSpec, EpisodeBuffer, sample_mixed
 from modem.agent.losses import Batch, LossWeights
 from modem.agent.planner import PlannerConfig, linear_schedule
@@ -81,8 +81,10 @@ def build_agent(
     device: torch.device,
     model_state: dict[str, Any] | None = None,
     log=None,
+    bc_state: dict[str, Any] | None = None,
 ) -> TDMPCAgent:
-    """The agent of ``cfg``; ``model_state`` (a saved model) is loaded into it when given."""
+    """The agent of ``cfg``; ``model_state`` (a saved model) is loaded into it when given, and
+    ``bc_state`` (a saved phase-1 model) as its frozen BC model."""
     spec = env.task_spec
     agent_cfg = AgentConfig(
         lr=cfg.lr,
@@ -101,6 +103,16 @@ def build_agent(
             iterations=d.iterations,
             horizon=cfg.horizon,
             horizon_warmup=cfg.horizon_warmup,
+            centre=cfg.plan_centre,
+            centre_std=cfg.plan_centre_std,
+        ),
+        anchor=AnchorConfig(
+            bc_weight=cfg.bc_weight,
+            bc_encoder=cfg.bc_encoder,
+            ibrl=cfg.ibrl,
+            mix_start=cfg.seed_steps if cfg.mix_start is None else cfg.mix_start,
+            mix_steps=cfg.mix_steps,
+            bc_centre_std=cfg.bc_centre_std,
         ),
     )
     agent = TDMPCAgent(
@@ -115,6 +127,8 @@ def build_agent(
     )
     if model_state is not None:
         agent.model.load_state_dict(model_state)
+    if bc_state is not None:
+        agent.snapshot_bc().load_state_dict(bc_state)
     return agent
 
 
@@ -228,8 +242,11 @@ class Trainer(Runner):
             step,
         )
 
-    def updates(self, count: int, step: int) -> dict[str, float]:
-        """``count`` model updates on mixed demo/replay batches; priorities written back."""
+    def updates(self, count: int, step: int, *, pretrain: bool = False) -> dict[str, float]:
+        """``count`` model updates on mixed demo/replay batches; priorities written back.
+        ``pretrain`` (phase 2) with ``freeze_pretrain``: encoder and policy stay as BC left
+        them (MoDem-V2 ``freeze_bc``)."""
+        frozen = pretrain and self.cfg.freeze_pretrain
         logs: dict[str, float] = {}
         for i in range(count):
             fraction = self.demo_fraction(step + i)
@@ -241,9 +258,11 @@ class Trainer(Runner):
                 self.rng,
                 self.device,
             )
-            priorities, logs = self.agent.update(batch)
-            self.check_finite(logs, step + i)
             n_demo = len(idx.get("demos", ()))
+            priorities, logs = self.agent.update(
+                batch, n_demo=n_demo, train_encoder=not frozen, train_policy=not frozen
+            )
+            self.check_finite(logs, step + i)
             if "demos" in idx:
                 self.demo_buffer.update_priorities(idx["demos"], priorities[:n_demo])
             if "replay" in idx:
@@ -273,6 +292,7 @@ class Trainer(Runner):
             "numpy_rng": self.rng.bit_generator.state,
             "replay": self.replay.state_dict(),
             "demo_buffer": None if self.demo_buffer is None else self.demo_buffer.state_dict(),
+            "bc_model": None if a.bc_model is None else a.bc_model.state_dict(),
         }
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
@@ -282,6 +302,8 @@ class Trainer(Runner):
         a.optim.load_state_dict(state["optim"])
         a.pi_optim.load_state_dict(state["pi_optim"])
         a.bc_optim.load_state_dict(state["bc_optim"])
+        if state.get("bc_model") is not None:  # checkpoints before issue 11 have none
+            a.snapshot_bc().load_state_dict(state["bc_model"])
         a.updates = int(state["agent_updates"])
         a.generator.set_state(state["agent_rng"])
         torch.set_rng_state(state["torch_rng"])
@@ -321,6 +343,7 @@ class Trainer(Runner):
             self.runlog.log("train", {"step": 0, "phase": "bc", **logs})
             if self.cfg.copy_target_after_bc:
                 self.agent.copy_target()  # fixes the reference's random target encoder
+            self.agent.snapshot_bc()  # the BC policy, frozen: remedies and diagnosis use it
             # the BC policy alone (no planning): the level the later phases must beat
             self.evaluate(0, "bc", plan=False)
         self.progress.phase = "bc"
@@ -394,10 +417,12 @@ class Trainer(Runner):
         if self.d.phases.bc_pretrain and not self.d.phases.bc_init:
             # BC seeding without BC initialisation: the BC policy only collected the seed data
             self.print("phase 2: the BC policy seeded; the agent starts afresh (bc_pretrain=false)")
+            bc_model = self.agent.bc_model
             self.agent = build_agent(self.cfg, self.d, self.env, self.device)
+            self.agent.bc_model = bc_model  # kept for the diagnosis (remedies need bc_init)
         updates = self.d.pretrain_updates if len(self.replay) else 0
         self.print(f"phase 2: {updates} model pretraining updates")
-        logs = self.updates(updates, self.progress.step) if updates else {}
+        logs = self.updates(updates, self.progress.step, pretrain=True) if updates else {}
         self.runlog.log("train", {"step": self.progress.step, "phase": "pretrain", **logs})
         self.progress.phase = "seed"
         self.checkpoint()
@@ -412,11 +437,18 @@ class Trainer(Runner):
         while self.progress.step < cfg.steps:
             start_step = self.progress.step
 
-            def act(obs, t, start_step=start_step):
-                return self.agent.act(obs, step=start_step + t, first=t == 0, eval_mode=False)
+            bc_shares: list[float] = []
+
+            def act(obs, t, start_step=start_step, bc_shares=bc_shares):
+                action = self.agent.act(obs, step=start_step + t, first=t == 0, eval_mode=False)
+                if "bc_action" in self.agent.last_decision:
+                    bc_shares.append(self.agent.last_decision["bc_action"])
+                return action
 
             ret, success = self.run_episode(act)
             logs = self.updates(self.progress.step - start_step, start_step)
+            if bc_shares:  # the share of this episode's actions that were the BC policy's
+                logs["bc_action_share"] = float(np.mean(bc_shares))
             bar.update(self.progress.step - bar.n)
             self.log_episode(ret, success, "interact", logs)
             if self.eval_due():
@@ -578,8 +610,11 @@ def plot_eval(run_dir: Path) -> Path | None:
     return out
 
 
-def evaluate_checkpoint(path: Path, episodes: int, video: bool = False, log=_write) -> dict:
-    """Load a run's checkpoint and evaluate it for ``episodes`` episodes."""
+def evaluate_checkpoint(
+    path: Path, episodes: int, video: bool = False, log=_write, *, plan: bool = True
+) -> dict:
+    """Load a run's checkpoint and evaluate it for ``episodes`` episodes: planning, or with
+    ``plan=False`` the policy alone (DAPG and FERM have no planner: the same either way)."""
     run_dir = path.parent if path.is_file() else path
     ckpt = path if path.is_file() else path / "checkpoint.pt"
     cfg = _read_config(run_dir)
@@ -595,11 +630,13 @@ def evaluate_checkpoint(path: Path, episodes: int, video: bool = False, log=_wri
         agent = cls.eval_agent(cfg, envs[0], state, device)
     else:
         d = derive(cfg, envs[0].task_spec.suite, envs[0].task_spec.episode_length)
-        agent = build_agent(cfg, d, envs[0], device, model_state=state["model"])
+        agent = build_agent(
+            cfg, d, envs[0], device, model_state=state["model"], bc_state=state.get("bc_model")
+        )
+        agent.target.load_state_dict(state["target"])  # IBRL's choice reads the target's Q
     step = int(state["progress"]["step"])
-    successes, returns, frames = eval_episodes(
-        agent, envs, cfg, step, episodes, video, plan=cfg.algo not in ("bc", "bc-frozen")
-    )
+    plan = plan and cfg.algo not in ("bc", "bc-frozen")  # BC runs have only their policy
+    successes, returns, frames = eval_episodes(agent, envs, cfg, step, episodes, video, plan=plan)
     result = {
         "step": step,
         "episodes": episodes,
@@ -612,6 +649,6 @@ def evaluate_checkpoint(path: Path, episodes: int, video: bool = False, log=_wri
         f"{ckpt}: success {result['success']:.2f} [{result['success_ci_low']:.2f}, "
         f"{result['success_ci_high']:.2f}], return {result['return']:.1f} "
         f"[{result['return_ci_low']:.1f}, {result['return_ci_high']:.1f}] over {episodes} "
-        "episodes"
+        "episodes" + ("" if plan else ", policy only")
     )
     return result

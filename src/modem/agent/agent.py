@@ -20,6 +20,43 @@ from modem.agent.world_model import ModelSizes, WorldModel
 
 
 @dataclass(frozen=True)
+class AnchorConfig:
+    """Remedies that keep the demonstrations' head start (issue 11; docs/training.md). All off
+    by default = the paper's MoDem. The frozen BC model (``TDMPCAgent.bc_model``: encoder +
+    policy as they were after phase 1) is kept whenever one of them needs it.
+
+    - ``bc_weight`` > 0: a BC term on the demo part of every batch in phases 2-3, TD3+BC's
+      form (Fujimoto & Gu 2021): -Q / mean|Q| + bc_weight * ||pi(z_demo) - a_demo||^2 (TD3+BC's
+      alpha = 2.5 is bc_weight = 0.4); ``bc_encoder`` > 0 adds that weight times the BC error
+      to the world-model loss as well, so the encoder keeps what phase 1 taught it.
+    - ``ibrl``: IBRL's rule (hengyuan-hu/ibrl rl/q_agent.py ``_act_ibrl``, ``update_critic``):
+      the frozen BC policy proposes an action beside the planner's (and beside pi(z') in the TD
+      target); the one with the higher min-Q of the EMA target is taken.
+    - ``mix_start`` / ``mix_steps``: MoDem-V2's handover (``mix_schedule``): each decision uses
+      the learned planner with probability rising linearly 0 -> 1 from ``mix_start`` over
+      ``mix_steps`` interaction steps, else the BC-centred planner (samples around the frozen
+      BC policy's action, std ``bc_centre_std``, picked by min-Q). ``mix_steps=0`` = off.
+    """
+
+    bc_weight: float = 0.0
+    bc_encoder: float = 0.0
+    ibrl: bool = False
+    mix_start: int = 0
+    mix_steps: int = 0
+    bc_centre_std: float = 0.1
+
+    @property
+    def needs_bc_model(self) -> bool:
+        return self.ibrl or self.mix_steps > 0
+
+    def planner_probability(self, step: int) -> float:
+        """MoDem-V2's mix_schedule: P(act with the learned planner) at ``step``."""
+        if self.mix_steps <= 0:
+            return 1.0
+        return min(max((step - self.mix_start) / self.mix_steps, 0.0), 1.0)
+
+
+@dataclass(frozen=True)
 class AgentConfig:
     """Optimisation settings (REFERENCE.md, Losses)."""
 
@@ -32,6 +69,7 @@ class AgentConfig:
     sizes: ModelSizes = field(default_factory=ModelSizes)
     losses: LossWeights = field(default_factory=LossWeights)
     planner: PlannerConfig = field(default_factory=PlannerConfig)
+    anchor: AnchorConfig = field(default_factory=AnchorConfig)
 
 
 class TDMPCAgent:
@@ -77,6 +115,18 @@ class TDMPCAgent:
         self.generator = torch.Generator(device=self.device).manual_seed(seed)
         self.planner = MPPIPlanner(self.model, action_dim, config.planner, self.generator)
         self.updates = 0
+        # the model as it was after phase 1 (frozen): the BC policy of the anchoring remedies
+        # and of the diagnosis; None before phase 1 or without one
+        self.bc_model: WorldModel | None = None
+        self.last_decision: dict[str, float] = {}  # share of BC actions in the last act call
+
+    def snapshot_bc(self) -> WorldModel:
+        """Keep a frozen copy of the current model as the BC policy (called after phase 1)."""
+        bc = copy.deepcopy(self.model)
+        bc.requires_grad_(False)
+        bc.eval()
+        self.bc_model = bc
+        return bc
 
     def copy_target(self) -> WorldModel:
         """A fresh EMA target = the current model (REFERENCE.md: copy it after phase 1)."""
@@ -107,9 +157,10 @@ class TDMPCAgent:
         policy_std: float = 0.0,
     ) -> np.ndarray:
         """Plan with MPPI (``plan``), or act with the policy (plus clipped noise ``policy_std``)."""
-        z = self.model.encode(*self._obs_tensors(obs))
+        rgb, state = self._obs_tensors(obs)
+        z = self.model.encode(rgb, state)
         if plan:
-            action = self.planner.plan(z, step=step, first=first, eval_mode=eval_mode)
+            action = self._decide(rgb, state, z, step=step, first=first, eval_mode=eval_mode)[0]
         else:
             action = self.model.pi(z, policy_std)[0]
         return action.cpu().numpy().astype(np.float32)
@@ -133,10 +184,84 @@ class TDMPCAgent:
             state = torch.from_numpy(np.stack([o["state"] for o in observations])).to(self.device)
         z = self.model.encode(rgb, state)
         if plan:
-            actions = self.planner.plan_batch(z, step=step, first=first, eval_mode=eval_mode)
+            actions = self._decide(rgb, state, z, step=step, first=first, eval_mode=eval_mode)
         else:
             actions = self.model.pi(z)
         return actions.cpu().numpy().astype(np.float32)
+
+    def _decide(
+        self,
+        rgb: torch.Tensor | None,
+        state: torch.Tensor | None,
+        z: torch.Tensor,
+        *,
+        step: int,
+        first: bool,
+        eval_mode: bool,
+    ) -> torch.Tensor:
+        """Actions (N, A) for the N latents ``z``: the planner's, or, with the anchoring
+        remedies (:class:`AnchorConfig`), the BC-centred planner's (handover schedule) and then
+        IBRL's choice between that and the frozen BC policy's action."""
+        anchor = self.cfg.anchor
+        if self.bc_model is None or not anchor.needs_bc_model:
+            return self.planner.plan_batch(z, step=step, first=first, eval_mode=eval_mode)
+        n = z.shape[0]
+        bc_action = self.bc_model.pi(self.bc_model.encode(rgb, state))  # (N, A)
+        use_bc = torch.zeros(n, dtype=torch.bool, device=z.device)
+        p_plan = anchor.planner_probability(step)
+        if p_plan < 1.0:
+            draw = torch.rand(n, device=z.device, generator=self._generator_on(z.device))
+            use_bc = draw >= p_plan
+        if bool(use_bc.all()):
+            actions = self.bc_centred(z, bc_action, step=step, eval_mode=eval_mode)
+        else:
+            actions = self.planner.plan_batch(z, step=step, first=first, eval_mode=eval_mode)
+            if bool(use_bc.any()):
+                centred = self.bc_centred(z, bc_action, step=step, eval_mode=eval_mode)
+                actions = torch.where(use_bc[:, None], centred, actions)
+        took_bc = use_bc.float()
+        if anchor.ibrl:  # IBRL: the higher min-Q of the target network wins
+            zt = self.target.encode(rgb, state)
+            q_act = torch.min(*self.target.q(zt, actions))[:, 0]
+            q_bc = torch.min(*self.target.q(zt, bc_action))[:, 0]
+            pick_bc = q_bc > q_act
+            actions = torch.where(pick_bc[:, None], bc_action, actions)
+            self.last_decision["ibrl_bc"] = float(pick_bc.float().mean())
+            took_bc = torch.maximum(took_bc, pick_bc.float())
+        self.last_decision["bc_centred"] = float(use_bc.float().mean())
+        self.last_decision["bc_action"] = float(took_bc.mean())
+        return actions
+
+    @torch.no_grad()
+    def bc_centred(
+        self, z: torch.Tensor, bc_action: torch.Tensor, *, step: int, eval_mode: bool
+    ) -> torch.Tensor:
+        """MoDem-V2's BC branch of ``plan``: ``samples`` one-step candidates around the frozen
+        BC policy's action (the first is that action itself), std ``bc_centre_std``, scored by
+        min-Q of the learned model (MoDem-V2 scores them with the BC actor-critic's own Q on
+        the frozen latents; we have one Q), one elite drawn by score; exploration noise
+        ``min_std`` in training. Actions (N, A)."""
+        pc = self.cfg.planner
+        n, a_dim = bc_action.shape
+        gen = self._generator_on(z.device)
+        noise = torch.randn(n, pc.samples, a_dim, device=z.device, generator=gen)
+        noise[:, 0] = 0.0
+        cand = (bc_action[:, None] + self.cfg.anchor.bc_centre_std * noise).clamp(-1, 1)
+        zs = z.repeat_interleave(pc.samples, dim=0)
+        value = torch.min(*self.model.q(zs, cand.reshape(-1, a_dim))).view(n, pc.samples)
+        value = value.nan_to_num(0.0)
+        elite_value, elite_idx = torch.topk(value, pc.elites, dim=1)
+        score = torch.exp(pc.temperature * (elite_value - elite_value.max(1, True).values))
+        choice = torch.multinomial(score / score.sum(1, keepdim=True), 1, generator=gen)[:, 0]
+        rows = torch.arange(n, device=z.device)
+        action = cand[rows, elite_idx[rows, choice]]
+        if not eval_mode:
+            noise = torch.randn(n, a_dim, device=z.device, generator=gen)
+            action = action + pc.min_std_at(step) * noise
+        return action.clamp(-1, 1)
+
+    def _generator_on(self, device: torch.device) -> torch.Generator | None:
+        return self.generator if self.generator.device == device else None
 
     # -- learning ----------------------------------------------------------------------------
     def augment(self, batch: Batch, steps: int | None = None) -> Batch:
@@ -148,31 +273,65 @@ class TDMPCAgent:
         flat = random_shift(rgb.flatten(0, 1), self.pad, self.generator)
         return batch._replace(rgb=flat.view(h1, b, *flat.shape[1:]))
 
-    def update(self, batch: Batch) -> tuple[np.ndarray, dict[str, float]]:
-        """One world-model + policy update; returns new priorities (B,) and logs."""
+    def update(
+        self,
+        batch: Batch,
+        *,
+        n_demo: int = 0,
+        train_encoder: bool = True,
+        train_policy: bool = True,
+    ) -> tuple[np.ndarray, dict[str, float]]:
+        """One world-model + policy update; returns new priorities (B,) and logs.
+
+        ``n_demo``: the first rows of the batch that are demos (the BC terms of
+        :class:`AnchorConfig` use them). ``train_encoder=False`` / ``train_policy=False`` keep
+        the encoder / the policy as they are (MoDem-V2 ``freeze_bc`` during model pretraining).
+        """
+        anchor = self.cfg.anchor
         batch = self.augment(batch)
         self.model.train()
-        loss, priorities, latents, logs = tdmpc_loss(
-            self.model, self.target, batch, self.cfg.losses
-        )
-        self.optim.zero_grad(set_to_none=True)
-        loss.backward()
+        encoder_params = [p for p in self.model.encoder.parameters() if p.requires_grad]
+        if not train_encoder:
+            for p in encoder_params:
+                p.requires_grad_(False)
+        try:
+            loss, priorities, latents, logs = tdmpc_loss(
+                self.model,
+                self.target,
+                batch,
+                self.cfg.losses,
+                bc_model=self.bc_model if anchor.ibrl else None,
+                bc_rows=n_demo if (anchor.bc_encoder > 0 and train_encoder) else 0,
+                bc_weight=anchor.bc_encoder,
+            )
+            self.optim.zero_grad(set_to_none=True)
+            loss.backward()
+        finally:
+            for p in encoder_params:
+                p.requires_grad_(True)
         grad_norm = torch.nn.utils.clip_grad_norm_(
             [p for g in self.optim.param_groups for p in g["params"]], self.cfg.grad_clip
         )
         self.optim.step()
 
-        pi_loss, pi_logs = policy_loss(self.model, latents, self.cfg.losses.rho)
-        self.pi_optim.zero_grad(set_to_none=True)
-        pi_loss.backward()
-        torch.nn.utils.clip_grad_norm_(self.model.policy.parameters(), self.cfg.grad_clip)
-        self.pi_optim.step()
+        if train_policy:
+            demo = None
+            if anchor.bc_weight > 0 and n_demo > 0:
+                demo = (latents[0][:n_demo], batch.action[0, :n_demo])
+            pi_loss, pi_logs = policy_loss(
+                self.model, latents, self.cfg.losses.rho, demo=demo, bc_weight=anchor.bc_weight
+            )
+            self.pi_optim.zero_grad(set_to_none=True)
+            pi_loss.backward()
+            torch.nn.utils.clip_grad_norm_(self.model.policy.parameters(), self.cfg.grad_clip)
+            self.pi_optim.step()
+            logs.update(pi_logs)
 
         self.updates += 1
         if self.updates % self.cfg.target_every == 0:
             ema_update(self.model, self.target, self.cfg.tau)
         self.model.eval()
-        logs.update(pi_logs, grad_norm=float(grad_norm))
+        logs.update(grad_norm=float(grad_norm))
         return priorities.cpu().numpy(), logs
 
     def bc_update(

@@ -64,20 +64,36 @@ def _encode_steps(model: WorldModel, batch: Batch, steps: slice) -> torch.Tensor
 
 
 def tdmpc_loss(
-    model: WorldModel, target: WorldModel, batch: Batch, w: LossWeights = LossWeights()
+    model: WorldModel,
+    target: WorldModel,
+    batch: Batch,
+    w: LossWeights = LossWeights(),
+    *,
+    bc_model: WorldModel | None = None,
+    bc_rows: int = 0,
+    bc_weight: float = 0.0,
 ) -> tuple[torch.Tensor, torch.Tensor, list[torch.Tensor], dict[str, float]]:
     """The TD-MPC world-model loss.
 
     Returns (loss, priorities [B], latents z_0..z_H detached for the policy loss, logs).
     The loss is weighted by ``batch.weight`` and its gradient is scaled by 1/H.
+
+    ``bc_model`` (IBRL's bootstrap): the next action of the TD target is whichever of pi(z')
+    and the frozen BC policy's action has the higher target min-Q. ``bc_rows`` > 0: the first
+    ``bc_rows`` samples are demos, and ``bc_weight`` times the BC error of pi(z_0) on them is
+    added (its gradient reaches the encoder; the policy is not in this loss's optimiser).
     """
     horizon = batch.horizon
     with torch.no_grad():
         next_online = _encode_steps(model, batch, slice(1, None))  # z'_t = h(o_{t+1})
         next_target = _encode_steps(target, batch, slice(1, None))  # h_target(o_{t+1})
-        next_pi = model.pi(next_online.flatten(0, 1), w.policy_std)
-        q1t, q2t = target.q(next_online.flatten(0, 1), next_pi)
-        td_target = batch.reward + w.gamma * torch.min(q1t, q2t).view(horizon, -1)
+        flat_next = next_online.flatten(0, 1)
+        next_pi = model.pi(flat_next, w.policy_std)
+        q_next = torch.min(*target.q(flat_next, next_pi))
+        if bc_model is not None:
+            bc_next = bc_model.pi(_encode_steps(bc_model, batch, slice(1, None)).flatten(0, 1))
+            q_next = torch.maximum(q_next, torch.min(*target.q(flat_next, bc_next)))
+        td_target = batch.reward + w.gamma * q_next.view(horizon, -1)
 
     z = _encode_steps(model, batch, slice(0, 1))[0]
     rollout = [z]  # z_0..z_H; the latent rollout first, then every head once on all steps
@@ -100,6 +116,10 @@ def tdmpc_loss(
         + w.value * value_loss.clamp(max=w.clamp)
     )
     loss = (total * batch.weight).mean()
+    bc_error = None
+    if bc_rows > 0 and bc_weight > 0:
+        bc_error = F.mse_loss(model.pi(z[:bc_rows]), batch.action[0, :bc_rows])
+        loss = loss + bc_weight * bc_error
     if loss.requires_grad:
         loss.register_hook(lambda grad: grad * (1.0 / horizon))
     logs = {
@@ -109,27 +129,48 @@ def tdmpc_loss(
         "total_loss": float(total.detach().mean()),
         "weighted_loss": float(loss.detach()),
     }
+    if bc_error is not None:
+        logs["encoder_bc_loss"] = float(bc_error.detach())
     return loss, priority.detach().clamp(max=w.clamp), latents, logs
 
 
 def policy_loss(
-    model: WorldModel, latents: list[torch.Tensor], rho: float = 0.5, std: float = 0.05
+    model: WorldModel,
+    latents: list[torch.Tensor],
+    rho: float = 0.5,
+    std: float = 0.05,
+    *,
+    demo: tuple[torch.Tensor, torch.Tensor] | None = None,
+    bc_weight: float = 0.0,
 ) -> tuple[torch.Tensor, dict[str, float]]:
     """-sum_t rho^t min(Q1, Q2)(sg(z_t), pi(sg(z_t))), with the Q heads frozen: only the
-    policy receives gradients. ``std``: exploration noise of pi, as the reference code."""
+    policy receives gradients. ``std``: exploration noise of pi, as the reference code.
+
+    ``demo`` = (latents z_0 of the demo samples, their actions) with ``bc_weight`` > 0: TD3+BC
+    (Fujimoto & Gu 2021): the Q term divided by its batch mean magnitude (no gradient through
+    the divisor), plus ``bc_weight`` times the BC error ||pi(z_demo) - a_demo||^2."""
     q_params = [*model.q1.parameters(), *model.q2.parameters()]
     for p in q_params:
         p.requires_grad_(False)
     try:
         z = torch.cat(latents)  # one batched pass over all steps: (T*B, Z)
-        q1, q2 = model.q(z, model.pi(z, std))
-        per_step = torch.min(q1, q2).view(len(latents), -1).mean(dim=1)  # (T,)
+        q = torch.min(*model.q(z, model.pi(z, std)))
+        per_step = q.view(len(latents), -1).mean(dim=1)  # (T,)
         weights = rho ** torch.arange(len(latents), device=z.device, dtype=z.dtype)
         loss = -(weights * per_step).sum()
+        logs: dict[str, float] = {}
+        if demo is not None and bc_weight > 0:
+            scale = q.detach().abs().mean().clamp(min=1e-6)
+            bc_error = F.mse_loss(model.pi(demo[0]), demo[1])
+            logs = {
+                "policy_q_loss": float(loss.detach()),
+                "policy_bc_loss": float(bc_error.detach()),
+            }
+            loss = loss / scale + bc_weight * bc_error
     finally:
         for p in q_params:
             p.requires_grad_(True)
-    return loss, {"policy_loss": float(loss.detach())}
+    return loss, {"policy_loss": float(loss.detach()), **logs}
 
 
 def bc_loss(

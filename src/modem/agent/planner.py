@@ -35,6 +35,14 @@ class PlannerConfig:
     min_std_steps: int = 12_500
     gamma: float = 0.99
     policy_std: float = 0.05  # noise of the policy sequences and of pi at the horizon
+    # Where the first iteration's samples come from: "zero" = N(warm-start mean, max_std) plus
+    # the policy_fraction policy sequences (TD-MPC / MoDem); "policy" = every sample is a
+    # rollout of the policy in the latent model with clipped noise ``centre_std`` (MoDem-V2,
+    # facebookresearch/modemv2 algorithm/tdmpc.py ``plan``: the learned trajectories start from
+    # the actor's rollouts, min_std 0.1 in its scripts); later iterations refit mean and std
+    # to the elites as usual.
+    centre: str = "zero"
+    centre_std: float = 0.1
 
     def horizon_at(self, step: int) -> int:
         return int(min(self.horizon, linear_schedule(1, self.horizon, self.horizon_warmup, step)))
@@ -59,6 +67,11 @@ class MPPIPlanner:
         self.cfg = config
         self.generator = generator
         self._prev_mean: torch.Tensor | None = None
+        # ``record_stats``: after each plan, ``last_stats`` holds the last iteration's spread of
+        # sample values, the share of elites (and of the chosen elite) that came from policy
+        # rollouts, and the elite score concentration (``modem diagnose``); off while training
+        self.record_stats = False
+        self.last_stats: dict = {}
 
     def _randn(self, *shape: int, device: torch.device) -> torch.Tensor:
         if self.generator is not None and self.generator.device == device:
@@ -83,24 +96,35 @@ class MPPIPlanner:
         return self.plan_batch(z.reshape(1, -1), step=step, first=first, eval_mode=eval_mode)[0]
 
     @torch.no_grad()
+    def policy_rollouts(
+        self, z: torch.Tensor, count: int, horizon: int, std: float
+    ) -> torch.Tensor:
+        """``count`` rollouts of the policy (plus clipped noise ``std``) in the latent model from
+        each of the N states ``z`` (N, Z): actions (H, N, count, A)."""
+        n = z.shape[0]
+        out = torch.empty(horizon, n, count, self.action_dim, device=z.device)
+        zp = z.repeat_interleave(count, dim=0)
+        for t in range(horizon):
+            action_t = self.model.pi(zp, std)
+            out[t] = action_t.view(n, count, self.action_dim)
+            if t + 1 < horizon:
+                zp, _ = self.model.next(zp, action_t)
+        return out
+
+    @torch.no_grad()
     def plan_batch(
         self, z: torch.Tensor, *, step: int, first: bool, eval_mode: bool
     ) -> torch.Tensor:
         """Plan from N latent states ``z`` (N, Z) at once, each with its own samples, elites and
-        warm start (N environments side by side): actions (N, A). N = 1 is TD-MPC's planner."""
+        warm start (N environments side by side): actions (N, A). N = 1 is TD-MPC's planner.
+        With ``record_stats`` set, ``last_stats`` holds what the diagnosis reads (see there)."""
         cfg = self.cfg
         n, dev, a_dim = z.shape[0], z.device, self.action_dim
         horizon = cfg.horizon_at(step)
-        num_pi = int(cfg.policy_fraction * cfg.samples)
+        centred = cfg.centre == "policy"
+        num_pi = 0 if centred else int(cfg.policy_fraction * cfg.samples)
         per_state = cfg.samples + num_pi
-        pi_actions = None
-        if num_pi > 0:
-            pi_actions = torch.empty(horizon, n, num_pi, a_dim, device=dev)
-            zp = z.repeat_interleave(num_pi, dim=0)
-            for t in range(horizon):
-                action_t = self.model.pi(zp, cfg.policy_std)
-                pi_actions[t] = action_t.view(n, num_pi, a_dim)
-                zp, _ = self.model.next(zp, action_t)
+        pi_actions = self.policy_rollouts(z, num_pi, horizon, cfg.policy_std) if num_pi else None
 
         z_all = z.repeat_interleave(per_state, dim=0)  # (N * per_state, Z)
         mean = torch.zeros(horizon, n, a_dim, device=dev)
@@ -110,9 +134,12 @@ class MPPIPlanner:
             k = min(horizon - 1, prev.shape[0] - 1)
             mean[:k] = prev[1 : k + 1]
         min_std = cfg.min_std_at(step)
-        for _ in range(cfg.iterations):
-            noise = self._randn(horizon, n, cfg.samples, a_dim, device=dev)
-            actions = (mean[:, :, None] + std[:, :, None] * noise).clamp(-1, 1)
+        for i in range(cfg.iterations):
+            if centred and i == 0:  # MoDem-V2: start from the policy's own rollouts
+                actions = self.policy_rollouts(z, cfg.samples, horizon, cfg.centre_std)
+            else:
+                noise = self._randn(horizon, n, cfg.samples, a_dim, device=dev)
+                actions = (mean[:, :, None] + std[:, :, None] * noise).clamp(-1, 1)
             if pi_actions is not None:
                 actions = torch.cat([actions, pi_actions], dim=2)  # (H, N, per_state, A)
             flat = actions.reshape(horizon, n * per_state, a_dim)
@@ -127,13 +154,31 @@ class MPPIPlanner:
             new_mean = (weight * elite_actions).sum(dim=2) / total
             spread = (weight * (elite_actions - new_mean[:, :, None]) ** 2).sum(dim=2) / total
             new_std = torch.sqrt(spread).clamp(min_std, cfg.max_std)
-            mean = cfg.momentum * mean + (1 - cfg.momentum) * new_mean
+            mean = (
+                new_mean
+                if (centred and i == 0)
+                else (cfg.momentum * mean + (1 - cfg.momentum) * new_mean)
+            )
             std = new_std
 
         # per state: one elite, drawn by score; its first action (plus noise in training)
         choice = torch.multinomial(score, 1, generator=self._gen_for(dev))[:, 0]  # (N,)
         self._prev_mean = mean
         action = elite_actions[0, torch.arange(n, device=dev), choice]  # (N, A)
+        if self.record_stats:
+            from_policy = elite_idx >= cfg.samples  # the policy_fraction sequences
+            if centred and cfg.iterations == 1:
+                from_policy = torch.ones_like(from_policy)
+            chosen = elite_idx[torch.arange(n, device=dev), choice]
+            self.last_stats = {
+                "value_std": float(value.std(dim=1).mean()),
+                "value_range": float((value.max(1).values - value.min(1).values).mean()),
+                "elite_value_std": float(elite_value.std(dim=1).mean()),
+                "elite_from_policy": float(from_policy.float().mean()),
+                "chosen_from_policy": float(from_policy.gather(1, choice[:, None]).float().mean()),
+                "chosen_index": chosen.cpu().tolist(),
+                "score_max": float(score.max(1).values.mean()),
+            }
         if not eval_mode:
             action = action + std[0] * self._randn(n, a_dim, device=dev)
         return action.clamp(-1, 1)

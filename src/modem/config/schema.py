@@ -47,6 +47,14 @@ class EvalConfig:
     checkpoint: str = ""  # a run directory or its checkpoint.pt
     episodes: int = 30
     video: bool = False  # GIF of the first episode next to the checkpoint
+    plan: bool = True  # false = the policy alone, no planning (MoDem / TD-MPC runs)
+
+
+@dataclass
+class DiagnoseConfig:
+    checkpoint: str = ""  # a MoDem / TD-MPC run directory or its checkpoint.pt
+    states: int = 512  # demo states sampled (evenly) for the planner and Q statistics
+    episodes: int = 2  # evaluation-like planner rollouts (eval seeds, no noise)
 
 
 @dataclass
@@ -100,6 +108,7 @@ def schemas() -> dict[str, type]:
     return {
         "train": TrainConfig,
         "eval": EvalConfig,
+        "diagnose": DiagnoseConfig,
         "envs_show": EnvShowConfig,
         "envs_smoke": EnvSmokeConfig,
         "demos_collect": DemosCollectConfig,

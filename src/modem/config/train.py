@@ -56,6 +56,22 @@ class TrainConfig:
     demo_fraction_steps: int = 50_000
     augment: bool | None = None  # image shift; null = on, off for algo=bc-frozen (fixed features)
     copy_target_after_bc: bool = True  # False reproduces the reference (random target encoder)
+    # keeping the demos' head start (issue 11, docs/training.md "What ours adds"); all off in
+    # preset=paper. MoDem-V2 = facebookresearch/modemv2 algorithm/tdmpc.py + train.py.
+    freeze_pretrain: bool = False  # phase-2 model pretraining leaves encoder + policy as BC
+    # left them (MoDem-V2 freeze_bc / unfreeze_online); they train again in phase 3
+    plan_centre: str = "zero"  # zero (TD-MPC: N(mean, 2) + 5% policy) | policy (MoDem-V2:
+    # every planner sample starts as a policy rollout with noise plan_centre_std)
+    plan_centre_std: float = 0.1  # MoDem-V2 scripts' min_std
+    bc_weight: float = 0.0  # TD3+BC term on the demo part of each batch in the policy loss
+    # (Q normalised by its batch mean |Q|; TD3+BC's alpha=2.5 is 0.4); 0 = off
+    bc_encoder: float = 0.0  # the same BC error, this weight, in the world-model loss (encoder)
+    ibrl: bool = False  # IBRL: frozen BC action vs planner action, higher target min-Q wins
+    # (acting and TD target; hengyuan-hu/ibrl rl/q_agent.py)
+    mix_steps: int = 0  # MoDem-V2 mix_schedule: P(learned planner) 0 -> 1 over these steps,
+    # else the BC-centred planner; 0 = off (always the learned planner)
+    mix_start: int | None = None  # where that ramp starts; null = seed_steps
+    bc_centre_std: float = 0.1  # std of the BC-centred planner's candidates
     # model and optimisation
     latent_dim: int | None = None  # null = 50 (100 for humanoid)
     mlp_dim: int = 512
@@ -259,9 +275,41 @@ def check(cfg: TrainConfig) -> None:
         for key, (ok, rule) in ferm_rules.items():
             if not ok(getattr(cfg, key)):
                 raise ModemUserError(f"{key}={getattr(cfg, key)} is not allowed; it must be {rule}")
+    check_anchor(cfg)
     if cfg.algo in ("modem", "tdmpc-demos", "bc", "bc-frozen", "ferm") and cfg.demos == 0:
         raise ModemUserError(
             f"algo={cfg.algo} needs demonstrations (demos >= 1); use algo=tdmpc for none"
+        )
+
+
+ANCHOR_KEYS = ("freeze_pretrain", "plan_centre", "bc_weight", "bc_encoder", "ibrl", "mix_steps")
+
+
+def check_anchor(cfg: TrainConfig) -> None:
+    """The remedies of issue 11: their ranges, and that they have what they need."""
+    if cfg.plan_centre not in ("zero", "policy"):
+        raise ModemUserError(f"plan_centre={cfg.plan_centre!r} is not allowed; use zero or policy")
+    for key in ("plan_centre_std", "bc_centre_std"):
+        if not getattr(cfg, key) > 0:
+            raise ModemUserError(f"{key}={getattr(cfg, key)} is not allowed; it must be > 0")
+    for key in ("bc_weight", "bc_encoder", "mix_steps"):
+        if getattr(cfg, key) < 0:
+            raise ModemUserError(f"{key}={getattr(cfg, key)} is not allowed; it must be >= 0")
+    if cfg.mix_start is not None and cfg.mix_start < 0:
+        raise ModemUserError(f"mix_start={cfg.mix_start} is not allowed; it must be >= 0")
+    p = phases(cfg)
+    needs_bc = [k for k, on in (("ibrl", cfg.ibrl), ("mix_steps", cfg.mix_steps > 0),
+                                ("freeze_pretrain", cfg.freeze_pretrain)) if on]  # fmt: skip
+    if needs_bc and not p.bc_init:
+        raise ModemUserError(
+            f"{', '.join(needs_bc)} need(s) the BC policy of phase 1 as the agent's start "
+            f"(algo=modem with demos and bc_pretrain on); algo={cfg.algo}, demos={cfg.demos}"
+        )
+    needs_demo_batches = [k for k in ("bc_weight", "bc_encoder") if getattr(cfg, k) > 0]
+    if needs_demo_batches and not p.oversample:
+        raise ModemUserError(
+            f"{', '.join(needs_demo_batches)} > 0 need(s) demo batches (oversample on, demos >= "
+            f"1); algo={cfg.algo}, demos={cfg.demos}, oversample={cfg.oversample}"
         )
 
 

@@ -1,0 +1,237 @@
+"""The remedies of issue 11, each on its own: policy-centred planning, the handover schedule,
+the BC-centred planner, IBRL's choice (acting and TD target), the TD3+BC term and its
+encoder variant, freezing during model pretraining, and their config checks."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+import torch
+from torch import nn
+
+from batches import random_batch
+from modem.agent.agent import AgentConfig, AnchorConfig, TDMPCAgent
+from modem.agent.losses import LossWeights, policy_loss, tdmpc_loss
+from modem.agent.planner import MPPIPlanner, PlannerConfig
+from modem.agent.world_model import ModelSizes
+from modem.config.train import TrainConfig, check
+from modem.errors import ModemUserError
+
+SIZES = ModelSizes(latent_dim=16, mlp_dim=64, enc_dim=32, num_channels=8)
+
+
+def make_agent(anchor: AnchorConfig | None = None, **planner) -> TDMPCAgent:
+    cfg = AgentConfig(
+        sizes=SIZES,
+        planner=PlannerConfig(samples=64, elites=8, iterations=2, **planner),
+        anchor=anchor or AnchorConfig(),
+    )
+    return TDMPCAgent(action_dim=2, image_channels=None, image_size=None, state_dim=3, config=cfg)
+
+
+class ConstantPolicy(nn.Module):
+    """A latent model whose policy always outputs ``action`` (plus its clipped noise), with a
+    static latent, zero reward and Q = 0."""
+
+    def __init__(self, action: torch.Tensor):
+        super().__init__()
+        self.action = action
+
+    def next(self, z, a):
+        return z, torch.zeros(z.shape[0], 1)
+
+    def q(self, z, a):
+        zero = torch.zeros(z.shape[0], 1)
+        return zero, zero
+
+    def pi(self, z, std=0.0):
+        mu = self.action.expand(z.shape[0], -1)
+        if std > 0:
+            mu = (mu + (torch.randn_like(mu) * std).clamp(-0.3, 0.3)).clamp(-1, 1)
+        return mu
+
+
+# -- policy-centred sampling (MoDem-V2) ------------------------------------------------------
+def test_policy_centred_samples_are_policy_rollouts_with_small_noise():
+    centre = torch.tensor([0.5, -0.2])
+    cfg = PlannerConfig(samples=2000, elites=16, iterations=1, centre="policy", centre_std=0.1)
+    planner = MPPIPlanner(ConstantPolicy(centre), 2, cfg, torch.Generator().manual_seed(0))
+    torch.manual_seed(0)
+    samples = planner.policy_rollouts(torch.zeros(1, 4), cfg.samples, 3, cfg.centre_std)
+    assert samples.shape == (3, 1, 2000, 2)
+    assert torch.allclose(samples.mean(dim=2), centre.expand(3, 1, 2), atol=0.01)
+    assert torch.allclose(samples.std(dim=2), torch.full((3, 1, 2), 0.1), atol=0.01)
+    # the planned action is one of those samples: near the policy, never N(0, 2) far away
+    planner.record_stats = True
+    for _ in range(10):
+        action = planner.plan(torch.zeros(4), step=0, first=True, eval_mode=True)
+        assert (action - centre).abs().max() <= 0.3 + 1e-6
+    assert planner.last_stats["chosen_from_policy"] == 1.0
+
+
+def test_the_default_planner_samples_around_zero_with_std_two():
+    centre = torch.tensor([0.5, -0.2])
+    cfg = PlannerConfig(samples=512, elites=64, iterations=1, policy_fraction=0.0)
+    planner = MPPIPlanner(ConstantPolicy(centre), 2, cfg, torch.Generator().manual_seed(0))
+    planner.record_stats = True
+    planner.plan(torch.zeros(4), step=0, first=True, eval_mode=True)
+    assert planner.last_stats["elite_from_policy"] == 0.0
+    assert planner.last_stats["value_std"] == 0.0  # Q = 0 and reward = 0: every value equal
+
+
+# -- the handover schedule and the BC-centred planner ----------------------------------------
+def test_mix_schedule_values():
+    anchor = AnchorConfig(mix_start=1000, mix_steps=4000)
+    assert anchor.planner_probability(0) == 0.0
+    assert anchor.planner_probability(1000) == 0.0
+    assert anchor.planner_probability(3000) == pytest.approx(0.5)
+    assert anchor.planner_probability(5000) == 1.0
+    assert anchor.planner_probability(10**6) == 1.0
+    assert AnchorConfig().planner_probability(0) == 1.0  # off: always the learned planner
+    assert not AnchorConfig().needs_bc_model
+
+
+def test_before_the_handover_every_action_is_the_bc_centred_planners():
+    agent = make_agent(AnchorConfig(mix_start=1000, mix_steps=1000, bc_centre_std=0.05))
+    bc = agent.snapshot_bc()
+    with torch.no_grad():  # a BC policy with a clear constant action
+        bc.policy[-1].weight.zero_()
+        bc.policy[-1].bias.copy_(torch.tensor([1.0, -0.5]))
+    target = torch.tanh(torch.tensor([1.0, -0.5]))
+    obs = [{"state": np.random.default_rng(i).normal(size=3).astype(np.float32)} for i in range(6)]
+    actions = agent.act_batch(obs, step=500, first=True, eval_mode=True)
+    assert np.abs(actions - target.numpy()).max() <= 0.3  # candidates: BC action + 0.05 noise
+    assert agent.last_decision["bc_centred"] == 1.0
+    # after the handover the learned (untrained) planner acts: far from the BC action
+    actions = agent.act_batch(obs, step=5000, first=True, eval_mode=True)
+    assert agent.last_decision["bc_centred"] == 0.0
+    assert np.abs(actions - target.numpy()).max() > 0.3
+
+
+def test_bc_centred_planner_prefers_the_higher_q_candidate():
+    agent = make_agent(AnchorConfig(mix_steps=1, bc_centre_std=0.3))
+    agent.model.q = lambda z, a: (a[:, :1], a[:, :1])  # Q rises with the first action dim
+    z = torch.zeros(200, SIZES.latent_dim)
+    bc_action = torch.zeros(200, 2)
+    out = agent.bc_centred(z, bc_action, step=0, eval_mode=True)
+    assert out[:, 0].mean() > 0.2  # elites are the candidates with the larger first dim
+    assert out[:, 1].abs().mean() < 0.3
+
+
+# -- IBRL ------------------------------------------------------------------------------------
+def test_ibrl_takes_the_action_with_the_higher_target_q():
+    agent = make_agent(AnchorConfig(ibrl=True))
+    bc = agent.snapshot_bc()
+    with torch.no_grad():
+        bc.policy[-1].weight.zero_()
+        bc.policy[-1].bias.copy_(torch.tensor([3.0, 3.0]))  # tanh -> ~(0.995, 0.995)
+    obs = [{"state": np.zeros(3, np.float32)}]
+    agent.target.q = lambda z, a: (a.sum(-1, keepdim=True),) * 2  # larger actions are better
+    action = agent.act_batch(obs, step=0, first=True, eval_mode=True)
+    assert np.allclose(action, np.tanh(3.0)) and agent.last_decision["ibrl_bc"] == 1.0
+    agent.target.q = lambda z, a: (-a.sum(-1, keepdim=True),) * 2  # now smaller are better
+    action = agent.act_batch(obs, step=0, first=True, eval_mode=True)
+    assert not np.allclose(action, np.tanh(3.0)) and agent.last_decision["ibrl_bc"] == 0.0
+
+
+def test_ibrl_bootstrap_takes_the_better_of_policy_and_bc_action():
+    agent = make_agent()
+    bc = agent.snapshot_bc()
+    with torch.no_grad():
+        bc.policy[-1].weight.zero_()
+        bc.policy[-1].bias.fill_(20.0)  # BC action = (1, 1): the best under this Q
+    target = agent.target
+    target.q = lambda z, a: (a.sum(-1, keepdim=True),) * 2
+    b = random_batch(h=3, b=8)._replace(reward=torch.zeros(3, 8))
+    w = LossWeights()
+    # the online Q heads start at zero, so the value loss is sum_t rho^t 2 td_t^2
+    _, _, _, logs = tdmpc_loss(agent.model, target, b, w, bc_model=bc)
+    rho = sum(w.rho**t for t in range(3))
+    assert logs["value_loss"] == pytest.approx(2 * (w.gamma * 2.0) ** 2 * rho, rel=1e-4)
+    _, _, _, plain = tdmpc_loss(agent.model, target, b, w)  # pi(z') is worse than (1, 1)
+    assert plain["value_loss"] < logs["value_loss"]
+
+
+# -- the BC terms ----------------------------------------------------------------------------
+def test_td3bc_term_reaches_only_the_policy_and_pulls_it_to_the_demo_actions():
+    agent = make_agent()
+    model = agent.model
+    b = random_batch(h=3, b=16)
+    _, _, latents, _ = tdmpc_loss(model, agent.target, b)
+    demo = (latents[0][:8], b.action[0, :8])
+    model.zero_grad(set_to_none=True)
+    loss, logs = policy_loss(model, latents, demo=demo, bc_weight=1.0)
+    loss.backward()
+    grads = {n for n, p in model.named_parameters() if p.grad is not None}
+    assert grads and all(n.startswith("policy.") for n in grads)
+    assert {"policy_q_loss", "policy_bc_loss"} <= set(logs)
+    # many steps of the BC-weighted loss fit the demo actions (Q is zero-initialised: flat)
+    optim = torch.optim.Adam(model.policy.parameters(), lr=1e-2)
+    before = logs["policy_bc_loss"]
+    for _ in range(200):
+        loss, logs = policy_loss(model, latents, demo=demo, bc_weight=1.0)
+        optim.zero_grad()
+        loss.backward()
+        optim.step()
+    assert logs["policy_bc_loss"] < 0.1 * before
+
+
+def test_encoder_bc_term_reaches_the_encoder_not_the_dynamics():
+    agent = make_agent()
+    model = agent.model
+    b = random_batch(h=3, b=16)
+
+    def grads(**kw):
+        model.zero_grad(set_to_none=True)
+        loss, *_ = tdmpc_loss(model, agent.target, b, **kw)
+        loss.backward()
+        return {n: p.grad.clone() for n, p in model.named_parameters() if p.grad is not None}
+
+    plain = grads()
+    with_bc = grads(bc_rows=8, bc_weight=1.0)
+    assert not torch.allclose(with_bc["encoder.state.0.weight"], plain["encoder.state.0.weight"])
+    for name in ("dynamics.0.weight", "reward.0.weight", "q1.0.weight"):
+        assert torch.allclose(with_bc[name], plain[name])
+
+
+def test_update_with_frozen_encoder_and_policy_trains_only_the_rest():
+    agent = make_agent()
+    before = {k: v.clone() for k, v in agent.model.state_dict().items()}
+    b = random_batch(h=3, b=16)
+    for _ in range(3):
+        agent.update(b, n_demo=8, train_encoder=False, train_policy=False)
+    after = agent.model.state_dict()
+    for k, v in before.items():
+        same = torch.equal(after[k], v)
+        assert same == (k.startswith(("encoder.", "policy."))), k
+    # and the encoder trains again afterwards (Adam keeps no stale state for it)
+    agent.update(b, n_demo=8)
+    assert not torch.equal(agent.model.state_dict()["encoder.state.0.weight"],
+                           before["encoder.state.0.weight"])  # fmt: skip
+
+
+# -- config ----------------------------------------------------------------------------------
+@pytest.mark.parametrize(
+    ("changes", "message"),
+    [
+        ({"plan_centre": "bc"}, "plan_centre='bc' is not allowed"),
+        ({"plan_centre_std": 0.0}, "plan_centre_std=0.0 is not allowed"),
+        ({"bc_weight": -1.0}, "bc_weight=-1.0 is not allowed"),
+        ({"mix_start": -5, "mix_steps": 10}, "mix_start=-5 is not allowed"),
+        ({"algo": "tdmpc", "demos": 0, "ibrl": True}, "ibrl need(s) the BC policy of phase 1"),
+        ({"algo": "tdmpc-demos", "freeze_pretrain": True}, "freeze_pretrain need(s)"),
+        ({"algo": "tdmpc-demos", "bc_weight": 0.4}, "bc_weight > 0 need(s) demo batches"),
+        ({"oversample": False, "bc_encoder": 1.0}, "bc_encoder > 0 need(s) demo batches"),
+    ],
+)
+def test_remedy_config_errors(changes, message):
+    with pytest.raises(ModemUserError, match=message.replace("(", r"\(").replace(")", r"\)")):
+        check(replace(TrainConfig(), **changes))
+
+
+def test_paper_defaults_have_every_remedy_off():
+    cfg = TrainConfig()
+    assert not cfg.freeze_pretrain and cfg.plan_centre == "zero" and not cfg.ibrl
+    assert cfg.bc_weight == cfg.bc_encoder == 0.0 and cfg.mix_steps == 0
