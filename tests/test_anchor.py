@@ -143,7 +143,7 @@ def test_ibrl_bootstrap_takes_the_better_of_policy_and_bc_action():
         bc.policy[-1].weight.zero_()
         bc.policy[-1].bias.fill_(20.0)  # BC action = (1, 1): the best under this Q
     target = agent.target
-    target.q = lambda z, a: (a.sum(-1, keepdim=True),) * 2
+    target.q_all = lambda z, a: torch.stack([a.sum(-1, keepdim=True)] * 2)
     b = random_batch(h=3, b=8)._replace(reward=torch.zeros(3, 8))
     w = LossWeights()
     # the online Q heads start at zero, so the value loss is sum_t rho^t 2 td_t^2
@@ -224,6 +224,8 @@ def test_update_with_frozen_encoder_and_policy_trains_only_the_rest():
         ({"algo": "tdmpc-demos", "freeze_pretrain": True}, "freeze_pretrain need(s)"),
         ({"algo": "tdmpc-demos", "bc_weight": 0.4}, "bc_weight > 0 need(s) demo batches"),
         ({"oversample": False, "bc_encoder": 1.0}, "bc_encoder > 0 need(s) demo batches"),
+        ({"q_pairs": 0}, "q_pairs=0 is not allowed"),
+        ({"value_std_w": -10.0}, "value_std_w=-10.0 needs an ensemble"),
     ],
 )
 def test_remedy_config_errors(changes, message):
@@ -235,3 +237,69 @@ def test_paper_defaults_have_every_remedy_off():
     cfg = TrainConfig()
     assert not cfg.freeze_pretrain and cfg.plan_centre == "zero" and not cfg.ibrl
     assert cfg.bc_weight == cfg.bc_encoder == 0.0 and cfg.mix_steps == 0
+    assert cfg.q_pairs == 1 and (cfg.value_min_w, cfg.value_mean_w, cfg.value_std_w) == (1, 0, 0)
+
+
+# -- the ensemble (MoDem-V2) -----------------------------------------------------------------
+def test_an_ensemble_has_zero_initialised_pairs_of_heads():
+    agent = make_agent()
+    model = type(agent.model)(action_dim=2, image_channels=None, image_size=None, state_dim=3,
+                              sizes=SIZES, q_pairs=3)  # fmt: skip
+    assert len(model.q_heads) == 6
+    q = model.q_all(torch.randn(7, SIZES.latent_dim), torch.rand(7, 2))
+    assert q.shape == (6, 7, 1) and torch.count_nonzero(q) == 0
+    assert "q_extra.0.0.weight" in model.state_dict()  # extra pairs only: old keys unchanged
+    one_pair = agent.model.state_dict()
+    assert not any(k.startswith("q_extra") for k in one_pair)
+
+
+class HeadsModel(nn.Module):
+    """Static latent, zero reward, Q head k = ``values[k]`` everywhere."""
+
+    def __init__(self, values):
+        super().__init__()
+        self.values = torch.tensor(values).view(-1, 1, 1)
+        self.q_heads = [None] * len(values)
+
+    def next(self, z, a):
+        return z, torch.zeros(z.shape[0], 1)
+
+    def pi(self, z, std=0.0):
+        return torch.zeros(z.shape[0], 2)
+
+    def q(self, z, a):
+        return self.q_all(z, a)[0], self.q_all(z, a)[1]
+
+    def q_all(self, z, a):
+        return self.values.expand(-1, z.shape[0], 1)
+
+
+def test_ensemble_value_weights_min_mean_std():
+    values = [1.0, 2.0, 3.0, 6.0]
+    t = torch.tensor(values)
+    z, actions = torch.zeros(5, 4), torch.zeros(1, 5, 2)
+    for weights in ((1.0, 0.0, 0.0), (0.0, 1.0, -10.0), (0.5, 0.5, 0.0)):
+        cfg = PlannerConfig(value_min_w=weights[0], value_mean_w=weights[1],
+                            value_std_w=weights[2], gamma=1.0)  # fmt: skip
+        value = MPPIPlanner(HeadsModel(values), 2, cfg).value(z, actions, 1)
+        expected = weights[0] * t.min() + weights[1] * t.mean() + weights[2] * t.std()
+        assert torch.allclose(value, expected.expand(5, 1)), weights
+
+
+def test_each_pair_bootstraps_from_its_own_target_pair():
+    cfg = AgentConfig(sizes=SIZES, q_pairs=2)
+    agent = TDMPCAgent(action_dim=2, image_channels=None, image_size=None, state_dim=3, config=cfg)
+    agent.target.q_all = lambda z, a: (
+        torch.tensor([1.0, 3.0, -2.0, 5.0]).view(4, 1, 1).expand(4, z.shape[0], 1)
+    )
+    b = random_batch(h=2, b=4)._replace(reward=torch.zeros(2, 4))
+    w = LossWeights()
+    _, _, _, logs = tdmpc_loss(agent.model, agent.target, b, w)
+    # online heads output 0: pair 1's target is gamma * 1, pair 2's gamma * -2; 2 heads each
+    per_step = 2 * (w.gamma * 1.0) ** 2 + 2 * (w.gamma * 2.0) ** 2
+    assert logs["value_loss"] == pytest.approx(per_step * (1 + w.rho), rel=1e-5)
+    # the policy loss freezes every head, extra pairs included
+    _, _, latents, _ = tdmpc_loss(agent.model, agent.target, b, w)
+    agent.model.zero_grad(set_to_none=True)
+    policy_loss(agent.model, latents)[0].backward()
+    assert all(p.grad is None for h in agent.model.q_heads for p in h.parameters())

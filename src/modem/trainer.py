@@ -97,6 +97,7 @@ def build_agent(
             num_channels=cfg.num_channels,
         ),
         losses=LossWeights(),
+        q_pairs=cfg.q_pairs,
         planner=PlannerConfig(
             samples=cfg.samples,
             elites=cfg.elites,
@@ -105,6 +106,9 @@ def build_agent(
             horizon_warmup=cfg.horizon_warmup,
             centre=cfg.plan_centre,
             centre_std=cfg.plan_centre_std,
+            value_min_w=cfg.value_min_w,
+            value_mean_w=cfg.value_mean_w,
+            value_std_w=cfg.value_std_w,
         ),
         anchor=AnchorConfig(
             bc_weight=cfg.bc_weight,

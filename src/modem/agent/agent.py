@@ -67,6 +67,7 @@ class AgentConfig:
     augment: bool = True
     precision: str = "fp32"  # fp32 | bf16 (autocast of convolutions and MLP hidden layers)
     sizes: ModelSizes = field(default_factory=ModelSizes)
+    q_pairs: int = 1  # pairs of Q heads: 1 = TD-MPC; more = MoDem-V2's ensemble
     losses: LossWeights = field(default_factory=LossWeights)
     planner: PlannerConfig = field(default_factory=PlannerConfig)
     anchor: AnchorConfig = field(default_factory=AnchorConfig)
@@ -98,6 +99,7 @@ class TDMPCAgent:
             sizes=config.sizes,
             bf16=config.precision == "bf16",
             frozen=frozen,
+            q_pairs=config.q_pairs,
         ).to(self.device)
         self.copy_target()
         self.pad = shift_pad(image_size) if (image_size and config.augment) else 0

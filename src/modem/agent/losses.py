@@ -89,11 +89,12 @@ def tdmpc_loss(
         next_target = _encode_steps(target, batch, slice(1, None))  # h_target(o_{t+1})
         flat_next = next_online.flatten(0, 1)
         next_pi = model.pi(flat_next, w.policy_std)
-        q_next = torch.min(*target.q(flat_next, next_pi))
+        pairs = len(model.q_heads) // 2  # each pair bootstraps from its own target pair
+        q_next = _pair_min(target.q_all(flat_next, next_pi))  # (pairs, N, 1)
         if bc_model is not None:
             bc_next = bc_model.pi(_encode_steps(bc_model, batch, slice(1, None)).flatten(0, 1))
-            q_next = torch.maximum(q_next, torch.min(*target.q(flat_next, bc_next)))
-        td_target = batch.reward + w.gamma * q_next.view(horizon, -1)
+            q_next = torch.maximum(q_next, _pair_min(target.q_all(flat_next, bc_next)))
+        td_target = batch.reward + w.gamma * q_next.view(pairs, horizon, -1)  # (P, H, B)
 
     z = _encode_steps(model, batch, slice(0, 1))[0]
     rollout = [z]  # z_0..z_H; the latent rollout first, then every head once on all steps
@@ -101,13 +102,14 @@ def tdmpc_loss(
         rollout.append(model.dynamics(torch.cat([rollout[-1], batch.action[t]], dim=-1)))
     za = torch.cat([torch.stack(rollout[:-1]), batch.action], dim=-1)  # [H, B, Z+A]
     r_hat = model.reward(za).squeeze(-1)  # [H, B]
-    q1, q2 = (head(za).squeeze(-1) for head in (model.q1, model.q2))
+    q = torch.stack([head(za).squeeze(-1) for head in model.q_heads])  # [2P, H, B]
     rho = w.rho ** torch.arange(horizon, device=za.device, dtype=za.dtype)[:, None]  # [H, 1]
     errors = F.mse_loss(torch.stack(rollout[1:]), next_target, reduction="none").mean(-1)
     consistency = (rho * errors).sum(0)
     reward_loss = (rho * (r_hat - batch.reward) ** 2).sum(0)
-    value_loss = (rho * ((q1 - td_target) ** 2 + (q2 - td_target) ** 2)).sum(0)
-    priority = (rho * ((q1 - td_target).abs() + (q2 - td_target).abs())).sum(0)
+    q_error = q - td_target.repeat_interleave(2, dim=0)  # head k's target: its pair's
+    value_loss = (rho * q_error.pow(2).sum(0)).sum(0)  # summed over heads (MoDem-V2 sums ACs)
+    priority = (rho * q_error.abs().sum(0)).sum(0) / pairs  # one pair's scale
     latents = [z.detach() for z in rollout]
 
     total = (
@@ -143,18 +145,18 @@ def policy_loss(
     demo: tuple[torch.Tensor, torch.Tensor] | None = None,
     bc_weight: float = 0.0,
 ) -> tuple[torch.Tensor, dict[str, float]]:
-    """-sum_t rho^t min(Q1, Q2)(sg(z_t), pi(sg(z_t))), with the Q heads frozen: only the
-    policy receives gradients. ``std``: exploration noise of pi, as the reference code.
+    """-sum_t rho^t min(Q1, Q2)(sg(z_t), pi(sg(z_t))) (with more pairs of Q heads: the mean over
+    pairs of each pair's min), with the Q heads frozen: only the policy receives gradients. ``std``: exploration noise of pi, as the reference code.
 
     ``demo`` = (latents z_0 of the demo samples, their actions) with ``bc_weight`` > 0: TD3+BC
     (Fujimoto & Gu 2021): the Q term divided by its batch mean magnitude (no gradient through
     the divisor), plus ``bc_weight`` times the BC error ||pi(z_demo) - a_demo||^2."""
-    q_params = [*model.q1.parameters(), *model.q2.parameters()]
+    q_params = [p for head in model.q_heads for p in head.parameters()]
     for p in q_params:
         p.requires_grad_(False)
     try:
         z = torch.cat(latents)  # one batched pass over all steps: (T*B, Z)
-        q = torch.min(*model.q(z, model.pi(z, std)))
+        q = _pair_min(model.q_all(z, model.pi(z, std))).mean(0)  # mean over pairs of the min
         per_step = q.view(len(latents), -1).mean(dim=1)  # (T,)
         weights = rho ** torch.arange(len(latents), device=z.device, dtype=z.dtype)
         loss = -(weights * per_step).sum()
@@ -187,6 +189,11 @@ def bc_loss(
         z = _encode_steps(model, batch, slice(0, 1))[0]
     loss = F.mse_loss(model.pi(z), batch.action[0])
     return loss, {"bc_loss": float(loss.detach())}
+
+
+def _pair_min(q: torch.Tensor) -> torch.Tensor:
+    """min(Q1, Q2) of each pair of heads: (2P, N, 1) -> (P, N, 1)."""
+    return q.view(q.shape[0] // 2, 2, *q.shape[1:]).min(dim=1).values
 
 
 @torch.no_grad()

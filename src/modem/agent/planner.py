@@ -43,6 +43,13 @@ class PlannerConfig:
     # to the elites as usual.
     centre: str = "zero"
     centre_std: float = 0.1
+    # The value of a sequence from the Q heads at its end: TD-MPC takes min(Q1, Q2) (weights
+    # 1, 0, 0); with an ensemble (several pairs of Q heads) MoDem-V2 scores every head's return
+    # G_k and takes min_w * min_k G_k + mean_w * mean_k G_k + std_w * std_k G_k (its scripts:
+    # 0, 1, -10: an uncertainty penalty).
+    value_min_w: float = 1.0
+    value_mean_w: float = 0.0
+    value_std_w: float = 0.0
 
     def horizon_at(self, step: int) -> int:
         return int(min(self.horizon, linear_schedule(1, self.horizon, self.horizon_warmup, step)))
@@ -87,8 +94,18 @@ class MPPIPlanner:
             z, reward = self.model.next(z, actions[t])
             g = g + discount * reward
             discount *= self.cfg.gamma
-        q1, q2 = self.model.q(z, self.model.pi(z, self.cfg.policy_std))
-        return g + discount * torch.min(q1, q2)
+        cfg = self.cfg
+        end_action = self.model.pi(z, cfg.policy_std)
+        if (cfg.value_min_w, cfg.value_mean_w, cfg.value_std_w) == (1.0, 0.0, 0.0) and len(
+            getattr(self.model, "q_heads", ())
+        ) <= 2:
+            q1, q2 = self.model.q(z, end_action)
+            return g + discount * torch.min(q1, q2)
+        returns = g + discount * self.model.q_all(z, end_action)  # (K, N, 1), every head
+        value = cfg.value_min_w * returns.min(0).values + cfg.value_mean_w * returns.mean(0)
+        if cfg.value_std_w:
+            value = value + cfg.value_std_w * returns.std(0)
+        return value
 
     @torch.no_grad()
     def plan(self, z: torch.Tensor, *, step: int, first: bool, eval_mode: bool) -> torch.Tensor:

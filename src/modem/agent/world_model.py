@@ -178,9 +178,12 @@ class WorldModel(nn.Module):
         sizes: ModelSizes = ModelSizes(),
         bf16: bool = False,
         frozen: FrozenImageEncoder | None = None,
+        q_pairs: int = 1,
     ) -> None:
         """``bf16``: bf16 autocast of the conv stack and of every MLP's hidden layers;
-        ``frozen``: a pretrained image encoder used (frozen) instead of the conv stack."""
+        ``frozen``: a pretrained image encoder used (frozen) instead of the conv stack;
+        ``q_pairs``: pairs of Q heads (1 = TD-MPC's two; more = MoDem-V2's ensemble, whose
+        extra pairs live in ``q_extra``)."""
         super().__init__()
         z, h = sizes.latent_dim, sizes.mlp_dim
         self.sizes = sizes
@@ -198,11 +201,12 @@ class WorldModel(nn.Module):
         self.policy = mlp(z, h, action_dim)
         self.q1 = q_head(z + action_dim, h)
         self.q2 = q_head(z + action_dim, h)
+        self.q_extra = nn.ModuleList(q_head(z + action_dim, h) for _ in range(2 * (q_pairs - 1)))
         pretrained = set(frozen.modules()) if frozen is not None else set()
         for module in self.modules():  # the pretrained weights stay as loaded
             if module not in pretrained:
                 _orthogonal_init(module)
-        for head in (self.reward, self.q1, self.q2):
+        for head in (self.reward, *self.q_heads):
             nn.init.zeros_(head[-1].weight)
             nn.init.zeros_(head[-1].bias)
         if self.encoder.image is not None:  # NHWC convolutions: ~1.5x faster, same numbers
@@ -228,8 +232,19 @@ class WorldModel(nn.Module):
         return mu
 
     def q(self, z: torch.Tensor, a: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The first pair of Q heads (TD-MPC's Q1, Q2)."""
         za = torch.cat([z, a], dim=-1)
         return self.q1(za), self.q2(za)
+
+    @property
+    def q_heads(self) -> list[nn.Module]:
+        """Every Q head, pair by pair: [Q1, Q2, extra pair 1, ...]."""
+        return [self.q1, self.q2, *self.q_extra]
+
+    def q_all(self, z: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
+        """Every Q head's value: (2 * q_pairs, N, 1)."""
+        za = torch.cat([z, a], dim=-1)
+        return torch.stack([head(za) for head in self.q_heads])
 
     def parameter_count(self) -> int:
         return sum(p.numel() for p in self.parameters())

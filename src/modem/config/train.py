@@ -72,6 +72,14 @@ class TrainConfig:
     # else the BC-centred planner; 0 = off (always the learned planner)
     mix_start: int | None = None  # where that ramp starts; null = seed_steps
     bc_centre_std: float = 0.1  # std of the BC-centred planner's candidates
+    # MoDem-V2's ensemble: q_pairs pairs of Q heads (each bootstraps from its own target pair;
+    # the policy maximises their mean of pair minima); the planner scores a sequence by
+    # value_min_w * min + value_mean_w * mean + value_std_w * std over every head's return
+    # (MoDem-V2 scripts: 5 learned actor-critics, weights 0, 1, -10). 1, 1, 0, 0 = TD-MPC.
+    q_pairs: int = 1
+    value_min_w: float = 1.0
+    value_mean_w: float = 0.0
+    value_std_w: float = 0.0
     # model and optimisation
     latent_dim: int | None = None  # null = 50 (100 for humanoid)
     mlp_dim: int = 512
@@ -295,6 +303,12 @@ def check_anchor(cfg: TrainConfig) -> None:
     for key in ("bc_weight", "bc_encoder", "mix_steps"):
         if getattr(cfg, key) < 0:
             raise ModemUserError(f"{key}={getattr(cfg, key)} is not allowed; it must be >= 0")
+    if cfg.q_pairs < 1:
+        raise ModemUserError(f"q_pairs={cfg.q_pairs} is not allowed; it must be >= 1")
+    if cfg.q_pairs == 1 and cfg.value_std_w != 0:
+        raise ModemUserError(
+            f"value_std_w={cfg.value_std_w} needs an ensemble: set q_pairs >= 2 (MoDem-V2: 5)"
+        )
     if cfg.mix_start is not None and cfg.mix_start < 0:
         raise ModemUserError(f"mix_start={cfg.mix_start} is not allowed; it must be >= 0")
     p = phases(cfg)
