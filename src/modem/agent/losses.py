@@ -146,7 +146,8 @@ def policy_loss(
     bc_weight: float = 0.0,
 ) -> tuple[torch.Tensor, dict[str, float]]:
     """-sum_t rho^t min(Q1, Q2)(sg(z_t), pi(sg(z_t))) (with more pairs of Q heads: the mean over
-    pairs of each pair's min), with the Q heads frozen: only the policy receives gradients. ``std``: exploration noise of pi, as the reference code.
+    pairs of each pair's min), with the Q heads frozen: only the policy receives gradients.
+    ``std``: exploration noise of pi, as the reference code.
 
     ``demo`` = (latents z_0 of the demo samples, their actions) with ``bc_weight`` > 0: TD3+BC
     (Fujimoto & Gu 2021): the Q term divided by its batch mean magnitude (no gradient through
