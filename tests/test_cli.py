@@ -76,3 +76,15 @@ def test_console_entry_point_runs():
     assert proc.returncode == 0 and "envs show TASK" in proc.stdout
     proc = subprocess.run([exe, "envs", "show", "nope-nope"], capture_output=True, text=True)
     assert proc.returncode == 2 and "Traceback" not in proc.stderr
+
+
+def test_sweep_run_dirs_are_accepted_as_paths():
+    from modem.cli import quote_paths
+    from modem.config import compose
+
+    path = "runs/sweeps/s/bc_weight=2.5,task=mw-reach"
+    (arg,) = quote_paths([f"checkpoint={path}"])
+    assert compose("eval", [arg]).checkpoint == path
+    assert quote_paths(["episodes=3", "checkpoint=runs/a"]) == ["episodes=3", "checkpoint=runs/a"]
+    (arg,) = quote_paths(["resume=runs/it's=1"])
+    assert compose("train", [arg]).resume == "runs/it's=1"

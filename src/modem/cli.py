@@ -68,6 +68,23 @@ def _positional(args: list[str], usage: str) -> tuple[str, list[str]]:
     return args[0], args[1:]
 
 
+PATH_KEYS = ("checkpoint", "resume", "run_dir", "demo_dir", "data_dir", "out")
+
+
+def quote_paths(args: list[str]) -> list[str]:
+    """Path settings whose value holds characters of Hydra's override grammar (a sweep's run
+    dir ``runs/sweeps/s/seed=1,task=mw-reach``) are passed to Hydra quoted, as a plain string."""
+    out = []
+    for item in args:
+        key, sep, value = item.partition("=")
+        special = any(c in value for c in "=,[]{}()'\" ")
+        if sep and key in PATH_KEYS and special and not value.startswith(("'", '"')):
+            value = "'" + value.replace("\\", "\\\\").replace("'", "\\'") + "'"
+            item = f"{key}={value}"
+        out.append(item)
+    return out
+
+
 def cmd_train(args: list[str]) -> int:
     from omegaconf import OmegaConf
 
@@ -75,7 +92,7 @@ def cmd_train(args: list[str]) -> int:
     from modem.config.train import TrainConfig
     from modem.trainer import train
 
-    cfg = compose("train", args)
+    cfg = compose("train", quote_paths(args))
     values = OmegaConf.to_container(cfg, resolve=True)
     user_keys = frozenset(a.partition("=")[0] for a in args)
     train(TrainConfig(**values), user_keys)
@@ -86,7 +103,7 @@ def cmd_eval(args: list[str]) -> int:
     from modem.config import compose
     from modem.trainer import evaluate_checkpoint
 
-    cfg = compose("eval", args)
+    cfg = compose("eval", quote_paths(args))
     if not cfg.checkpoint:
         raise ModemUserError(
             "usage: modem eval checkpoint=RUN_DIR_OR_FILE [episodes=30] [plan=false]"
@@ -99,7 +116,7 @@ def cmd_diagnose(args: list[str]) -> int:
     from modem.config import compose
     from modem.diagnose import diagnose
 
-    cfg = compose("diagnose", args)
+    cfg = compose("diagnose", quote_paths(args))
     if not cfg.checkpoint:
         raise ModemUserError(
             "usage: modem diagnose checkpoint=RUN_DIR_OR_FILE [states=512] [episodes=2]"
