@@ -303,3 +303,32 @@ def test_each_pair_bootstraps_from_its_own_target_pair():
     agent.model.zero_grad(set_to_none=True)
     policy_loss(agent.model, latents)[0].backward()
     assert all(p.grad is None for h in agent.model.q_heads for p in h.parameters())
+
+
+def test_with_bc_centre_std_zero_the_bc_policy_itself_acts_before_the_handover():
+    agent = make_agent(AnchorConfig(mix_start=100, mix_steps=100, bc_centre_std=0.0, ibrl=True))
+    bc = agent.snapshot_bc()
+    obs = [{"state": np.random.default_rng(i).normal(size=3).astype(np.float32)} for i in range(4)]
+    with torch.no_grad():
+        expected = bc.pi(bc.encode(None, torch.from_numpy(np.stack([o["state"] for o in obs]))))
+    actions = agent.act_batch(obs, step=50, first=True, eval_mode=True)
+    assert np.array_equal(actions, expected.numpy())  # exactly the BC policy in evaluation
+    noisy = agent.act_batch(obs, step=50, first=True, eval_mode=False)
+    assert 0 < np.abs(noisy - expected.numpy()).max() < 0.6  # plus exploration noise
+
+
+def test_remedies_anchored_sets_the_bundle_under_your_own_settings():
+    from modem.config.train import apply_preset
+
+    cfg = apply_preset(TrainConfig(remedies="anchored", steps=6000, seed_steps=1000), set())
+    assert cfg.freeze_pretrain and cfg.plan_centre == "policy" and cfg.ibrl
+    assert cfg.bc_weight == 2.5 and cfg.bc_centre_std == 0.0
+    assert cfg.mix_steps == 5000  # the handover spans the rest of the run
+    check(cfg)
+    mine = apply_preset(TrainConfig(remedies="anchored", bc_weight=10.0, mix_steps=7),
+                        {"remedies", "bc_weight", "mix_steps"})  # fmt: skip
+    assert mine.bc_weight == 10.0 and mine.mix_steps == 7 and mine.ibrl
+    with pytest.raises(ModemUserError, match="remedies='best' is not allowed"):
+        apply_preset(TrainConfig(remedies="best"), {"remedies"})
+    with pytest.raises(ModemUserError, match="remedies=anchored is for algo=modem"):
+        apply_preset(TrainConfig(remedies="anchored", algo="tdmpc"), {"remedies", "algo"})

@@ -35,7 +35,8 @@ class AnchorConfig:
     - ``mix_start`` / ``mix_steps``: MoDem-V2's handover (``mix_schedule``): each decision uses
       the learned planner with probability rising linearly 0 -> 1 from ``mix_start`` over
       ``mix_steps`` interaction steps, else the BC-centred planner (samples around the frozen
-      BC policy's action, std ``bc_centre_std``, picked by min-Q). ``mix_steps=0`` = off.
+      BC policy's action, std ``bc_centre_std``, picked by min-Q; 0 = the BC action itself).
+      ``mix_steps=0`` = off.
     """
 
     bc_weight: float = 0.0
@@ -242,10 +243,16 @@ class TDMPCAgent:
         BC policy's action (the first is that action itself), std ``bc_centre_std``, scored by
         min-Q of the learned model (MoDem-V2 scores them with the BC actor-critic's own Q on
         the frozen latents; we have one Q), one elite drawn by score; exploration noise
-        ``min_std`` in training. Actions (N, A)."""
+        ``min_std`` in training. ``bc_centre_std=0``: the BC policy's action itself (plus that
+        noise in training), as MoDem-V2 acts while seeding. Actions (N, A)."""
         pc = self.cfg.planner
         n, a_dim = bc_action.shape
         gen = self._generator_on(z.device)
+        if self.cfg.anchor.bc_centre_std == 0:
+            if eval_mode:
+                return bc_action
+            noise = torch.randn(n, a_dim, device=z.device, generator=gen)
+            return (bc_action + pc.min_std_at(step) * noise).clamp(-1, 1)
         noise = torch.randn(n, pc.samples, a_dim, device=z.device, generator=gen)
         noise[:, 0] = 0.0
         cand = (bc_action[:, None] + self.cfg.anchor.bc_centre_std * noise).clamp(-1, 1)

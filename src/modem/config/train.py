@@ -28,6 +28,10 @@ class TrainConfig:
     seed: int = 1
     steps: int = 100_000  # interaction steps, seeding included
     preset: str = "paper"  # paper | quick (applied before your overrides)
+    # none (the paper's MoDem) | anchored (the remedies of issue 11 that keep the demos' head
+    # start: freeze_pretrain, plan_centre=policy, bc_weight=2.5, ibrl, and the handover to the
+    # planner over the rest of the run; docs/training.md). Your own settings of those win.
+    remedies: str = "none"
     # observations
     obs: str = "rgb+state"  # rgb+state | rgb | state
     image_size: int = 224
@@ -71,7 +75,8 @@ class TrainConfig:
     mix_steps: int = 0  # MoDem-V2 mix_schedule: P(learned planner) 0 -> 1 over these steps,
     # else the BC-centred planner; 0 = off (always the learned planner)
     mix_start: int | None = None  # where that ramp starts; null = seed_steps
-    bc_centre_std: float = 0.1  # std of the BC-centred planner's candidates
+    bc_centre_std: float = 0.1  # std of the BC-centred planner's candidates; 0 = act with the
+    # frozen BC policy itself before the handover (exploration noise min_std in training)
     # MoDem-V2's ensemble: q_pairs pairs of Q heads (each bootstraps from its own target pair;
     # the policy maximises their mean of pair minima); the planner scores a sequence by
     # value_min_w * min + value_mean_w * mean + value_std_w * std over every head's return
@@ -180,11 +185,36 @@ class Phases:
     demos_in_replay: bool  # demos appended to the replay buffer (tdmpc-demos, oversample off)
 
 
+# remedies=anchored (issue 11): what keeps MoDem at or above its BC policy at small budgets
+# (docs/results.md section 5). mix_steps, unless set, is the rest of the run after seeding.
+REMEDIES: dict[str, dict[str, Any]] = {
+    "none": {},
+    "anchored": dict(
+        freeze_pretrain=True, plan_centre="policy", bc_weight=2.5, ibrl=True, bc_centre_std=0.0,
+    ),
+}  # fmt: skip
+
+
 def apply_preset(cfg: TrainConfig, overrides: set[str]) -> TrainConfig:
-    """The preset's values, except for keys the user set explicitly."""
+    """The preset's values, then the ``remedies`` bundle's, except for keys the user set
+    explicitly. A preset's ``remedies`` applies to algo=modem only (the baselines of a quick
+    sweep stay the baselines); ``remedies`` set by hand is checked like any setting."""
     if cfg.preset not in PRESETS:
         raise ModemUserError(f"preset={cfg.preset!r} is not allowed; use {', '.join(PRESETS)}")
     values = {k: v for k, v in PRESETS[cfg.preset].items() if k not in overrides}
+    if "remedies" in values and cfg.algo != "modem":
+        del values["remedies"]
+    cfg = replace(cfg, **values)
+    if cfg.remedies not in REMEDIES:
+        raise ModemUserError(f"remedies={cfg.remedies!r} is not allowed; use {', '.join(REMEDIES)}")
+    if cfg.remedies != "none" and cfg.algo != "modem":
+        raise ModemUserError(
+            f"remedies={cfg.remedies} is for algo=modem (it needs the BC policy of phase 1); "
+            f"algo={cfg.algo}"
+        )
+    values = {k: v for k, v in REMEDIES[cfg.remedies].items() if k not in overrides}
+    if cfg.remedies == "anchored" and "mix_steps" not in overrides:
+        values["mix_steps"] = max(1, cfg.steps - cfg.seed_steps)
     return replace(cfg, **values)
 
 
@@ -297,10 +327,11 @@ def check_anchor(cfg: TrainConfig) -> None:
     """The remedies of issue 11: their ranges, and that they have what they need."""
     if cfg.plan_centre not in ("zero", "policy"):
         raise ModemUserError(f"plan_centre={cfg.plan_centre!r} is not allowed; use zero or policy")
-    for key in ("plan_centre_std", "bc_centre_std"):
-        if not getattr(cfg, key) > 0:
-            raise ModemUserError(f"{key}={getattr(cfg, key)} is not allowed; it must be > 0")
-    for key in ("bc_weight", "bc_encoder", "mix_steps"):
+    if not cfg.plan_centre_std > 0:
+        raise ModemUserError(
+            f"plan_centre_std={cfg.plan_centre_std} is not allowed; it must be > 0"
+        )
+    for key in ("bc_weight", "bc_encoder", "mix_steps", "bc_centre_std"):
         if getattr(cfg, key) < 0:
             raise ModemUserError(f"{key}={getattr(cfg, key)} is not allowed; it must be >= 0")
     if cfg.q_pairs < 1:
