@@ -28,6 +28,22 @@ AGENT_ARGS = ["--sizes", "0", "--repeats", "1", "--batch", "16", "--precision", 
         ("agent_speed.py", AGENT_ARGS, "| state |"),
         ("replay_memory.py", ["--steps", "1000", "--sizes", "32", "--repeats", "2"], "| 32 |"),
         ("train_loop.py", TINY_TRAIN, "| part | seconds | share |"),
+        (
+            "speed_vs_commit.py",
+            [
+                "--baseline",
+                "HEAD",
+                "--sizes",
+                "0",
+                "--rounds",
+                "1",
+                "--repeats",
+                "1",
+                "--batch",
+                "16",
+            ],
+            "| state | update |",
+        ),
     ],
 )
 def test_benchmark_runs_at_tiny_size(script, args, table, tmp_path):
@@ -38,12 +54,15 @@ def test_benchmark_runs_at_tiny_size(script, args, table, tmp_path):
         "agent_speed.py": ["--out", str(out)],
         "replay_memory.py": ["--out", str(out), "--dir", str(tmp_path)],
         "train_loop.py": [],
+        "speed_vs_commit.py": [],
     }[script]
     env = {**os.environ, "MODEM_CACHE": str(tmp_path / "cache")}
     proc = subprocess.run([sys.executable, str(BENCH / script), *args, *extra], cwd=tmp_path,
                           env=env, capture_output=True, text=True, timeout=300)  # fmt: skip
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert table in proc.stdout
+    if script == "speed_vs_commit.py":  # prints its table only
+        return
     if script == "train_loop.py":
         out = tmp_path / "runs" / "benchmarks" / "train_loop.json"
     assert json.loads(out.read_text())
