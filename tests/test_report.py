@@ -128,3 +128,17 @@ def test_report_takes_sweep_run_dirs_whose_names_hold_equals_signs(tmp_path, cap
     run = make_run(tmp_path, "algo=modem,seed=1,task=mw-drawer-close", [(1000, 0.5)])
     assert main(["report", str(run), f"out={tmp_path / 'out'}"]) == 0
     assert "| mw-drawer-close | modem | 1000 |" in capsys.readouterr().out
+
+
+def test_a_remedies_bundle_is_named_once_in_labels(tmp_path):
+    from modem.config.train import REMEDIES
+
+    bundle = {**REMEDIES["anchored"], "mix_steps": 5000, "steps": 6000, "seed_steps": 1000}
+    make_run(tmp_path, "paper", [(1000, 0.0)], steps=6000, seed_steps=1000)
+    make_run(tmp_path, "anch", [(1000, 0.4)], remedies="anchored", **bundle)
+    make_run(tmp_path, "anch10", [(1000, 0.4)], remedies="anchored", **{**bundle, "bc_weight": 10})
+    runs = find_runs([tmp_path])
+    labels = {r.path.name: lab for r, lab in zip(runs, method_labels(runs), strict=True)}
+    assert labels["paper"] == "modem remedies=none"
+    assert labels["anch"] == "modem remedies=anchored"
+    assert labels["anch10"] == "modem bc_weight=10 remedies=anchored"

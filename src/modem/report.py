@@ -129,17 +129,37 @@ def with_bc_policy(runs: list[Run]) -> list[Run]:
     return [r for r in runs if r.algo not in ("bc", "bc-frozen")] + list(policies.values()) + frozen
 
 
+def _bundled(config: dict) -> set[str]:
+    """The settings of a run that its ``remedies`` bundle explains (they take the bundle's
+    values, or the defaults for remedies=none): ``remedies=...`` names them in a label."""
+    from dataclasses import fields
+
+    from modem.config.train import REMEDIES, TrainConfig
+
+    name = str(config.get("remedies", "none"))
+    if name not in REMEDIES:
+        return set()
+    defaults = {f.name: f.default for f in fields(TrainConfig)}
+    keys = {k for bundle in REMEDIES.values() for k in bundle} | {"mix_steps"}
+    expected = {k: defaults[k] for k in keys} | REMEDIES[name]
+    if name != "none":
+        expected["mix_steps"] = max(1, int(config["steps"]) - int(config["seed_steps"]))
+    return {k for k in keys if str(config.get(k, defaults[k])) == str(expected[k])}
+
+
 def method_labels(runs: list[Run]) -> list[str]:
     """``algo``, plus ``key=value`` for each setting (outside NOT_A_METHOD) that varies among
-    runs of that algo on one task (so ablations of one algo get distinct names)."""
+    runs of that algo on one task (so ablations of one algo get distinct names); settings a
+    ``remedies=`` bundle explains are left to its name."""
     labels = []
     for run in runs:
         peers = [r for r in runs if r.algo == run.algo and r.task == run.task]
         keys = sorted({k for r in peers for k in r.config} - set(NOT_A_METHOD))
+        bundled = _bundled(run.config)
         extra = [
             f"{k}={run.config.get(k)}"
             for k in keys
-            if len({str(r.config.get(k)) for r in peers}) > 1
+            if len({str(r.config.get(k)) for r in peers}) > 1 and k not in bundled
         ]
         labels.append(" ".join([run.algo, *extra]))
     return labels
