@@ -322,12 +322,12 @@ def test_remedies_anchored_sets_the_bundle_under_your_own_settings():
 
     cfg = apply_preset(TrainConfig(remedies="anchored", steps=6000, seed_steps=1000), set())
     assert cfg.freeze_pretrain and cfg.plan_centre == "policy" and cfg.ibrl
-    assert cfg.bc_weight == 2.5 and cfg.bc_centre_std == 0.0
+    assert cfg.bc_weight == 10.0 and cfg.bc_centre_std == 0.0
     assert cfg.mix_steps == 5000  # the handover spans the rest of the run
     check(cfg)
-    mine = apply_preset(TrainConfig(remedies="anchored", bc_weight=10.0, mix_steps=7),
+    mine = apply_preset(TrainConfig(remedies="anchored", bc_weight=2.5, mix_steps=7),
                         {"remedies", "bc_weight", "mix_steps"})  # fmt: skip
-    assert mine.bc_weight == 10.0 and mine.mix_steps == 7 and mine.ibrl
+    assert mine.bc_weight == 2.5 and mine.mix_steps == 7 and mine.ibrl
     with pytest.raises(ModemUserError, match="remedies='best' is not allowed"):
         apply_preset(TrainConfig(remedies="best"), {"remedies"})
     with pytest.raises(ModemUserError, match="remedies=anchored is for algo=modem"):

@@ -136,9 +136,9 @@ def test_a_remedies_bundle_is_named_once_in_labels(tmp_path):
     bundle = {**REMEDIES["anchored"], "mix_steps": 5000, "steps": 6000, "seed_steps": 1000}
     make_run(tmp_path, "paper", [(1000, 0.0)], steps=6000, seed_steps=1000)
     make_run(tmp_path, "anch", [(1000, 0.4)], remedies="anchored", **bundle)
-    make_run(tmp_path, "anch10", [(1000, 0.4)], remedies="anchored", **{**bundle, "bc_weight": 10})
+    make_run(tmp_path, "anch10", [(1000, 0.4)], remedies="anchored", **{**bundle, "bc_weight": 2.5})
     runs = find_runs([tmp_path])
     labels = {r.path.name: lab for r, lab in zip(runs, method_labels(runs), strict=True)}
     assert labels["paper"] == "modem remedies=none"
     assert labels["anch"] == "modem remedies=anchored"
-    assert labels["anch10"] == "modem bc_weight=10 remedies=anchored"
+    assert labels["anch10"] == "modem bc_weight=2.5 remedies=anchored"

@@ -29,7 +29,7 @@ class TrainConfig:
     steps: int = 100_000  # interaction steps, seeding included
     preset: str = "paper"  # paper | quick (applied before your overrides)
     # none (the paper's MoDem) | anchored (the remedies of issue 11 that keep the demos' head
-    # start: freeze_pretrain, plan_centre=policy, bc_weight=2.5, ibrl, and the handover to the
+    # start: freeze_pretrain, plan_centre=policy, bc_weight=10, ibrl, and the handover to the
     # planner over the rest of the run; docs/training.md). Your own settings of those win.
     remedies: str = "none"
     # observations
@@ -190,7 +190,7 @@ class Phases:
 REMEDIES: dict[str, dict[str, Any]] = {
     "none": {},
     "anchored": dict(
-        freeze_pretrain=True, plan_centre="policy", bc_weight=2.5, ibrl=True, bc_centre_std=0.0,
+        freeze_pretrain=True, plan_centre="policy", bc_weight=10.0, ibrl=True, bc_centre_std=0.0,
     ),
 }  # fmt: skip
 
