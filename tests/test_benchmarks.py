@@ -18,6 +18,8 @@ TINY_TRAIN = ["task=mw-reach", "steps=150", "seed_steps=100", "pretrain_updates=
               "checkpoint_every=100"]  # fmt: skip
 
 AGENT_ARGS = ["--sizes", "0", "--repeats", "1", "--batch", "16", "--precision", "fp32"]
+SPEED_ARGS = ["--baseline", "HEAD", "--sizes", "0", "--rounds", "1", "--repeats", "1",
+              "--batch", "16"]  # fmt: skip
 
 
 @pytest.mark.parametrize(
@@ -28,22 +30,8 @@ AGENT_ARGS = ["--sizes", "0", "--repeats", "1", "--batch", "16", "--precision", 
         ("agent_speed.py", AGENT_ARGS, "| state |"),
         ("replay_memory.py", ["--steps", "1000", "--sizes", "32", "--repeats", "2"], "| 32 |"),
         ("train_loop.py", TINY_TRAIN, "| part | seconds | share |"),
-        (
-            "speed_vs_commit.py",
-            [
-                "--baseline",
-                "HEAD",
-                "--sizes",
-                "0",
-                "--rounds",
-                "1",
-                "--repeats",
-                "1",
-                "--batch",
-                "16",
-            ],
-            "| state | update |",
-        ),
+        ("speed_vs_commit.py", SPEED_ARGS, "| state | update |"),
+        ("phase3_drift_probe.py", [*TINY_TRAIN, "updates=10"], "| encoder frozen, policy trains |"),
     ],
 )
 def test_benchmark_runs_at_tiny_size(script, args, table, tmp_path):
@@ -55,13 +43,14 @@ def test_benchmark_runs_at_tiny_size(script, args, table, tmp_path):
         "replay_memory.py": ["--out", str(out), "--dir", str(tmp_path)],
         "train_loop.py": [],
         "speed_vs_commit.py": [],
+        "phase3_drift_probe.py": [],
     }[script]
     env = {**os.environ, "MODEM_CACHE": str(tmp_path / "cache")}
     proc = subprocess.run([sys.executable, str(BENCH / script), *args, *extra], cwd=tmp_path,
                           env=env, capture_output=True, text=True, timeout=300)  # fmt: skip
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert table in proc.stdout
-    if script == "speed_vs_commit.py":  # prints its table only
+    if script in ("speed_vs_commit.py", "phase3_drift_probe.py"):  # print their table only
         return
     if script == "train_loop.py":
         out = tmp_path / "runs" / "benchmarks" / "train_loop.json"
