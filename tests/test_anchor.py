@@ -332,3 +332,59 @@ def test_remedies_anchored_sets_the_bundle_under_your_own_settings():
         apply_preset(TrainConfig(remedies="best"), {"remedies"})
     with pytest.raises(ModemUserError, match="remedies=anchored is for algo=modem"):
         apply_preset(TrainConfig(remedies="anchored", algo="tdmpc"), {"remedies", "algo"})
+
+
+# -- in the trainer --------------------------------------------------------------------------
+TINY = dict(
+    task="mw-reach", obs="state", steps=300, seed_steps=100, pretrain_updates=10, demos=2,
+    bc_updates=20, batch_size=16, samples=16, elites=4, iterations=1, mlp_dim=32, enc_dim=16,
+    latent_dim=8, eval_every=100, eval_episodes=2, checkpoint_every=100, tensorboard=False,
+    horizon_warmup=100, demo_fraction_steps=200, threads=1,
+)  # fmt: skip
+
+
+@pytest.fixture
+def demo_cache(tmp_path_factory, monkeypatch):
+    cache = tmp_path_factory.getbasetemp() / "modem-cache"
+    monkeypatch.setenv("MODEM_CACHE", str(cache))
+    return cache
+
+
+def test_freeze_pretrain_keeps_the_bc_policy_through_phase_2(tmp_path, demo_cache):
+    from tqdm import tqdm
+
+    from modem.trainer import Trainer
+
+    trainer = Trainer(TrainConfig(**TINY, freeze_pretrain=True), tmp_path / "r")
+    trainer.phase_1_pretrain_policy()
+    bc = {k: v.clone() for k, v in trainer.agent.model.state_dict().items()}
+    with tqdm(disable=True) as bar:
+        trainer.phase_2_seed(bar)
+    after = trainer.agent.model.state_dict()
+    for k, v in bc.items():
+        assert torch.equal(after[k], v) == k.startswith(("encoder.", "policy.")), k
+    # so the policy after phase 2 evaluates exactly as the BC policy did
+    saved = torch.load(tmp_path / "r" / "checkpoint.pt", weights_only=True)
+    assert all(torch.equal(saved["bc_model"][k], v) for k, v in bc.items())
+
+
+def test_an_anchored_run_trains_logs_and_resumes(tmp_path, demo_cache):
+    import csv
+
+    from modem.config.train import apply_preset
+    from modem.trainer import evaluate_checkpoint, resume_run, train
+
+    cfg = apply_preset(TrainConfig(**TINY, remedies="anchored", run_dir=str(tmp_path / "r")),
+                       {"remedies"})  # fmt: skip
+    assert cfg.mix_steps == 200
+    run = train(cfg, frozenset({"remedies"}))
+    with (run / "eval.csv").open() as f:
+        evals = list(csv.DictReader(f))
+    # right after phase 2 the BC policy itself acts: the same episodes as its own evaluation
+    assert evals[0]["phase"] == "bc" and evals[1]["phase"] == "seed"
+    assert evals[1]["return"] == evals[0]["return"]
+    with (run / "train.csv").open() as f:
+        shares = [float(r["bc_action_share"]) for r in csv.DictReader(f) if r["bc_action_share"]]
+    assert shares and shares[0] > shares[-1]  # the handover: fewer BC actions as it goes
+    assert resume_run(run) == run  # complete: nothing to do, and the bc_model loads
+    assert 0 <= evaluate_checkpoint(run, episodes=1)["success"] <= 1
