@@ -1,5 +1,7 @@
-"""End-to-end learning on a real task, on CPU in a few minutes: MoDem (quick preset, state
-input) must end clearly above the success of its own BC policy, which phase 1 evaluates."""
+"""End-to-end learning on a real task, on CPU in a few minutes: the paper's MoDem (quick
+preset with remedies=none, state input) must end clearly above the success of its own BC
+policy, which phase 1 evaluates. (The quick preset's remedies=anchored is measured in
+docs/results.md section 5; tests/test_anchor.py checks its mechanics end to end.)"""
 
 from __future__ import annotations
 
@@ -17,7 +19,7 @@ def demo_cache(tmp_path_factory, monkeypatch):
 
 
 def test_modem_rises_above_its_bc_policy_on_drawer_close(tmp_path):
-    overrides = dict(steps=3000, tensorboard=False, run_dir=str(tmp_path / "run"))
+    overrides = dict(steps=3000, tensorboard=False, run_dir=str(tmp_path / "run"), remedies="none")
     cfg = TrainConfig(preset="quick", task="mw-drawer-close", **overrides)
     run = train(cfg, frozenset({"preset", "task", *overrides}))
     with (run / "eval.csv").open() as f:

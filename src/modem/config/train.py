@@ -164,14 +164,17 @@ class TrainConfig:
 # The reduced-compute preset: state input, smaller planner and networks, short seeding, so a
 # 2-core CPU finishes a run in minutes; its task (unless you name one) is Meta-World drawer-close,
 # where 5 scripted demos give a BC policy of about 50% success that MoDem lifts to ~100% within
-# a few thousand steps (docs/training.md). Every other value stays the paper's.
+# a few thousand steps (docs/training.md). It uses remedies=anchored (for algo=modem), which
+# keeps the BC policy's level at this budget where the paper's MoDem falls to 0 on the harder
+# tasks (docs/results.md section 5); remedies=none gives the paper's algorithm. Every other
+# value stays the paper's.
 PRESETS: dict[str, dict[str, Any]] = {
     "paper": {},
     "quick": dict(
         task="mw-drawer-close", obs="state", steps=6000, seed_steps=1000, pretrain_updates=500,
         samples=128, elites=16, iterations=2, batch_size=128, mlp_dim=256, enc_dim=128,
         eval_every=1000, eval_episodes=20, demo_fraction_steps=5000, horizon_warmup=2000,
-        checkpoint_every=1000,
+        checkpoint_every=1000, remedies="anchored",
     ),
 }  # fmt: skip
 
@@ -343,18 +346,24 @@ def check_anchor(cfg: TrainConfig) -> None:
     if cfg.mix_start is not None and cfg.mix_start < 0:
         raise ModemUserError(f"mix_start={cfg.mix_start} is not allowed; it must be >= 0")
     p = phases(cfg)
+    hint = (
+        f" (they come from remedies={cfg.remedies}; remedies=none is the paper's MoDem)"
+        if cfg.remedies != "none"
+        else ""
+    )
     needs_bc = [k for k, on in (("ibrl", cfg.ibrl), ("mix_steps", cfg.mix_steps > 0),
                                 ("freeze_pretrain", cfg.freeze_pretrain)) if on]  # fmt: skip
     if needs_bc and not p.bc_init:
         raise ModemUserError(
             f"{', '.join(needs_bc)} need(s) the BC policy of phase 1 as the agent's start "
             f"(algo=modem with demos and bc_pretrain on); algo={cfg.algo}, demos={cfg.demos}"
+            + hint
         )
     needs_demo_batches = [k for k in ("bc_weight", "bc_encoder") if getattr(cfg, k) > 0]
     if needs_demo_batches and not p.oversample:
         raise ModemUserError(
             f"{', '.join(needs_demo_batches)} > 0 need(s) demo batches (oversample on, demos >= "
-            f"1); algo={cfg.algo}, demos={cfg.demos}, oversample={cfg.oversample}"
+            f"1); algo={cfg.algo}, demos={cfg.demos}, oversample={cfg.oversample}" + hint
         )
 
 
