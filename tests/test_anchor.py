@@ -225,6 +225,7 @@ def test_update_with_frozen_encoder_and_policy_trains_only_the_rest():
         ({"algo": "tdmpc-demos", "bc_weight": 0.4}, "bc_weight > 0 need(s) demo batches"),
         ({"oversample": False, "bc_encoder": 1.0}, "bc_encoder > 0 need(s) demo batches"),
         ({"q_pairs": 0}, "q_pairs=0 is not allowed"),
+        ({"mix_unit": "hour"}, "mix_unit='hour' is not allowed"),
         ({"value_std_w": -10.0}, "value_std_w=-10.0 needs an ensemble"),
     ],
 )
@@ -323,7 +324,7 @@ def test_remedies_anchored_sets_the_bundle_under_your_own_settings():
     cfg = apply_preset(TrainConfig(remedies="anchored", steps=6000, seed_steps=1000), set())
     assert cfg.freeze_pretrain and cfg.plan_centre == "policy" and cfg.ibrl
     assert cfg.bc_weight == 10.0 and cfg.bc_centre_std == 0.0
-    assert cfg.mix_steps == 5000  # the handover spans the rest of the run
+    assert cfg.mix_steps == 5000 and cfg.mix_unit == "episode"  # over the rest of the run
     check(cfg)
     mine = apply_preset(TrainConfig(remedies="anchored", bc_weight=2.5, mix_steps=7),
                         {"remedies", "bc_weight", "mix_steps"})  # fmt: skip
@@ -388,3 +389,19 @@ def test_an_anchored_run_trains_logs_and_resumes(tmp_path, demo_cache):
     assert shares and shares[0] > shares[-1]  # the handover: fewer BC actions as it goes
     assert resume_run(run) == run  # complete: nothing to do, and the bc_model loads
     assert 0 <= evaluate_checkpoint(run, episodes=1)["success"] <= 1
+
+
+def test_mix_per_episode_keeps_one_controller_for_the_whole_episode():
+    agent = make_agent(AnchorConfig(mix_start=0, mix_steps=200, bc_centre_std=0.0,
+                                    mix_unit="episode"))  # fmt: skip
+    agent.snapshot_bc()
+    obs = [{"state": np.zeros(3, np.float32)} for _ in range(64)]
+    agent.act_batch(obs, step=100, first=True, eval_mode=True)  # p(planner) = 0.5
+    drawn = agent._episode_bc.clone()
+    assert 0 < drawn.float().mean() < 1
+    for t in range(1, 5):  # later steps of the episode: the same split, whatever p is now
+        agent.act_batch(obs, step=100 + 40 * t, first=False, eval_mode=True)
+        assert torch.equal(agent._episode_bc, drawn)
+        assert agent.last_decision["bc_centred"] == float(drawn.float().mean())
+    agent.act_batch(obs, step=300, first=True, eval_mode=True)  # a new episode: p = 1
+    assert agent.last_decision["bc_centred"] == 0.0

@@ -116,6 +116,7 @@ def build_agent(
             ibrl=cfg.ibrl,
             mix_start=cfg.seed_steps if cfg.mix_start is None else cfg.mix_start,
             mix_steps=cfg.mix_steps,
+            mix_unit=cfg.mix_unit,
             bc_centre_std=cfg.bc_centre_std,
         ),
     )

@@ -36,7 +36,8 @@ class AnchorConfig:
       the learned planner with probability rising linearly 0 -> 1 from ``mix_start`` over
       ``mix_steps`` interaction steps, else the BC-centred planner (samples around the frozen
       BC policy's action, std ``bc_centre_std``, picked by min-Q; 0 = the BC action itself).
-      ``mix_steps=0`` = off.
+      ``mix_steps=0`` = off. ``mix_unit=episode``: one draw per episode (drawn at its first
+      step), so an episode is acted by one of the two from start to end, not alternately.
     """
 
     bc_weight: float = 0.0
@@ -44,6 +45,7 @@ class AnchorConfig:
     ibrl: bool = False
     mix_start: int = 0
     mix_steps: int = 0
+    mix_unit: str = "step"  # step (MoDem-V2: a new draw every decision) | episode
     bc_centre_std: float = 0.1
 
     @property
@@ -122,6 +124,7 @@ class TDMPCAgent:
         # and of the diagnosis; None before phase 1 or without one
         self.bc_model: WorldModel | None = None
         self.last_decision: dict[str, float] = {}  # share of BC actions in the last act call
+        self._episode_bc: torch.Tensor | None = None  # mix_unit=episode: this episode's draw
 
     def snapshot_bc(self) -> WorldModel:
         """Keep a frozen copy of the current model as the BC policy (called after phase 1)."""
@@ -212,9 +215,19 @@ class TDMPCAgent:
         bc_action = self.bc_model.pi(self.bc_model.encode(rgb, state))  # (N, A)
         use_bc = torch.zeros(n, dtype=torch.bool, device=z.device)
         p_plan = anchor.planner_probability(step)
-        if p_plan < 1.0:
+        per_episode = anchor.mix_unit == "episode"
+        if (
+            per_episode
+            and not first
+            and self._episode_bc is not None
+            and len(self._episode_bc) == n
+        ):
+            use_bc = self._episode_bc
+        elif p_plan < 1.0:
             draw = torch.rand(n, device=z.device, generator=self._generator_on(z.device))
             use_bc = draw >= p_plan
+        if per_episode and first:
+            self._episode_bc = use_bc
         if bool(use_bc.all()):
             actions = self.bc_centred(z, bc_action, step=step, eval_mode=eval_mode)
         else:

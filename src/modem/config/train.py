@@ -75,6 +75,8 @@ class TrainConfig:
     mix_steps: int = 0  # MoDem-V2 mix_schedule: P(learned planner) 0 -> 1 over these steps,
     # else the BC-centred planner; 0 = off (always the learned planner)
     mix_start: int | None = None  # where that ramp starts; null = seed_steps
+    mix_unit: str = "step"  # step (MoDem-V2: drawn every decision) | episode (one draw per
+    # episode: no switching between the two controllers inside an episode)
     bc_centre_std: float = 0.1  # std of the BC-centred planner's candidates; 0 = act with the
     # frozen BC policy itself before the handover (exploration noise min_std in training)
     # MoDem-V2's ensemble: q_pairs pairs of Q heads (each bootstraps from its own target pair;
@@ -194,6 +196,7 @@ REMEDIES: dict[str, dict[str, Any]] = {
     "none": {},
     "anchored": dict(
         freeze_pretrain=True, plan_centre="policy", bc_weight=10.0, ibrl=True, bc_centre_std=0.0,
+        mix_unit="episode",
     ),
 }  # fmt: skip
 
@@ -328,6 +331,8 @@ ANCHOR_KEYS = ("freeze_pretrain", "plan_centre", "bc_weight", "bc_encoder", "ibr
 
 def check_anchor(cfg: TrainConfig) -> None:
     """The remedies of issue 11: their ranges, and that they have what they need."""
+    if cfg.mix_unit not in ("step", "episode"):
+        raise ModemUserError(f"mix_unit={cfg.mix_unit!r} is not allowed; use step or episode")
     if cfg.plan_centre not in ("zero", "policy"):
         raise ModemUserError(f"plan_centre={cfg.plan_centre!r} is not allowed; use zero or policy")
     if not cfg.plan_centre_std > 0:
@@ -356,8 +361,7 @@ def check_anchor(cfg: TrainConfig) -> None:
     if needs_bc and not p.bc_init:
         raise ModemUserError(
             f"{', '.join(needs_bc)} need(s) the BC policy of phase 1 as the agent's start "
-            f"(algo=modem with demos and bc_pretrain on); algo={cfg.algo}, demos={cfg.demos}"
-            + hint
+            f"(algo=modem with demos and bc_pretrain on); algo={cfg.algo}, demos={cfg.demos}" + hint
         )
     needs_demo_batches = [k for k in ("bc_weight", "bc_encoder") if getattr(cfg, k) > 0]
     if needs_demo_batches and not p.oversample:
