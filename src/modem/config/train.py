@@ -30,7 +30,8 @@ class TrainConfig:
     preset: str = "paper"  # paper | quick (applied before your overrides)
     # none (the paper's MoDem) | anchored (the remedies of issue 11 that keep the demos' head
     # start: freeze_pretrain, plan_centre=policy, bc_weight=10, ibrl, and the handover to the
-    # planner over the rest of the run; docs/training.md). Your own settings of those win.
+    # planner, episode by episode, over the rest of the run; docs/training.md). Your own
+    # settings of those win.
     remedies: str = "none"
     # observations
     obs: str = "rgb+state"  # rgb+state | rgb | state
@@ -324,9 +325,6 @@ def check(cfg: TrainConfig) -> None:
         raise ModemUserError(
             f"algo={cfg.algo} needs demonstrations (demos >= 1); use algo=tdmpc for none"
         )
-
-
-ANCHOR_KEYS = ("freeze_pretrain", "plan_centre", "bc_weight", "bc_encoder", "ibrl", "mix_steps")
 
 
 def check_anchor(cfg: TrainConfig) -> None:
