@@ -16,6 +16,15 @@ from modem.envs.base import SimCore, SimulatorUnstable, SubStep
 OUTPUT_DIR = Path(os.environ.get("MODEM_TEST_OUTPUT", "test-output"))
 
 
+@pytest.fixture
+def demo_cache(tmp_path_factory, monkeypatch):
+    """MODEM_CACHE in the session's temporary folder: demos are collected once per test session
+    and never into the user's cache."""
+    cache = tmp_path_factory.getbasetemp() / "modem-cache"
+    monkeypatch.setenv("MODEM_CACHE", str(cache))
+    return cache
+
+
 @pytest.fixture(scope="session")
 def output_dir() -> Path:
     """Where tests leave frames for a person to look at (default ./test-output)."""

@@ -18,6 +18,7 @@ from modem.agent.planner import MPPIPlanner, PlannerConfig
 from modem.agent.world_model import ModelSizes
 from modem.config.train import TrainConfig, check
 from modem.errors import ModemUserError
+from tiny import TINY_RUN
 
 SIZES = ModelSizes(latent_dim=16, mlp_dim=64, enc_dim=32, num_channels=8)
 
@@ -336,19 +337,7 @@ def test_remedies_anchored_sets_the_bundle_under_your_own_settings():
 
 
 # -- in the trainer --------------------------------------------------------------------------
-TINY = dict(
-    task="mw-reach", obs="state", steps=300, seed_steps=100, pretrain_updates=10, demos=2,
-    bc_updates=20, batch_size=16, samples=16, elites=4, iterations=1, mlp_dim=32, enc_dim=16,
-    latent_dim=8, eval_every=100, eval_episodes=2, checkpoint_every=100, tensorboard=False,
-    horizon_warmup=100, demo_fraction_steps=200, threads=1,
-)  # fmt: skip
-
-
-@pytest.fixture
-def demo_cache(tmp_path_factory, monkeypatch):
-    cache = tmp_path_factory.getbasetemp() / "modem-cache"
-    monkeypatch.setenv("MODEM_CACHE", str(cache))
-    return cache
+TINY = {**TINY_RUN, "eval_episodes": 2}
 
 
 def test_freeze_pretrain_keeps_the_bc_policy_through_phase_2(tmp_path, demo_cache):

@@ -20,13 +20,7 @@ from modem.diagnose import demo_observations, diagnose, latent_drift
 from modem.errors import ModemUserError
 from modem.runlog import load_checkpoint
 from modem.trainer import _save_config, evaluate_checkpoint, train
-
-TINY = dict(
-    task="mw-reach", obs="state", steps=300, seed_steps=100, pretrain_updates=10, demos=2,
-    bc_updates=20, batch_size=16, samples=16, elites=4, iterations=1, mlp_dim=32, enc_dim=16,
-    latent_dim=8, eval_every=100, eval_episodes=1, checkpoint_every=100, tensorboard=False,
-    horizon_warmup=100, demo_fraction_steps=200, threads=1,
-)  # fmt: skip
+from tiny import TINY_RUN
 
 KEYS = {
     "step", "horizon", "demo_steps", "demo_states", "bc_error", "bc_error_phase1",
@@ -40,11 +34,7 @@ STATS = {
 }  # fmt: skip
 
 
-@pytest.fixture(autouse=True)
-def demo_cache(tmp_path_factory, monkeypatch):
-    cache = tmp_path_factory.getbasetemp() / "modem-cache"
-    monkeypatch.setenv("MODEM_CACHE", str(cache))
-    return cache
+pytestmark = pytest.mark.usefixtures("demo_cache")  # conftest: demo cache per session
 
 
 @pytest.fixture(scope="module")
@@ -53,7 +43,7 @@ def run(tmp_path_factory) -> Path:
     torch.set_num_threads(1)
     with pytest.MonkeyPatch.context() as mp:
         mp.setenv("MODEM_CACHE", str(tmp_path_factory.getbasetemp() / "modem-cache"))
-        return train(TrainConfig(**TINY, run_dir=str(tmp_path_factory.mktemp("diag") / "r")))
+        return train(TrainConfig(**TINY_RUN, run_dir=str(tmp_path_factory.mktemp("diag") / "r")))
 
 
 @pytest.fixture(scope="module")
@@ -89,7 +79,7 @@ def test_diagnosis_of_a_modem_run(run):
     assert result["bc_error_phase1"] is not None and result["latent_drift"] is not None
     assert 0 <= result["q_demo_above_planned"] <= 1 and 0 <= result["rollout_success"] <= 1
     stats = result["planner_demo"]
-    assert 1 / TINY["elites"] - 1e-6 <= stats["score_max"] <= 1 + 1e-6
+    assert 1 / TINY_RUN["elites"] - 1e-6 <= stats["score_max"] <= 1 + 1e-6
     saved = json.loads((run / "diagnose-300.json").read_text())
     assert saved == json.loads(json.dumps(result))
     table = "\n".join(lines)
@@ -140,14 +130,14 @@ def test_diagnose_refuses_what_it_cannot_read(tmp_path, capsys):
         diagnose(tmp_path / "missing")
     with pytest.raises(ModemUserError, match="not a run directory"):
         diagnose(tmp_path)
-    _save_config(TrainConfig(**{**TINY, "algo": "bc"}), tmp_path / "bc")
+    _save_config(TrainConfig(**{**TINY_RUN, "algo": "bc"}), tmp_path / "bc")
     with pytest.raises(ModemUserError, match="algo=bc"):
         diagnose(tmp_path / "bc")
-    _save_config(TrainConfig(**{**TINY, "algo": "tdmpc", "demos": 0}), tmp_path / "td")
+    _save_config(TrainConfig(**{**TINY_RUN, "algo": "tdmpc", "demos": 0}), tmp_path / "td")
     with pytest.raises(ModemUserError, match="demos=0"):
         diagnose(tmp_path / "td")
     (tmp_path / "junk.pt").write_text("not a checkpoint")
-    _save_config(TrainConfig(**TINY), tmp_path)
+    _save_config(TrainConfig(**TINY_RUN), tmp_path)
     with pytest.raises(ModemUserError, match="cannot be read"):
         diagnose(tmp_path / "junk.pt")
     assert main(["diagnose"]) == 2

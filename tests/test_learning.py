@@ -12,10 +12,7 @@ import pytest
 from modem.config.train import TrainConfig
 from modem.trainer import train
 
-
-@pytest.fixture(autouse=True)
-def demo_cache(tmp_path_factory, monkeypatch):
-    monkeypatch.setenv("MODEM_CACHE", str(tmp_path_factory.getbasetemp() / "modem-cache"))
+pytestmark = pytest.mark.usefixtures("demo_cache")  # conftest: demo cache per session
 
 
 def test_modem_rises_above_its_bc_policy_on_drawer_close(tmp_path):

@@ -186,13 +186,6 @@ FROZEN_TINY = dict(
 )  # fmt: skip
 
 
-@pytest.fixture
-def demo_cache(tmp_path_factory, monkeypatch):
-    cache = tmp_path_factory.getbasetemp() / "modem-cache"
-    monkeypatch.setenv("MODEM_CACHE", str(cache))
-    return cache
-
-
 def test_bc_frozen_runs_resumes_and_evaluates_without_the_original_file(tmp_path, demo_cache):
     ckpt = save_r3m(tiny_resnet(), tmp_path / "r3m")
     cfg = TrainConfig(**FROZEN_TINY, algo="bc-frozen", encoder=f"frozen:{ckpt}",

@@ -21,9 +21,7 @@ TINY = [
 ]  # fmt: skip
 
 
-@pytest.fixture(autouse=True)
-def demo_cache(tmp_path_factory, monkeypatch):
-    monkeypatch.setenv("MODEM_CACHE", str(tmp_path_factory.getbasetemp() / "modem-cache"))
+pytestmark = pytest.mark.usefixtures("demo_cache")  # conftest: demo cache per session
 
 
 def test_expand_gives_every_combination():

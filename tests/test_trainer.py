@@ -28,11 +28,7 @@ TINY = dict(
 )  # fmt: skip
 
 
-@pytest.fixture(autouse=True)
-def demo_cache(tmp_path_factory, monkeypatch):
-    cache = tmp_path_factory.getbasetemp() / "modem-cache"
-    monkeypatch.setenv("MODEM_CACHE", str(cache))
-    return cache
+pytestmark = pytest.mark.usefixtures("demo_cache")  # conftest: demo cache per session
 
 
 def rows(path: Path) -> list[dict[str, str]]:

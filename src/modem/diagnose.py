@@ -31,6 +31,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from modem.agent.buffer import stack_indices
 from modem.demos.format import DemoSet
 from modem.errors import ModemUserError
 
@@ -52,8 +53,7 @@ def demo_observations(
         if "rgb" in obs:
             if ep.frames is None:
                 raise ModemUserError(f"obs={obs} needs demo frames; these demos have none")
-            idx = np.clip(np.arange(steps)[:, None] + np.arange(1 - k, 1)[None], 0, None)
-            stacked = ep.frames[idx]  # (T, k, 3, S, S), oldest first
+            stacked = ep.frames[stack_indices(steps, k)]  # (T, k, 3, S, S), oldest first
             rgbs.append(stacked.reshape(steps, 3 * k, *ep.frames.shape[2:]))
         if "state" in obs:
             source = ep.states if obs == "state" else ep.proprio

@@ -23,7 +23,7 @@ import numpy as np
 import torch
 
 from modem.agent.agent import AgentConfig, AnchorConfig, TDMPCAgent
-from modem.agent.buffer import BufferSpec, EpisodeBuffer, sample_mixed
+from modem.agent.buffer import BufferSpec, EpisodeBuffer, sample_mixed, stack_indices
 from modem.agent.losses import Batch, LossWeights
 from modem.agent.planner import PlannerConfig, linear_schedule
 from modem.agent.pretrained import (
@@ -368,7 +368,7 @@ class Trainer(Runner):
             assert ep.frames is not None
             frame_feats = frozen.frame_features(torch.from_numpy(ep.frames).to(self.device))
             steps = len(ep.actions)  # stack of o_t: frames t-k+1..t, clamped at the first
-            idx = np.clip(np.arange(steps)[:, None] + np.arange(1 - k, 1)[None], 0, None)
+            idx = stack_indices(steps, k)
             feats.append(frame_feats[torch.from_numpy(idx).to(self.device)].flatten(1))
             if "state" in self.cfg.obs:
                 proprio = ep.states if self.cfg.obs == "state" else ep.proprio

@@ -14,7 +14,7 @@ import torch
 
 from modem.agent.augment import random_shift, shift_pad
 from modem.agent.losses import Batch, LossWeights, bc_loss, ema_update, policy_loss, tdmpc_loss
-from modem.agent.planner import MPPIPlanner, PlannerConfig
+from modem.agent.planner import MPPIPlanner, PlannerConfig, elite_scores, linear_schedule
 from modem.agent.pretrained import FrozenImageEncoder
 from modem.agent.world_model import ModelSizes, WorldModel
 
@@ -56,7 +56,7 @@ class AnchorConfig:
         """MoDem-V2's mix_schedule: P(act with the learned planner) at ``step``."""
         if self.mix_steps <= 0:
             return 1.0
-        return min(max((step - self.mix_start) / self.mix_steps, 0.0), 1.0)
+        return linear_schedule(0.0, 1.0, self.mix_steps, step - self.mix_start)
 
 
 @dataclass(frozen=True)
@@ -212,7 +212,6 @@ class TDMPCAgent:
         if self.bc_model is None or not anchor.needs_bc_model:
             return self.planner.plan_batch(z, step=step, first=first, eval_mode=eval_mode)
         n = z.shape[0]
-        bc_action = self.bc_model.pi(self.bc_model.encode(rgb, state))  # (N, A)
         use_bc = torch.zeros(n, dtype=torch.bool, device=z.device)
         p_plan = anchor.planner_probability(step)
         per_episode = anchor.mix_unit == "episode"
@@ -228,6 +227,10 @@ class TDMPCAgent:
             use_bc = draw >= p_plan
         if per_episode and first:
             self._episode_bc = use_bc
+        if not (anchor.ibrl or bool(use_bc.any())):  # the learned planner alone acts
+            self.last_decision.update(bc_centred=0.0, bc_action=0.0)
+            return self.planner.plan_batch(z, step=step, first=first, eval_mode=eval_mode)
+        bc_action = self.bc_model.pi(self.bc_model.encode(rgb, state))  # (N, A)
         if bool(use_bc.all()):
             actions = self.bc_centred(z, bc_action, step=step, eval_mode=eval_mode)
         else:
@@ -271,10 +274,8 @@ class TDMPCAgent:
         cand = (bc_action[:, None] + self.cfg.anchor.bc_centre_std * noise).clamp(-1, 1)
         zs = z.repeat_interleave(pc.samples, dim=0)
         value = torch.min(*self.model.q(zs, cand.reshape(-1, a_dim))).view(n, pc.samples)
-        value = value.nan_to_num(0.0)
-        elite_value, elite_idx = torch.topk(value, pc.elites, dim=1)
-        score = torch.exp(pc.temperature * (elite_value - elite_value.max(1, True).values))
-        choice = torch.multinomial(score / score.sum(1, keepdim=True), 1, generator=gen)[:, 0]
+        _, elite_idx, score = elite_scores(value.nan_to_num(0.0), pc.elites, pc.temperature)
+        choice = torch.multinomial(score, 1, generator=gen)[:, 0]
         rows = torch.arange(n, device=z.device)
         action = cand[rows, elite_idx[rows, choice]]
         if not eval_mode:
@@ -312,10 +313,11 @@ class TDMPCAgent:
         anchor = self.cfg.anchor
         batch = self.augment(batch)
         self.model.train()
-        encoder_params = [p for p in self.model.encoder.parameters() if p.requires_grad]
-        if not train_encoder:
-            for p in encoder_params:
-                p.requires_grad_(False)
+        frozen = [] if train_encoder else [
+            p for p in self.model.encoder.parameters() if p.requires_grad
+        ]  # fmt: skip
+        for p in frozen:
+            p.requires_grad_(False)
         try:
             loss, priorities, latents, logs = tdmpc_loss(
                 self.model,
@@ -329,7 +331,7 @@ class TDMPCAgent:
             self.optim.zero_grad(set_to_none=True)
             loss.backward()
         finally:
-            for p in encoder_params:
+            for p in frozen:
                 p.requires_grad_(True)
         grad_norm = torch.nn.utils.clip_grad_norm_(
             [p for g in self.optim.param_groups for p in g["params"]], self.cfg.grad_clip

@@ -249,6 +249,12 @@ def concat_batches(parts: list[Batch]) -> Batch:
     )
 
 
+def stack_indices(steps: int, frame_stack: int) -> np.ndarray:
+    """Frame indices (steps, k) of the stacked observations o_0..o_{steps-1} of one episode:
+    frames t-k+1..t, oldest first, clamped at the episode's first frame (as ``_stack``)."""
+    return np.clip(np.arange(steps)[:, None] + np.arange(1 - frame_stack, 1)[None], 0, None)
+
+
 def sample_mixed(
     replay: EpisodeBuffer | None,
     demos: EpisodeBuffer | None,

@@ -16,6 +16,16 @@ def linear_schedule(start: float, end: float, duration: int, step: int) -> float
     return (1.0 - mix) * start + mix * end
 
 
+def elite_scores(
+    value: torch.Tensor, elites: int, temperature: float
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The top ``elites`` of ``value`` (N, S) per row and their normalised scores
+    exp(temperature * (v - max v)): elite values, elite indices and scores, each (N, E)."""
+    elite_value, elite_idx = torch.topk(value, elites, dim=1)
+    score = torch.exp(temperature * (elite_value - elite_value.max(1, True).values))
+    return elite_value, elite_idx, score / score.sum(1, keepdim=True)
+
+
 @dataclass(frozen=True)
 class PlannerConfig:
     """Defaults are REFERENCE.md's; ``iterations`` is per suite (Adroit 8, Meta-World 4,
@@ -161,11 +171,9 @@ class MPPIPlanner:
                 actions = torch.cat([actions, pi_actions], dim=2)  # (H, N, per_state, A)
             flat = actions.reshape(horizon, n * per_state, a_dim)
             value = self.value(z_all, flat, horizon).nan_to_num_(0.0).view(n, per_state)
-            elite_value, elite_idx = torch.topk(value, cfg.elites, dim=1)  # (N, E)
+            elite_value, elite_idx, score = elite_scores(value, cfg.elites, cfg.temperature)
             index = elite_idx[None, :, :, None].expand(horizon, n, cfg.elites, a_dim)
             elite_actions = actions.gather(2, index)  # (H, N, E, A)
-            score = torch.exp(cfg.temperature * (elite_value - elite_value.max(1, True).values))
-            score = score / score.sum(1, keepdim=True)
             weight = score[None, :, :, None]
             total = score.sum(1)[None, :, None] + 1e-9
             new_mean = (weight * elite_actions).sum(dim=2) / total
