@@ -362,7 +362,7 @@ def test_an_anchored_run_trains_logs_and_resumes(tmp_path, demo_cache):
     import csv
 
     from modem.config.train import apply_preset
-    from modem.trainer import evaluate_checkpoint, resume_run, train
+    from modem.entry import evaluate_checkpoint, resume_run, train
 
     cfg = apply_preset(TrainConfig(**TINY, remedies="anchored", run_dir=str(tmp_path / "r")),
                        {"remedies"})  # fmt: skip

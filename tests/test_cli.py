@@ -88,3 +88,67 @@ def test_sweep_run_dirs_are_accepted_as_paths():
     assert quote_paths(["episodes=3", "checkpoint=runs/a"]) == ["episodes=3", "checkpoint=runs/a"]
     (arg,) = quote_paths(["resume=runs/it's=1"])
     assert compose("train", [arg]).resume == "runs/it's=1"
+
+
+def test_unknown_setting_suggests_close_keys_and_points_to_help(capsys):
+    assert main(["train", "eval_episode=3"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and len(err) < 200  # one line, not the list of all ~100 keys
+    assert "unknown setting 'eval_episode'" in err and "Did you mean: eval_episodes" in err
+    assert "`modem train --help` lists every setting" in err
+    assert main(["train", "num_env=2"]) == 2  # nothing close: the pointer alone
+    err = capsys.readouterr().err
+    assert "Did you mean" not in err and "modem train --help" in err and len(err) < 200
+    assert main(["demos", "collect", "sources=human"]) == 2
+    err = capsys.readouterr().err
+    assert "Did you mean: source?" in err and "`modem demos collect --help`" in err
+
+
+def test_train_help_lists_every_key_with_its_default_and_doc(capsys):
+    from modem.config import setting_fields
+    from modem.config.train import TrainConfig
+
+    assert main(["train", "--help"]) == 0
+    out = capsys.readouterr().out
+    assert out.startswith("usage: modem train [k=v ..]")
+    for key in setting_fields(TrainConfig):  # settings groups too: dapg.<key>, ferm.<key>
+        assert f"\n  {key}=" in out, key
+    assert "\n  steps=100000                  interaction steps, seeding included\n" in out
+    assert "\n  video_format=mp4              mp4 (H.264, plays in browsers) | gif\n" in out
+    assert "\n  reward=null\n" in out and "\n  copy_target_after_bc=true " in out
+    assert "\n  # demonstrations\n" in out  # the schema's section comments, in source order
+    assert max(len(line) for line in out.splitlines()) <= 100
+
+
+@pytest.mark.parametrize(
+    ("argv", "usage", "keys", "not_keys"),
+    [
+        (["eval", "-h"], "usage: modem eval checkpoint=PATH", ["episodes=30", "video=false"], []),
+        (["demos", "collect", "--help"], "usage: modem demos collect task=T",
+         ["n=5  ", "source=null", "max_attempts=null"], []),
+        (["demos", "check", "x.hdf5", "--help"], "usage: modem demos check PATH",
+         ["allow_failed=false"], ["path="]),
+        (["envs", "show", "--help"], "usage: modem envs show TASK", ["camera=null"], ["task="]),
+        (["diagnose", "--help"], "usage: modem diagnose", ["states=512"], []),
+        (["report", "-h"], "usage: modem report RUN_DIR", ["out=runs/report"], ["paths="]),
+        (["sweep", "--help"], "usage: modem sweep k=a,b", ["task=mw-assembly", "jobs=N"],
+         ["run_dir=", "resume="]),
+        (["help", "train"], "usage: modem train", ["seed=1"], []),
+        (["demos", "--help"], "usage: modem demos convert PATH", ["modem demos <collect"], []),
+    ],
+)  # fmt: skip
+def test_help_after_a_command_prints_its_usage_and_keys(argv, usage, keys, not_keys, capsys):
+    assert main(argv) == 0
+    out = capsys.readouterr().out
+    assert usage in out
+    for key in keys:
+        assert key in out, key
+    for key in not_keys:  # positional arguments are in the usage line, not listed as keys
+        assert f"\n  {key}" not in out, key
+
+
+def test_help_through_the_console_entry_point():
+    exe = os.path.join(os.path.dirname(sys.executable), "modem")
+    proc = subprocess.run([exe, "demos", "collect", "--help"], capture_output=True, text=True)
+    assert proc.returncode == 0 and proc.stderr == ""
+    assert "not a key=value setting" not in proc.stdout and "image_size=224" in proc.stdout

@@ -26,18 +26,17 @@ from modem.baselines.npg import (
     surrogate_gradient,
 )
 from modem.cli import main
-from modem.config.train import TrainConfig, check
+from modem.config.train import TrainConfig, check, from_dict
+from modem.entry import evaluate_checkpoint, resume_run, train
 from modem.errors import ModemUserError
 from modem.runlog import load_checkpoint
 from modem.runner import make_train_env
-from modem.trainer import evaluate_checkpoint, resume_run, train
 
 TASK = "gym:ModemTestPointReach-v0"  # registered by conftest; 20 interaction steps an episode
 TINY = dict(
-    task=TASK, algo="dapg", obs="state", demos=0, steps=400, dapg_trajectories=5,
-    dapg_workers=1, eval_every=200, eval_episodes=2, checkpoint_every=100, tensorboard=False,
-    threads=1,
-)  # fmt: skip
+    task=TASK, algo="dapg", obs="state", demos=0, steps=400, eval_every=200, eval_episodes=2,
+    checkpoint_every=100, tensorboard=False, threads=1,
+) | {"dapg.trajectories": 5, "dapg.workers": 1}  # fmt: skip
 
 
 def rows(path: Path) -> list[dict[str, str]]:
@@ -225,23 +224,23 @@ def test_rollouts_do_not_depend_on_the_worker_count():
     ("changes", "message"),
     [
         ({"obs": "rgb+state"}, "algo=dapg is state-based"),
-        ({"dapg_trajectories": 0}, "dapg_trajectories=0 is not allowed"),
-        ({"dapg_step_size": 0.0}, "dapg_step_size=0.0 is not allowed"),
-        ({"dapg_gamma": 1.5}, r"dapg_gamma=1.5 is not allowed; it must be in \[0, 1\]"),
-        ({"dapg_lambda0": -1.0}, "dapg_lambda0=-1.0 is not allowed"),
-        ({"dapg_init_log_std": -5.0}, "below dapg_min_log_std"),
+        ({"dapg.trajectories": 0}, "dapg.trajectories=0 is not allowed"),
+        ({"dapg.step_size": 0.0}, "dapg.step_size=0.0 is not allowed"),
+        ({"dapg.gamma": 1.5}, r"dapg.gamma=1.5 is not allowed; it must be in \[0, 1\]"),
+        ({"dapg.lambda0": -1.0}, "dapg.lambda0=-1.0 is not allowed"),
+        ({"dapg.init_log_std": -5.0}, "below dapg.min_log_std"),
     ],
 )
 def test_bad_dapg_values_fail_before_any_work(changes, message):
     with pytest.raises(ModemUserError, match=message):
-        check(TrainConfig(**{**TINY, **changes}))
+        check(from_dict({**TINY, **changes}))
 
 
 # -- whole runs -------------------------------------------------------------------------------
 def test_npg_improves_on_its_start(tmp_path):
-    cfg = TrainConfig(**{**TINY, "steps": 6000, "dapg_trajectories": 20, "eval_every": 6000,
-                         "eval_episodes": 10, "checkpoint_every": 6000},
-                      run_dir=str(tmp_path / "r"))  # fmt: skip
+    cfg = from_dict({**TINY, "steps": 6000, "dapg.trajectories": 20, "eval_every": 6000,
+                     "eval_episodes": 10, "checkpoint_every": 6000,
+                     "run_dir": str(tmp_path / "r")})  # fmt: skip
     run = train(cfg)
     evals = rows(run / "eval.csv")
     assert [(e["phase"], e["step"]) for e in evals] == [("init", "0"), ("interact", "6000")]
@@ -274,10 +273,10 @@ def test_dapg_with_demos_starts_from_bc_and_anneals_the_demo_term(tmp_path):
     demos = scripted_demos(tmp_path / "demos.hdf5", 5)
     common = {**TINY, "steps": 300, "eval_every": 10_000, "eval_episodes": 5}
     # 100 steps of data: more BC epochs than the reference's 5 (human demos have 25 x 200)
-    with_demos = train(TrainConfig(**{**common, "demos": 5}, demo_dir=str(demos),
-                                   demo_source="scripted", dapg_bc_epochs=100,
-                                   run_dir=str(tmp_path / "d")))  # fmt: skip
-    without = train(TrainConfig(**common, run_dir=str(tmp_path / "n")))
+    with_demos = train(from_dict({**common, "demos": 5, "demo_dir": str(demos),
+                                  "demo_source": "scripted", "dapg.bc_epochs": 100,
+                                  "run_dir": str(tmp_path / "d")}))  # fmt: skip
+    without = train(from_dict({**common, "run_dir": str(tmp_path / "n")}))
     init = {name: float(rows(run / "eval.csv")[0]["return"])
             for name, run in (("bc", with_demos), ("npg", without))}  # fmt: skip
     assert init["bc"] > init["npg"] + 50  # BC on the demos already heads for the origin
@@ -291,7 +290,7 @@ def test_dapg_with_demos_starts_from_bc_and_anneals_the_demo_term(tmp_path):
 
 
 def test_resume_repeats_the_uninterrupted_run(tmp_path, monkeypatch):
-    whole = train(TrainConfig(**TINY, run_dir=str(tmp_path / "whole")))
+    whole = train(from_dict({**TINY, "run_dir": str(tmp_path / "whole")}))
     calls = {"n": 0}
     collect = Sampler.collect
 
@@ -303,7 +302,7 @@ def test_resume_repeats_the_uninterrupted_run(tmp_path, monkeypatch):
 
     monkeypatch.setattr(Sampler, "collect", dies_once)
     with pytest.raises(RuntimeError, match="killed"):
-        train(TrainConfig(**TINY, run_dir=str(tmp_path / "cut")))
+        train(from_dict({**TINY, "run_dir": str(tmp_path / "cut")}))
     state = load_checkpoint(tmp_path / "cut" / "checkpoint.pt")
     assert state["progress"]["step"] == 200 and state["iteration"] == 2
     resume_run(tmp_path / "cut")
@@ -320,18 +319,18 @@ def test_resume_repeats_the_uninterrupted_run(tmp_path, monkeypatch):
     assert curve(whole) == curve(tmp_path / "cut")  # no repeated or missing evaluation
     steps = [int(r["step"]) for r in rows(tmp_path / "cut" / "train.csv") if r["iteration"]]
     assert steps == [100, 200, 300, 400]
-    resumed = DAPGRunner(TrainConfig(**TINY), tmp_path / "cut", resume=True)
+    resumed = DAPGRunner(from_dict(TINY), tmp_path / "cut", resume=True)
     resumed.load_state_dict(b)
     assert resumed.complete
 
 
 def test_modem_eval_uses_the_mean_action_of_the_checkpoint(tmp_path):
-    run = train(TrainConfig(**TINY, run_dir=str(tmp_path / "r")))
+    run = train(from_dict({**TINY, "run_dir": str(tmp_path / "r")}))
     result = evaluate_checkpoint(run, episodes=2)
     last = rows(run / "eval.csv")[-1]
     assert result["step"] == 400 and result["episodes"] == 2
     assert result["return"] == pytest.approx(float(last["return"]), rel=1e-5)  # same seeds
-    cfg = TrainConfig(**TINY)
+    cfg = from_dict(TINY)
     env = make_train_env(cfg, 0)
     state = load_checkpoint(run / "checkpoint.pt")
     agent = DAPGRunner.eval_agent(cfg, env, state, torch.device("cpu"))

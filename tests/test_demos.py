@@ -2,9 +2,12 @@
 
 from __future__ import annotations
 
+import json
 import os
 import pickle
 import re
+import subprocess
+import sys
 from pathlib import Path
 
 import h5py
@@ -17,6 +20,7 @@ from modem.demos.check import check_file, find_problems, task_dims, validate
 from modem.demos.format import DemoEpisode, DemoSet, load_demos, save_demos
 from modem.errors import ModemUserError
 
+SRC = Path(__file__).resolve().parents[1] / "src"
 SHARED_DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
 DATA = Path(os.environ.get("MODEM_DATA", SHARED_DATA))
 needs_hand_dapg = pytest.mark.skipif(
@@ -349,6 +353,305 @@ def test_minari_reader_replays_adroit_datasets(tmp_path, monkeypatch):
     assert ep.info["proprio_max_abs_dev"] < 1e-4  # the replay reproduces the recording
     with pytest.raises(ModemUserError, match="could not be loaded"):
         read_minari("test/nothing-v0", "adroit-door")
+    # `demos check` reads the dataset as convert does (a state-only replay)
+    assert check_file("test/door/random-v0", "adroit-door", require_success=False) == []
+    assert any("never succeeds" in p for p in check_file("test/door/random-v0", "adroit-door"))
+
+
+# -- every verb reads what convert reads (issue 12) ------------------------------------------
+def test_check_and_show_read_a_reference_folder(tmp_path, capsys):
+    folder = write_reference_folder(tmp_path, "mw-assembly", t=100)
+    converted = tmp_path / "converted.hdf5"
+    assert main(["demos", "convert", str(folder), "task=mw-assembly", f"out={converted}"]) == 0
+    capsys.readouterr()
+    assert check_file(converted) == []
+    for given in (tmp_path, folder):  # <root>/demonstrations/<task>, or <task>/ itself
+        assert check_file(given) == []
+        assert main(["demos", "check", str(given)]) == 0
+        assert capsys.readouterr().out.strip() == f"{given}: ok"
+    assert main(["demos", "show", str(converted), f"out={tmp_path / 'a.png'}", "columns=4"]) == 0
+    from_file = capsys.readouterr().out
+    assert main(["demos", "show", str(folder), f"out={tmp_path / 'b.png'}", "columns=4"]) == 0
+    from_folder = capsys.readouterr().out
+    assert from_folder.splitlines()[:-1] == from_file.splitlines()[:-1]  # same table
+    assert "success 2/2" in from_folder
+    np.testing.assert_array_equal(iio.imread(tmp_path / "a.png"), iio.imread(tmp_path / "b.png"))
+    assert iio.imread(tmp_path / "b.png").shape == (2 * 12, 4 * 12, 3)
+    # a folder's problems are those of its converted file (here: 6-step episodes)
+    short = write_reference_folder(tmp_path / "short", "mw-assembly", t=6)
+    out = tmp_path / "short.hdf5"
+    assert main(["demos", "convert", str(short), "task=mw-assembly", f"out={out}"]) == 0
+    problems = [p.split(": ", 1)[1] for p in check_file(short)]
+    assert problems == [p.split(": ", 1)[1] for p in check_file(out)]
+    assert "data/demo_0: 6 steps, but mw-assembly episodes have 100" in problems
+
+
+def test_reference_folder_whose_task_is_not_its_name(tmp_path, capsys):
+    folder = write_reference_folder(tmp_path, "mw-assembly", t=100)
+    renamed = folder.rename(tmp_path / "my demos")
+    for verb in ("check", "show"):
+        assert main(["demos", verb, str(renamed)]) == 2
+        err = capsys.readouterr().err.strip()
+        assert "\n" not in err and "is a reference-format demo folder" in err, err
+        assert f"modem demos {verb} '{renamed}' task=T" in err
+        assert f"modem demos convert '{renamed}' task=T out=demos.hdf5" in err
+        assert "not found" not in err
+    assert main(["demos", "check", str(renamed), "task=mw-assembly"]) == 0
+    assert main(["demos", "show", str(renamed), "task=mw-assembly"]) == 0
+    assert (tmp_path / "my demos.png").is_file()  # the sheet goes beside the folder
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    assert main(["demos", "check", str(empty)]) == 1  # a problem of what was given
+    assert main(["demos", "show", str(empty)]) == 2
+    assert capsys.readouterr().err.count("is a folder without reference demos") == 2
+
+
+def write_state_minari(root: Path, dataset_id: str, episodes=2, t=100) -> str:
+    """A state-only Minari dataset of mw-reach-shaped episodes (39-d states, 4-d actions)."""
+    import gymnasium as gym
+    import minari
+    from minari.data_collector import EpisodeBuffer
+
+    rng = np.random.default_rng(2)
+    buffers = []
+    for e in range(episodes):
+        success = np.zeros(t + 1, dtype=bool)
+        success[40:] = True
+        buffers.append(
+            EpisodeBuffer(
+                id=e,
+                observations=rng.standard_normal((t + 1, 39)),
+                actions=rng.uniform(-1, 1, (t, 4)).astype(np.float32),
+                rewards=list(success[1:].astype(float) - 1),
+                terminations=[False] * t,
+                truncations=[False] * (t - 1) + [True],
+                infos={"success": success},
+            )
+        )
+    minari.create_dataset_from_buffers(
+        dataset_id,
+        buffers,
+        action_space=gym.spaces.Box(-1, 1, (4,), np.float32),
+        observation_space=gym.spaces.Box(-np.inf, np.inf, (39,), np.float64),
+        data_format="hdf5",
+    )
+    return dataset_id
+
+
+def test_check_and_show_read_a_minari_dataset(tmp_path, monkeypatch, capsys):
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "minari"))
+    monkeypatch.chdir(tmp_path)
+    dataset = write_state_minari(tmp_path, "test/reach/state-v0")
+    assert check_file(dataset, "mw-reach") == []
+    assert main(["demos", "check", dataset, "task=mw-reach"]) == 0
+    assert main(["demos", "show", dataset, "task=mw-reach"]) == 0
+    out = capsys.readouterr().out
+    assert "source minari:test/reach/state-v0" in out and "success 2/2" in out
+    assert "no frames in this set (state-only)" in out
+    for verb in ("check", "show"):  # without the task: one line saying how
+        assert main(["demos", verb, dataset]) == 2
+        err = capsys.readouterr().err.strip()
+        assert "\n" not in err and f"{dataset} is a Minari dataset id" in err, err
+        assert f"modem demos {verb} {dataset} task=T" in err
+        assert f"modem demos convert {dataset} task=T out=demos.hdf5" in err
+    assert main(["demos", "check", "test/nothing-v0", "task=mw-reach"]) == 1
+    assert "could not be loaded" in capsys.readouterr().err
+    assert main(["demos", "check", "runs/missing.hdf5"]) == 1
+    assert "demo file not found" in capsys.readouterr().err
+
+
+# -- untrusted files: nothing a file declares is allocated before it is checked (issue 12) -----
+CRAFTED_CHECK = """
+import contextlib, io, json, resource, sys, time
+resource.setrlimit(resource.RLIMIT_AS, (3 << 30, 3 << 30))  # a 145 GiB read cannot happen
+from modem.cli import main
+from modem.demos.check import check_file
+from modem.demos.format import load_demos
+from modem.demos.inputs import read_any
+from modem.errors import ModemUserError
+
+path, out = sys.argv[1], {}
+for name, call in [
+    ("load_demos", lambda: load_demos(path)),
+    ("training", lambda: load_demos(path, image_size=8, max_episodes=5, task="mw-assembly")),
+    ("show", lambda: read_any(path, verb="show")),
+]:
+    start = time.perf_counter()
+    try:
+        call()
+        out[name] = "no error"
+    except ModemUserError as exc:
+        out[name] = str(exc)
+    out[name + "_s"] = time.perf_counter() - start
+start = time.perf_counter()
+out["check_file"] = check_file(path)
+out["check_file_s"] = time.perf_counter() - start
+for verb in ("show", "check"):
+    err = io.StringIO()
+    with contextlib.redirect_stderr(err):
+        out[verb + "_rc"] = main(["demos", verb, path])
+    out[verb + "_err"] = err.getvalue()
+print(json.dumps(out))
+"""
+
+
+def craft(path: Path, key: str = "actions", consistent: bool = False) -> Path:
+    """A valid demo file whose data/demo_1/<key> is replaced by a dataset declaring 10**9 rows
+    (chunked, gzip, nothing written: a few KB on disk). ``consistent``: num_samples and every
+    other dataset of the episode declare 10**9 rows too, so only the bytes stored give it away."""
+    save_demos(synthetic_set(), path)
+    rows = 10**9
+    with h5py.File(path, "a") as f:
+        g = f["data/demo_1"]
+        names = list(REPLACEABLE) if consistent else [key]
+        for name in names:
+            old = g[name]
+            n = rows + 1 if name.startswith("obs/") or name == "states" else rows
+            shape, dtype = (n, *old.shape[1:]), old.dtype
+            del g[name]
+            g.create_dataset(
+                name,
+                shape=shape,
+                maxshape=(None, *shape[1:]),
+                chunks=True,
+                compression="gzip",
+                dtype=dtype,
+            )
+        if consistent:
+            g.attrs["num_samples"] = rows
+    return path
+
+
+REPLACEABLE = ("actions", "rewards", "success", "obs/proprio", "obs/state", "obs/rgb", "states")
+
+
+@pytest.mark.parametrize(
+    ("key", "consistent", "message"),
+    [
+        (
+            "actions",
+            False,
+            r"data/demo_1: actions has shape \(1000000000, 4\), expected \(100, 4\)",
+        ),
+        ("obs/rgb", False, r"data/demo_1: obs/rgb has shape \(1000000001, 3, 16, 16\)"),
+        ("success", False, r"data/demo_1: success has shape \(1000000000,\), expected \(100\)"),
+        (None, True, r"data/demo_1: actions declares shape \(1000000000, 4\) \(15259 MiB\) but "),
+    ],
+)
+def test_crafted_sizes_are_refused_before_reading(tmp_path, key, consistent, message):
+    path = craft(tmp_path / "crafted.hdf5", key or "actions", consistent)
+    assert path.stat().st_size < 2_000_000  # the file is small; what it declares is not
+    run = subprocess.run(
+        [sys.executable, "-c", CRAFTED_CHECK, str(path)],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        env={**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": str(SRC)},
+    )
+    assert run.returncode == 0, run.stderr[-3000:]
+    out = json.loads(run.stdout.strip().splitlines()[-1])
+    for name in ("load_demos", "training", "show"):
+        text = out[name]
+        assert text.startswith(f"{path}: ") and "\n" not in text, (name, text)
+        assert re.search(message, text), (name, text)
+        assert out[name + "_s"] < 5, (name, out[name + "_s"])
+    assert out["check_file"] == [out["load_demos"]] and out["check_file_s"] < 5
+    assert out["show_rc"] == 2 and out["show_err"] == f"modem: error: {out['load_demos']}\n"
+    assert out["check_rc"] == 1
+    assert out["check_err"] == f"modem: check failed: {out['load_demos']}\n"
+
+
+def test_crafted_metadata_and_links_are_refused(tmp_path):
+    path = save_demos(synthetic_set(), tmp_path / "d.hdf5")
+    other = save_demos(synthetic_set(), tmp_path / "other.hdf5")
+    with h5py.File(path, "a") as f:
+        del f["data/demo_0/actions"]
+        f["data/demo_0/actions"] = h5py.ExternalLink(str(other), "data/demo_0/actions")
+    with pytest.raises(ModemUserError, match=r"data/demo_0: actions is a link to elsewhere"):
+        load_demos(path)
+    path = save_demos(synthetic_set(), tmp_path / "e.hdf5")
+    with h5py.File(path, "a") as f:
+        f["data/demo_1"].attrs["num_samples"] = "many"
+    with pytest.raises(ModemUserError, match=r"data/demo_1: attribute num_samples='many' is not"):
+        load_demos(path)
+    with h5py.File(path, "a") as f:
+        f["data/demo_1"].attrs["num_samples"] = 100
+        f["data"].move("demo_1", "episode_one")
+    with pytest.raises(ModemUserError, match=r"data/episode_one is not named demo_<i>"):
+        load_demos(path)
+    with h5py.File(path, "a") as f:
+        f["data"].move("episode_one", "demo_1")
+        f["data/demo_1"].attrs["info"] = "{not json"
+    with pytest.raises(ModemUserError, match=r"data/demo_1: attribute info is not a JSON object"):
+        load_demos(path)
+
+
+def test_reading_more_than_memory_holds_is_refused(tmp_path, monkeypatch):
+    from modem.demos import safety
+
+    path = save_demos(synthetic_set(), tmp_path / "d.hdf5")
+    assert load_demos(path)
+    monkeypatch.setattr(safety, "available_memory", lambda: 50_000)
+    with pytest.raises(ModemUserError, match=r"the 2 episodes would take 0.0 GiB in memory, more"):
+        load_demos(path)
+
+
+def test_reference_files_that_disagree_are_refused(tmp_path):
+    import torch
+
+    from modem.demos.readers import _load_pt, read_reference_folder
+
+    folder = write_reference_folder(tmp_path, "mw-assembly")
+    data = _load_pt(folder / "1.pt")
+    torch.save({**data, "states": np.zeros((1000, 39))}, folder / "1.pt")
+    with pytest.raises(
+        ModemUserError,
+        match=r"1.pt: lengths disagree with the 6 actions: "
+        r"states has 1000 \(expected 7\)",
+    ):
+        read_reference_folder(folder, "mw-assembly")
+    torch.save({**data, "frames": ["../../secret.png", *data["frames"][1:]]}, folder / "1.pt")
+    with pytest.raises(ModemUserError, match=r"frame name '../../secret.png' is not a file name"):
+        read_reference_folder(folder, "mw-assembly")
+    iio.imwrite(folder / "frames" / "big.png", np.zeros((24, 12, 3), np.uint8))
+    torch.save({**data, "frames": [*data["frames"][:-1], "big.png"]}, folder / "1.pt")
+    with pytest.raises(
+        ModemUserError, match=r"frames differ in size \(\(12, 12\) and \(12, 24\)\)"
+    ):
+        read_reference_folder(folder, "mw-assembly")
+    torch.save(data, folder / "1.pt")
+    raw = bytearray((folder / "1.pt").read_bytes())
+    central = raw.index(b"PK\x01\x02")  # first entry's uncompressed size: 4 GiB
+    raw[central + 24 : central + 28] = (0xFFFFFFF0).to_bytes(4, "little")
+    (folder / "1.pt").write_bytes(bytes(raw))
+    with pytest.raises(ModemUserError, match=r"1.pt: entry .* declares 4294967280 bytes"):
+        read_reference_folder(folder, "mw-assembly")
+    (folder / "1.pt").write_bytes(pickle.dumps(data["actions"]))  # not a zip: refused unread
+    with pytest.raises(ModemUserError, match=r"1.pt: not a zip-format torch file"):
+        read_reference_folder(folder, "mw-assembly")
+
+
+def test_crafted_minari_dataset_is_refused(tmp_path, monkeypatch):
+    from modem.demos.readers import read_minari
+
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "minari"))
+    dataset = write_state_minari(tmp_path, "test/reach/crafted-v0")
+    main_file = tmp_path / "minari" / dataset / "data" / "main_data.hdf5"
+    with h5py.File(main_file, "a") as f:
+        del f["episode_1/actions"]
+        f["episode_1"].create_dataset(
+            "actions",
+            shape=(10**9, 4),
+            maxshape=(None, 4),
+            chunks=True,
+            compression="gzip",
+            dtype=np.float32,
+        )
+    with pytest.raises(ModemUserError) as info:
+        read_minari(dataset, "mw-reach")
+    text = str(info.value)
+    assert "\n" not in text and str(main_file) in text
+    assert re.search(r"episode_1: actions has shape \(1000000000, 4\), expected 100 rows", text)
 
 
 # -- sources ----------------------------------------------------------------------------------

@@ -17,9 +17,9 @@ from modem.cli import main
 from modem.config.train import TrainConfig
 from modem.demos.format import DemoEpisode, DemoSet
 from modem.diagnose import demo_observations, diagnose, latent_drift
+from modem.entry import evaluate_checkpoint, train
 from modem.errors import ModemUserError
-from modem.runlog import load_checkpoint
-from modem.trainer import _save_config, evaluate_checkpoint, train
+from modem.runlog import load_checkpoint, save_config
 from tiny import TINY_RUN
 
 KEYS = {
@@ -130,14 +130,14 @@ def test_diagnose_refuses_what_it_cannot_read(tmp_path, capsys):
         diagnose(tmp_path / "missing")
     with pytest.raises(ModemUserError, match="not a run directory"):
         diagnose(tmp_path)
-    _save_config(TrainConfig(**{**TINY_RUN, "algo": "bc"}), tmp_path / "bc")
+    save_config(TrainConfig(**{**TINY_RUN, "algo": "bc"}), tmp_path / "bc")
     with pytest.raises(ModemUserError, match="algo=bc"):
         diagnose(tmp_path / "bc")
-    _save_config(TrainConfig(**{**TINY_RUN, "algo": "tdmpc", "demos": 0}), tmp_path / "td")
+    save_config(TrainConfig(**{**TINY_RUN, "algo": "tdmpc", "demos": 0}), tmp_path / "td")
     with pytest.raises(ModemUserError, match="demos=0"):
         diagnose(tmp_path / "td")
     (tmp_path / "junk.pt").write_text("not a checkpoint")
-    _save_config(TrainConfig(**TINY_RUN), tmp_path)
+    save_config(TrainConfig(**TINY_RUN), tmp_path)
     with pytest.raises(ModemUserError, match="cannot be read"):
         diagnose(tmp_path / "junk.pt")
     assert main(["diagnose"]) == 2

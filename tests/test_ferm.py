@@ -27,17 +27,17 @@ from modem.baselines.sac import (
     squashed_log_prob,
 )
 from modem.cli import main
-from modem.config.train import TrainConfig, check
+from modem.config.train import TrainConfig, check, from_dict
+from modem.entry import evaluate_checkpoint, resume_run, train
 from modem.errors import ModemUserError
-from modem.trainer import evaluate_checkpoint, resume_run, train
 
 TASK = "gym:ModemTestPointReach-v0"  # registered by conftest: 20 steps, dense reward -distance
 TINY = dict(
     task=TASK, algo="ferm", obs="rgb+state", image_size=32, demos=2, demo_source="scripted",
-    steps=100, seed_steps=40, ferm_pretrain_updates=5, ferm_batch_size=8, ferm_hidden=16,
-    ferm_feature_dim=8, num_channels=4, eval_every=40, eval_episodes=2, checkpoint_every=40,
+    steps=100, seed_steps=40, num_channels=4, eval_every=40, eval_episodes=2, checkpoint_every=40,
     tensorboard=False, threads=1,
-)  # fmt: skip
+) | {"ferm.pretrain_updates": 5, "ferm.batch_size": 8, "ferm.hidden": 16,
+     "ferm.feature_dim": 8}  # fmt: skip
 
 
 def rows(path: Path) -> list[dict[str, str]]:
@@ -67,7 +67,9 @@ def keep_torch_threads():
 
 
 def config(point_demos: str, tmp_path: Path, **changes) -> TrainConfig:
-    return TrainConfig(**{**TINY, **changes}, demo_dir=point_demos, run_dir=str(tmp_path / "r"))
+    """TINY with ``changes`` (``ferm__<key>`` stands for ``ferm.<key>``)."""
+    changes = {k.replace("__", "."): v for k, v in changes.items()}
+    return from_dict({**TINY, **changes, "demo_dir": point_demos, "run_dir": str(tmp_path / "r")})
 
 
 # -- the maths -------------------------------------------------------------------------------
@@ -168,7 +170,7 @@ def test_sac_update_moves_the_critic_toward_its_target_and_uses_the_schedules():
     target_q_before = [p.detach().clone() for p in agent.critic_target.q1.parameters()]
     logs = [agent.update(batch) for _ in range(30)]
     assert "actor_loss" in logs[0] and "actor_loss" not in logs[1]  # actor every 2nd update
-    assert all("curl_loss" in row for row in logs)  # CURL every update (ferm_curl_every=1)
+    assert all("curl_loss" in row for row in logs)  # CURL every update (ferm.curl_every=1)
     assert logs[-1]["critic_loss"] < logs[0]["critic_loss"]
     assert agent.updates == 30
     changed = any(
@@ -291,23 +293,23 @@ def test_resume_after_a_crash_continues_to_the_same_result(point_demos, tmp_path
     [
         ({"obs": "state"}, "algo=ferm learns from pixels"),
         ({"demos": 0}, "needs demonstrations"),
-        ({"ferm_batch_size": 1}, "ferm_batch_size=1 is not allowed"),
-        ({"ferm_critic_tau": 0.0}, "ferm_critic_tau=0.0 is not allowed"),
-        ({"ferm_gamma": 1.0}, "ferm_gamma=1.0 is not allowed"),
-        ({"ferm_lr": -1.0}, "ferm_lr=-1.0 is not allowed"),
-        ({"ferm_curl_every": -1}, "ferm_curl_every=-1 is not allowed"),
+        ({"ferm.batch_size": 1}, "ferm.batch_size=1 is not allowed"),
+        ({"ferm.critic_tau": 0.0}, "ferm.critic_tau=0.0 is not allowed"),
+        ({"ferm.gamma": 1.0}, "ferm.gamma=1.0 is not allowed"),
+        ({"ferm.lr": -1.0}, "ferm.lr=-1.0 is not allowed"),
+        ({"ferm.curl_every": -1}, "ferm.curl_every=-1 is not allowed"),
     ],
 )
 def test_bad_ferm_settings_fail_before_any_work(changes, message):
     with pytest.raises(ModemUserError, match=message):
-        check(TrainConfig(**{**TINY, **changes}))
+        check(from_dict({**TINY, **changes}))
 
 
 def test_ferm_learns_to_reach_on_point_reach(point_demos, tmp_path):
     """A short run (pixels + proprio) ends clearly above its own step-0 evaluation."""
     cfg = config(
-        point_demos, tmp_path, steps=1200, seed_steps=200, ferm_pretrain_updates=50,
-        ferm_batch_size=64, ferm_hidden=64, ferm_feature_dim=16, eval_every=400,
+        point_demos, tmp_path, steps=1200, seed_steps=200, ferm__pretrain_updates=50,
+        ferm__batch_size=64, ferm__hidden=64, ferm__feature_dim=16, eval_every=400,
         eval_episodes=10, checkpoint_every=10_000,
     )  # fmt: skip
     run = train(cfg)

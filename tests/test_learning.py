@@ -10,7 +10,7 @@ import csv
 import pytest
 
 from modem.config.train import TrainConfig
-from modem.trainer import train
+from modem.entry import train
 
 pytestmark = pytest.mark.usefixtures("demo_cache")  # conftest: demo cache per session
 

@@ -5,7 +5,9 @@ encoder=frozen:<path>)."""
 
 from __future__ import annotations
 
+import copy
 import csv
+import os
 import pickle
 from pathlib import Path
 
@@ -14,7 +16,9 @@ import pytest
 import torch
 
 from batches import random_batch
-from modem.agent.agent import TDMPCAgent
+from modem.agent.agent import AgentConfig, AnchorConfig, TDMPCAgent
+from modem.agent.build import build_agent
+from modem.agent.losses import frozen_image_features, tdmpc_loss
 from modem.agent.pretrained import (
     FrozenImageEncoder,
     ResNet,
@@ -23,9 +27,10 @@ from modem.agent.pretrained import (
     load_resnet,
     read_resnet_state_dict,
 )
-from modem.config.train import TrainConfig, augment_images, check
+from modem.agent.world_model import ModelSizes
+from modem.config.train import TrainConfig, augment_images, check, derive
+from modem.entry import evaluate_checkpoint, resume_run, train
 from modem.errors import ModemUserError
-from modem.trainer import evaluate_checkpoint, resume_run, train
 
 TINY_ARCH = (False, (1, 1, 1, 1), 8)  # basic blocks, one per stage, width 8: 64-dim features
 
@@ -171,6 +176,158 @@ def test_agent_on_a_frozen_encoder_keeps_the_pretrained_weights(tmp_path):
     agent.bc_update(batch, image_features=torch.randn(4, 128))
     for k, v in before.items():  # weights and BatchNorm statistics unchanged by training
         torch.testing.assert_close(agent.model.state_dict()[f"encoder.frozen.resnet.{k}"], v)
+
+
+# -- the checkpoint is read once per run (issue 12) --------------------------------------------
+@pytest.fixture
+def weight_reads(monkeypatch):
+    """The paths torch.load reads, in order (every call in the process is seen)."""
+    reads: list[Path] = []
+    real_load = torch.load
+
+    def counting_load(f, *args, **kwargs):
+        reads.append(Path(f).resolve())
+        return real_load(f, *args, **kwargs)
+
+    monkeypatch.setattr(torch, "load", counting_load)
+    return reads
+
+
+def point_reach_frozen(ckpt: Path) -> TrainConfig:
+    return TrainConfig(task="gym:ModemTestPointReach-v0", obs="rgb+state", image_size=32,
+                       algo="tdmpc", demos=0, encoder=f"frozen:{ckpt}", mlp_dim=32, enc_dim=16,
+                       latent_dim=8, tensorboard=False)  # fmt: skip
+
+
+def build_for(cfg: TrainConfig) -> TDMPCAgent:
+    from modem.runner import make_train_env
+
+    env = make_train_env(cfg, cfg.seed)
+    d = derive(cfg, env.task_spec.suite, env.task_spec.episode_length)
+    return build_agent(cfg, d, env, torch.device("cpu"))
+
+
+def resnet_state(agent: TDMPCAgent) -> dict[str, torch.Tensor]:
+    return agent.model.encoder.frozen.resnet.state_dict()
+
+
+def test_check_and_building_the_agent_read_the_checkpoint_once(tmp_path, weight_reads):
+    ckpt = save_torchvision(tiny_resnet(), tmp_path / "rn.pt").resolve()
+    cfg = point_reach_frozen(ckpt)
+    check(cfg)  # the CLI checks twice (resolve, then train): the second reads nothing
+    check(cfg)
+    agent = build_for(cfg)
+    assert weight_reads == [ckpt]
+    for k, v in tiny_resnet().state_dict().items():
+        torch.testing.assert_close(resnet_state(agent)[k], v, rtol=0, atol=0)
+    build_for(cfg)  # the agent took the kept weights: another build reads the file again
+    assert weight_reads == [ckpt, ckpt]
+
+
+def test_a_checkpoint_changed_after_the_check_is_read_again(tmp_path, weight_reads):
+    ckpt = save_torchvision(tiny_resnet(seed=0), tmp_path / "rn.pt").resolve()
+    cfg = point_reach_frozen(ckpt)
+    check(cfg)
+    mtime = ckpt.stat().st_mtime_ns
+    save_torchvision(tiny_resnet(seed=1), ckpt)  # the same size: only the time tells
+    os.utime(ckpt, ns=(mtime + 10**9, mtime + 10**9))  # file times may be coarser than a save
+    agent = build_for(cfg)
+    assert weight_reads == [ckpt, ckpt]
+    for k, v in tiny_resnet(seed=1).state_dict().items():
+        torch.testing.assert_close(resnet_state(agent)[k], v, rtol=0, atol=0)
+    check(cfg)
+    save_r3m(ResNet(False, (1, 1, 1, 1), 16), tmp_path / "r3m")  # another file: read anew
+    ckpt.unlink()
+    with pytest.raises(ModemUserError, match="no such file"):  # nothing stale is served
+        build_for(cfg)
+
+
+def test_a_frozen_encoder_run_reads_its_checkpoint_once(tmp_path, weight_reads):
+    ckpt = save_torchvision(tiny_resnet(), tmp_path / "rn.pt").resolve()
+    cfg = TrainConfig(**{**vars(point_reach_frozen(ckpt)), "steps": 80, "seed_steps": 40,
+                         "batch_size": 4, "horizon": 2, "samples": 8, "elites": 2,
+                         "iterations": 1, "eval_every": 80, "eval_episodes": 1,
+                         "checkpoint_every": 80, "run_dir": str(tmp_path / "run")})  # fmt: skip
+    train(cfg)
+    assert weight_reads.count(ckpt) == 1
+
+
+# -- one ResNet pass per update (issue 12) ------------------------------------------------------
+def frozen_agent(ibrl: bool = False) -> TDMPCAgent:
+    config = AgentConfig(sizes=ModelSizes(latent_dim=8, mlp_dim=32, enc_dim=16),
+                         anchor=AnchorConfig(ibrl=ibrl))  # fmt: skip
+    agent = TDMPCAgent(action_dim=2, image_channels=6, image_size=32, state_dim=3, seed=0,
+                       config=config, frozen=FrozenImageEncoder(tiny_resnet(), 2))  # fmt: skip
+    for seed in range(3):  # the target's heads drift from the model's by EMA
+        agent.update(random_batch(h=2, b=4, images=True, seed=seed))
+    agent.snapshot_bc()
+    for seed in range(3, 5):  # and the model from its BC snapshot
+        agent.update(random_batch(h=2, b=4, images=True, seed=seed))
+    return agent
+
+
+def test_model_target_and_bc_model_hold_the_same_resnet():
+    agent = frozen_agent()
+    assert agent.updates == 5 and agent.bc_model is not None  # EMA updates included
+    reference = resnet_state(agent)
+    for net in (agent.target, agent.bc_model):
+        assert net.encoder.frozen.resnet is not agent.model.encoder.frozen.resnet
+        for k, v in net.encoder.frozen.resnet.state_dict().items():
+            assert torch.equal(v, reference[k]), k
+    head, target_head = agent.model.encoder.frozen_head, agent.target.encoder.frozen_head
+    assert not torch.equal(head.weight, target_head.weight)  # what differs is what trains
+
+
+def test_shared_frozen_features_give_the_per_network_loss_and_gradients():
+    agent = frozen_agent()
+    model, target, bc = agent.model, agent.target, agent.bc_model
+    batch = agent.augment(random_batch(h=3, b=5, images=True, seed=7))
+    model.train()
+    results = []
+    for feats in (None, frozen_image_features(model, batch)):  # each network's ResNet / shared
+        model.zero_grad(set_to_none=True)
+        torch.manual_seed(0)  # the same policy noise in the TD target
+        loss, prio, latents, logs = tdmpc_loss(
+            model, target, batch, bc_model=bc, bc_rows=2, bc_weight=0.5, image_features=feats
+        )
+        loss.backward()
+        grads = {n: p.grad.clone() for n, p in model.named_parameters() if p.grad is not None}
+        results.append((loss.detach(), prio, torch.stack(latents), logs, grads))
+    (loss0, prio0, lat0, logs0, g0), (loss1, prio1, lat1, logs1, g1) = results
+    torch.testing.assert_close(loss1, loss0)
+    torch.testing.assert_close(prio1, prio0)
+    torch.testing.assert_close(lat1, lat0)
+    assert logs1 == pytest.approx(logs0, rel=1e-5)
+    assert g0.keys() == g1.keys() and "encoder.frozen_head.weight" in g0
+    assert not any(k.startswith("encoder.frozen.") for k in g0)  # the ResNet gets no gradient
+    for k in g0:
+        torch.testing.assert_close(g1[k], g0[k], msg=k)
+    # the features are those of the encoder run on the frames directly
+    direct = model.encoder.frozen(batch.rgb[2])
+    torch.testing.assert_close(frozen_image_features(model, batch)[2], direct)
+
+
+@pytest.mark.parametrize("ibrl", [False, True])
+def test_an_update_runs_the_resnet_once(ibrl):
+    agent = frozen_agent(ibrl)
+    calls: list[int] = []
+    nets = [agent.model, agent.target, agent.bc_model]
+    hooks = [
+        net.encoder.frozen.resnet.register_forward_hook(lambda m, i, o: calls.append(len(i[0])))
+        for net in nets
+    ]
+    h, b = 3, 6
+    try:
+        agent.update(random_batch(h=h, b=b, images=True, seed=11))
+        assert calls == [(h + 1) * b * 2]  # one pass over every frame of o_0..o_H
+        calls.clear()  # what each network running its own ResNet cost
+        target = copy.deepcopy(agent.target)
+        tdmpc_loss(agent.model, target, random_batch(h=h, b=b, images=True),
+                   bc_model=agent.bc_model if ibrl else None)  # fmt: skip
+        assert sum(calls) == ((3 if ibrl else 2) * h + 1) * b * 2
+    finally:
+        for hook in hooks:
+            hook.remove()
 
 
 def rows(path: Path) -> list[dict[str, str]]:

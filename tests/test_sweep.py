@@ -1,17 +1,23 @@
 """`modem sweep`: expansion of Hydra sweep syntax, checks of every combination before any work,
-a real two-run sweep with the joblib launcher (threads split), its layout, and continuing it."""
+a real two-run sweep with the joblib launcher (threads split), its layout, and continuing it;
+the same through submitit (launcher=submitit-local, SLURM's code path without the queue), with
+its job logs in the sweep; failed runs named in one line each with their log; the SLURM keys
+the docs tell users to set."""
 
 from __future__ import annotations
 
 import os
+import re
+import shutil
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 from omegaconf import OmegaConf
 
 from modem.errors import ModemUserError
-from modem.sweep import expand, run_sweep
+from modem.sweep import _default_threads, _submitit_failure, expand, run_sweep
 
 TINY = [
     "task=mw-reach", "obs=state", "steps=200", "seed_steps=100", "pretrain_updates=5", "demos=2",
@@ -22,6 +28,7 @@ TINY = [
 
 
 pytestmark = pytest.mark.usefixtures("demo_cache")  # conftest: demo cache per session
+CORES = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
 
 
 def test_expand_gives_every_combination():
@@ -64,9 +71,141 @@ def test_a_local_sweep_runs_in_parallel_and_continues(tmp_path):
     assert runs == ["algo=modem", "algo=tdmpc"]  # named by the swept setting only
     for name in runs:
         cfg = OmegaConf.load(root / name / "config.yaml")
-        assert cfg.threads == max(1, (os.cpu_count() or 1) // 2)  # cores split over 2 jobs
+        assert cfg.threads == max(1, CORES // 2)  # cores split over 2 jobs
         assert cfg.run_dir == str(root / name)
         assert (root / name / "eval.csv").is_file() and (root / name / "checkpoint.pt").is_file()
     again = sweep_cli(args, tmp_path)  # the same sweep again: everything is already done
     assert again.returncode == 0, again.stderr[-3000:]
     assert (again.stdout + again.stderr).count("already complete") == 2
+
+
+def tiny(*changes: str) -> list[str]:
+    """TINY with some settings changed (given twice, a setting would count as swept)."""
+    keys = {c.partition("=")[0] for c in changes}
+    return [*(a for a in TINY if a.partition("=")[0] not in keys), *changes]
+
+
+def job_folders(root) -> list[Path]:
+    """submitit's job folders of a sweep: ``<sweep>/.submitit/<job id>/``."""
+    return sorted(p for p in (root / ".submitit").iterdir() if p.is_dir())
+
+
+@pytest.mark.slow  # 2 tiny runs at once, then 2 jobs that find them complete: 35-45 s here
+def test_a_submitit_sweep_runs_and_continues(tmp_path):
+    """The SLURM code path (Hydra's submitit launcher: a pickled job per run in a process of its
+    own, its result pickled back) on this machine: runs, layout, logs in the sweep, continuing."""
+    (tmp_path / "demos").mkdir()
+    root = tmp_path / "sweeps" / "s"
+    args = tiny("algo=modem,tdmpc", "jobs=2", "name=s", f"root={root.parent}")
+    args.append("launcher=submitit-local")
+    first = sweep_cli(args, tmp_path)
+    assert first.returncode == 0, first.stderr[-3000:]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["demos", "sweeps"]  # nothing in cwd
+    runs = sorted(p.name for p in root.iterdir() if (p / "config.yaml").is_file())
+    assert runs == ["algo=modem", "algo=tdmpc"]
+    for name in runs:
+        cfg = OmegaConf.load(root / name / "config.yaml")
+        assert cfg.threads == max(1, CORES // 2)  # two jobs at a time on this machine
+        assert cfg.run_dir == str(root / name)
+        assert (root / name / "eval.csv").is_file() and (root / name / "checkpoint.pt").is_file()
+    folders = job_folders(root)
+    assert len(folders) == 2 and not any("%" in f.name for f in folders)
+    for folder in folders:  # one job per run: its pickles and logs
+        files = {p.name.partition("_")[2] for p in folder.iterdir()}
+        assert files >= {"submitted.pkl", "0_result.pkl", "0_log.out", "0_log.err"}
+    assert sum("done: " in next(f.glob("*_log.out")).read_text() for f in folders) == 2
+
+    again = sweep_cli(args, tmp_path)  # the same command: both runs are already complete
+    assert again.returncode == 0, again.stderr[-3000:]
+    new = [f for f in job_folders(root) if f not in folders]
+    assert len(new) == 2
+    logs = [next(f.glob("*_log.out")).read_text() for f in new]
+    assert sum(log.count("already complete") for log in logs) == 2
+
+
+@pytest.mark.parametrize("launcher", ["local", "submitit-local"])
+def test_failed_runs_are_named_in_one_line_each_with_their_log(launcher, tmp_path):
+    """Runs that fail at their start (an unknown task, found when the env is built) do not stop
+    the others; the sweep ends with one line per failed run naming the log of its traceback."""
+    args = tiny("task=mw-nope", "algo=tdmpc", "demos=0", "seed=1,2", "jobs=2", "name=f")
+    result = sweep_cli([*args, f"root={tmp_path}", f"launcher={launcher}"], tmp_path)
+    assert result.returncode != 0
+    assert "2 of 2 sweep runs failed" in result.stderr, result.stderr[-3000:]
+    lines = sorted(re.findall(r"^  (seed=\d: .*)$", result.stderr, re.MULTILINE))
+    assert len(lines) == 2, result.stderr[-3000:]
+    for seed, line in zip((1, 2), lines, strict=True):
+        assert line.startswith(f"seed={seed}: ModemUserError: unknown task 'mw-nope'")
+        log = Path(re.search(r"\((?:log|traceback in) (\S+)\)$", line).group(1))
+        run = tmp_path / "f" / f"seed={seed}"
+        expected = run / "sweep-error.txt" if launcher == "local" else tmp_path / "f" / ".submitit"
+        assert log == expected or log.parent.parent == expected
+        assert "Traceback (most recent call last)" in log.read_text()
+        assert (run / "sweep-error.txt").is_file()
+
+
+@pytest.mark.slow  # submitit waits 15 s for the result the job never wrote
+def test_a_job_that_dies_is_named_with_its_log(tmp_path):
+    """A submitit job that ends without a result (here past its time limit of 0 minutes: the
+    local controller kills it at once) ends the sweep with one line naming its log."""
+    args = tiny("algo=tdmpc", "demos=0", "name=d", "launcher=submitit-local")
+    result = sweep_cli([*args, f"root={tmp_path}", "hydra.launcher.timeout_min=0"], tmp_path)
+    assert result.returncode != 0
+    message = result.stderr.strip().splitlines()[-1]
+    assert "a sweep job ended without a result" in message, result.stderr[-3000:]
+    log = Path(re.search(r"; log (\S+_log\.err)\.", message).group(1))
+    assert log.parent.parent == tmp_path / "d" / ".submitit"
+
+
+def test_a_submitit_failure_outside_the_run_in_one_line():
+    trace = 'Traceback (most recent call last):\n  File "x.py", line 1\nOSError: disk full'
+    text = (
+        f"Job (task=0) failed during processing with trace:\n{'-' * 22}\n{trace}\n{'-' * 22}\n"
+        "You can check full logs with 'job.stderr(0)' and 'job.stdout(0)'or at paths:\n"
+        "  - /s/.submitit/7/7_0_log.err\n  - /s/.submitit/7/7_0_log.out"
+    )
+    line = _submitit_failure(RuntimeError(text))
+    assert "\n" not in line
+    assert line.startswith("a sweep job failed: OSError: disk full; log /s/.submitit/7/7_0_log.err")
+
+
+def test_threads_follow_cpus_per_task_else_split_the_cores(monkeypatch):
+    assert _default_threads(6) == 6  # a SLURM job's allocation (hydra.launcher.cpus_per_task)
+    monkeypatch.setenv("MODEM_SWEEP_JOBS", "2")
+    assert _default_threads(None) == max(1, CORES // 2)
+
+
+def test_a_launcher_key_it_lacks_fails_before_any_run(tmp_path):
+    args = tiny("algo=modem,tdmpc", "name=k", "launcher=submitit-local")
+    result = sweep_cli([*args, f"root={tmp_path}", "hydra.launcher.partition=gpu"], tmp_path)
+    assert result.returncode != 0
+    assert "Key 'partition' not in 'LocalQueueConf'" in result.stderr, result.stderr[-3000:]
+    assert not (tmp_path / "k").exists()
+
+
+@pytest.mark.skipif(shutil.which("sbatch") is not None, reason="SLURM is installed here")
+def test_slurm_without_sbatch_says_what_to_use(tmp_path):
+    with pytest.raises(ModemUserError, match="use launcher=submitit-local"):
+        run_sweep(["seed=1,2", "launcher=slurm", f"root={tmp_path}"])
+    assert not any(tmp_path.iterdir())
+
+
+def test_the_documented_slurm_command_composes():
+    """Every ``hydra.launcher.*`` key of the SLURM example in docs/training.md is one of the
+    installed submitit launcher's, of the type it expects (the example is there to be copied)."""
+    from hydra import compose, initialize_config_module
+
+    from modem.config.schema import register_configs
+
+    docs = (Path(__file__).parents[1] / "docs" / "training.md").read_text()
+    section = docs[docs.index("### Sweeps on a SLURM cluster") :]
+    block = re.search(r"```bash\n([^`]*)```", section).group(1)
+    keys = re.findall(r"(hydra\.launcher\.\w+=\S+)", block)
+    names = {k.partition("=")[0].rpartition(".")[2] for k in keys}
+    documented = {"partition", "gpus_per_node", "cpus_per_task", "timeout_min", "mem_gb"}
+    assert names >= documented | {"account", "qos", "max_num_timeout"}
+    register_configs()
+    with initialize_config_module("modem.config", version_base="1.3"):
+        cfg = compose("train", ["hydra/launcher=submitit_slurm", *keys], return_hydra_config=True)
+    for key in keys:
+        name, _, value = key.partition("=")
+        assert str(OmegaConf.select(cfg, name)) == value

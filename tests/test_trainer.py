@@ -17,8 +17,9 @@ import torch
 
 from modem.cli import main
 from modem.config.train import TrainConfig, apply_preset, check, phases
+from modem.entry import evaluate_checkpoint, train
 from modem.errors import ModemUserError
-from modem.trainer import Trainer, evaluate_checkpoint, train
+from modem.trainer import Trainer
 
 TINY = dict(
     task="mw-reach", obs="state", steps=300, seed_steps=100, pretrain_updates=10, demos=2,
@@ -190,7 +191,7 @@ def test_resume_after_sigkill(tmp_path, demo_cache):
 
 
 def test_image_run_with_disk_backed_frames_and_resume_of_a_finished_run(tmp_path):
-    from modem.trainer import resume_run
+    from modem.entry import resume_run
 
     cfg = TrainConfig(**{**TINY, "obs": "rgb+state", "steps": 200, "eval_episodes": 1},
                       image_size=32, num_channels=4, video=True,
@@ -199,7 +200,7 @@ def test_image_run_with_disk_backed_frames_and_resume_of_a_finished_run(tmp_path
     frames = run / "replay_frames.npy"
     assert frames.is_file() and frames.stat().st_size > 100 * 3 * 32 * 32
     videos = sorted(p.name for p in (run / "videos").iterdir())  # one per evaluation
-    assert videos == ["eval-0000000-bc.gif", "eval-0000100-seed.gif", "eval-0000200-interact.gif"]
+    assert videos == ["eval-0000000-bc.mp4", "eval-0000100-seed.mp4", "eval-0000200-interact.mp4"]
     before = rows(run / "eval.csv")
     resume_run(run)  # reopens the frame file; the run is complete, so nothing changes
     assert rows(run / "eval.csv") == before
@@ -213,7 +214,7 @@ def test_tensorboard_events_are_written(tmp_path):
 
 
 def test_confidence_intervals():
-    from modem.trainer import summarize
+    from modem.runner import summarize
 
     s = summarize("success", [1, 0, 0, 0, 0, 0, 0, 0, 0, 0])
     assert s["success"] == 0.1 and 0 <= s["success_ci_low"] < 0.1 < s["success_ci_high"] < 0.5
@@ -225,7 +226,7 @@ def test_confidence_intervals():
 def test_side_by_side_evaluation_equals_one_episode_at_a_time(tmp_path):
     """The BC policy is deterministic: batched evaluation over parallel envs must give exactly
     the episodes of sequential evaluation (same seeds, same order)."""
-    from modem.trainer import eval_episodes, make_eval_envs
+    from modem.runner import eval_episodes, make_eval_envs
 
     cfg = TrainConfig(**{**TINY, "eval_episodes": 5}, algo="bc", run_dir=str(tmp_path / "r"))
     trainer = Trainer(cfg, tmp_path / "r")

@@ -8,6 +8,8 @@ status 2, without a traceback.
 from __future__ import annotations
 
 import json
+import os
+import re
 import sys
 import time
 from pathlib import Path
@@ -21,13 +23,13 @@ commands:
                            resume=RUN_DIR continues
                            e.g. task=mw-assembly seed=1 demos=5 steps=100000 image_size=224
                                 preset=quick (CPU-sized) | paper (default), obs=state, device=auto
-  eval checkpoint=PATH [episodes=30] [video=true] [plan=false]
+  eval checkpoint=PATH [episodes=30] [video=true] [video_format=gif] [plan=false]
                            evaluate a run's checkpoint: success and return with 95% CIs;
                            plan=false: the policy alone, without planning
   diagnose checkpoint=PATH [states=512] [episodes=2]
                            a MoDem / TD-MPC checkpoint on its demos: BC error, latent drift
                            since phase 1, planner statistics, Q of demo vs planned actions
-  sweep k=a,b [k=v ..] [jobs=N] [name=NAME] [launcher=local|sequential|slurm]
+  sweep k=a,b [k=v ..] [jobs=N] [name=NAME] [launcher=local|sequential|submitit-local|slurm]
                            one train run per combination (Hydra multirun) in runs/sweeps/NAME;
                            the same command again continues the sweep
   report RUN_DIR... [out=runs/report] [steps=[10000,50000,100000]]
@@ -42,10 +44,11 @@ commands:
                            collect n successful demonstrations into one .hdf5 file
                            keys: n source(scripted|human|expert|mpc) image_size seed
                                  max_attempts data_dir out
-  demos show PATH [out=sheet.png] [columns=8]
+  demos show PATH [task=T] [out=sheet.png] [columns=8]
                            per-episode table and a contact sheet of the frames
   demos check PATH [task=T] [allow_failed=true]
-                           validate a demo file against its task (exit 1 on problems)
+                           validate demos against their task (exit 1 on problems);
+                           PATH: a demo file, a reference demo folder or a Minari id
   demos convert PATH task=T out=FILE [kind=reference|minari] [image_size=..]
                            convert a reference demo folder or a local Minari dataset
 
@@ -55,6 +58,91 @@ examples:
   modem demos collect task=mw-assembly n=5 image_size=224
   MODEM_DATA=/path/to/data modem demos collect task=adroit-door source=human
 """
+
+
+HELP_FLAGS = ("-h", "--help")
+
+# `modem <command> --help`: the config whose keys a command takes, and the keys it takes as
+# positional arguments instead (named in its usage, not listed again); None = no settings
+COMMAND_SETTINGS: dict[tuple[str, ...], tuple[str, tuple[str, ...]] | None] = {
+    ("train",): ("train", ()),
+    ("eval",): ("eval", ()),
+    ("diagnose",): ("diagnose", ()),
+    ("sweep",): ("train", ("run_dir", "resume")),
+    ("report",): ("report", ("paths",)),
+    ("envs",): None,
+    ("envs", "list"): None,
+    ("envs", "show"): ("envs_show", ("task",)),
+    ("envs", "smoke"): ("envs_smoke", ()),
+    ("demos",): None,
+    ("demos", "collect"): ("demos_collect", ()),
+    ("demos", "show"): ("demos_show", ("path",)),
+    ("demos", "check"): ("demos_check", ("path",)),
+    ("demos", "convert"): ("demos_convert", ("path",)),
+}
+SETTINGS_INTRO = {
+    "train": "settings (key=default; null = the default for this suite / algo;\n"
+    "docs/training.md explains presets, phases and remedies):",
+    "sweep": "sweep options: jobs=N (runs at a time), name=NAME (runs/sweeps/NAME),\n"
+    "  launcher=local|sequential|submitit-local|slurm, root=runs/sweeps; hydra.* settings go\n"
+    "  to Hydra (docs/training.md: SLURM)\n\n"
+    "settings of every run (key=a,b sweeps over values; key=default):",
+}
+
+
+def _usage_blocks(words: tuple[str, ...]) -> list[str]:
+    """The entries of USAGE's command list whose command starts with ``words``."""
+    listing = USAGE.split("commands:\n", 1)[1].split("\nexamples:", 1)[0]
+    blocks: list[list[str]] = []
+    for line in listing.splitlines():
+        if line.startswith("  ") and not line.startswith("   "):
+            blocks.append([line])
+        elif blocks and line.strip():
+            blocks[-1].append(line)
+    out = []
+    for first, *more in blocks:
+        if tuple(first.split()[: len(words)]) != words:
+            continue
+        command, *what = re.split(r"\s{2,}", first.strip(), maxsplit=1)
+        indent = min((len(m) - len(m.lstrip()) for m in more), default=0)
+        body = [*what, *(m[indent:] for m in more)]
+        out.append("\n".join([f"usage: modem {command}", *(f"  {line}" for line in body)]))
+    return out
+
+
+def command_help(words: tuple[str, ...]) -> str:
+    """``modem <words> --help``: the command's usage, then every key it takes with its default
+    and its documentation (the comments of its config schema)."""
+    from modem.config import settings_help
+
+    name = " ".join(words)
+    parts = _usage_blocks(words)
+    settings = COMMAND_SETTINGS[words]
+    if settings is None:
+        subcommands = [w[1] for w in COMMAND_SETTINGS if len(w) == 2 and w[0] == words[0]]
+        if len(words) == 1 and subcommands:
+            parts.append(f"`modem {name} <{'|'.join(subcommands)}> --help` lists its settings")
+    else:
+        config, positional = settings
+        intro = SETTINGS_INTRO.get(name) or SETTINGS_INTRO.get(config)
+        parts.append(intro or "settings (key=default):")
+        parts[-1] += "\n" + settings_help(config, hide=positional)
+    return "\n\n".join(parts)
+
+
+def _help_words(command: str, rest: list[str]) -> tuple[str, ...] | None:
+    """The command words of ``modem <command> <rest>`` for its help, or None if unknown."""
+    if rest and (command, rest[0]) in COMMAND_SETTINGS:
+        return (command, rest[0])
+    return (command,) if (command,) in COMMAND_SETTINGS else None
+
+
+def _print_help(text: str) -> int:
+    try:
+        print(text, flush=True)
+    except BrokenPipeError:  # `modem train --help | head`: the reader has what it wanted
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+    return 0
 
 
 def _progress(message: str) -> None:
@@ -89,26 +177,30 @@ def cmd_train(args: list[str]) -> int:
     from omegaconf import OmegaConf
 
     from modem.config import compose
-    from modem.config.train import TrainConfig
-    from modem.trainer import train
+    from modem.config.train import from_dict
+    from modem.entry import train
 
     cfg = compose("train", quote_paths(args))
     values = OmegaConf.to_container(cfg, resolve=True)
     user_keys = frozenset(a.partition("=")[0] for a in args)
-    train(TrainConfig(**values), user_keys)
+    train(from_dict(values), user_keys)
     return 0
 
 
 def cmd_eval(args: list[str]) -> int:
     from modem.config import compose
-    from modem.trainer import evaluate_checkpoint
+    from modem.entry import evaluate_checkpoint
 
     cfg = compose("eval", quote_paths(args))
     if not cfg.checkpoint:
         raise ModemUserError(
             "usage: modem eval checkpoint=RUN_DIR_OR_FILE [episodes=30] [plan=false]"
         )
-    evaluate_checkpoint(Path(cfg.checkpoint), cfg.episodes, cfg.video, plan=cfg.plan)
+    result = evaluate_checkpoint(
+        Path(cfg.checkpoint), cfg.episodes, cfg.video, plan=cfg.plan, video_format=cfg.video_format
+    )
+    if "video" in result:
+        print(f"video: {result['video']}")
     return 0
 
 
@@ -184,14 +276,14 @@ def cmd_demos_collect(args: list[str]) -> int:
 
 def cmd_demos_show(args: list[str]) -> int:
     from modem.config import compose
-    from modem.demos.format import load_demos
-    from modem.demos.show import contact_sheet, episode_table
+    from modem.demos.inputs import read_any
+    from modem.demos.show import contact_sheet, default_sheet_path, episode_table
 
-    path, rest = _positional(args, "modem demos show PATH [out=sheet.png]")
+    path, rest = _positional(args, "modem demos show PATH [task=T] [out=sheet.png]")
     cfg = compose("demos_show", [f"path={path}", *rest])
-    demos = load_demos(cfg.path)
+    demos = read_any(cfg.path, cfg.task, verb="show")
     print(episode_table(demos))
-    sheet = contact_sheet(demos, cfg.out or Path(cfg.path).with_suffix(".png"), cfg.columns)
+    sheet = contact_sheet(demos, cfg.out or default_sheet_path(cfg.path), cfg.columns)
     print(f"contact sheet: {sheet}" if sheet else "no frames in this set (state-only)")
     return 0
 
@@ -200,7 +292,7 @@ def cmd_demos_check(args: list[str]) -> int:
     from modem.config import compose
     from modem.demos.check import check_file
 
-    path, rest = _positional(args, "modem demos check PATH [task=T]")
+    path, rest = _positional(args, "modem demos check PATH [task=T] [allow_failed=true]")
     cfg = compose("demos_check", [f"path={path}", *rest])
     problems = check_file(cfg.path, cfg.task, require_success=not cfg.allow_failed)
     for problem in problems:
@@ -214,6 +306,7 @@ def cmd_demos_check(args: list[str]) -> int:
 def cmd_demos_convert(args: list[str]) -> int:
     from modem.config import compose
     from modem.demos.format import save_demos
+    from modem.demos.inputs import input_kind
     from modem.demos.readers import read_minari, read_reference_folder
     from modem.demos.show import episode_table
 
@@ -223,7 +316,12 @@ def cmd_demos_convert(args: list[str]) -> int:
         raise ModemUserError("demos convert needs task=T and out=FILE")
     kind = cfg.kind
     if kind == "auto":
-        kind = "reference" if Path(cfg.path).is_dir() else "minari"
+        kind = input_kind(cfg.path)
+        if kind == "file":
+            raise ModemUserError(
+                f"{cfg.path} is not a folder or a Minari dataset id; convert reads reference "
+                "folders and Minari datasets (a demo file in our format needs no conversion)"
+            )
     if kind == "reference":
         demos = read_reference_folder(cfg.path, cfg.task, action_repeat=cfg.action_repeat)
     elif kind == "minari":
@@ -319,6 +417,7 @@ def cmd_envs_smoke(args: list[str]) -> int:
 
     from modem.config import compose
     from modem.envs import make_env
+    from modem.progress import is_terminal
 
     cfg = compose("envs_smoke", args)
     out = Path(cfg.out)
@@ -334,7 +433,8 @@ def cmd_envs_smoke(args: list[str]) -> int:
         rng = np.random.default_rng(cfg.seed)
         ret, success = 0.0, False
         start = time.perf_counter()
-        for _ in tqdm(range(cfg.steps), desc=task, unit="step", leave=False):
+        quiet = not is_terminal(sys.stderr)  # no carriage-return bar in a log file
+        for _ in tqdm(range(cfg.steps), desc=task, unit="step", leave=False, disable=quiet):
             action = rng.uniform(-1, 1, env.action_space.shape).astype(np.float32)
             obs, reward, terminated, truncated, info = env.step(action)
             ret += reward
@@ -372,10 +472,14 @@ def cmd_envs_smoke(args: list[str]) -> int:
 
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
+    if argv and argv[0] == "help" and len(argv) > 1:  # modem help train = modem train --help
+        argv = [*argv[1:], "--help"]
     if not argv or argv[0] in ("-h", "--help", "help"):
-        print(USAGE)
-        return 0
+        return _print_help(USAGE)
     command, rest = argv[0], argv[1:]
+    words = _help_words(command, rest)
+    if words is not None and any(a in HELP_FLAGS for a in rest):
+        return _print_help(command_help(words))
     try:
         if command == "envs":
             if not rest or rest[0] == "list":

@@ -150,14 +150,13 @@ class _RecordingAgent:
 # -- the command -----------------------------------------------------------------------------
 def _load(path: Path):
     """cfg, checkpoint state, run dir and checkpoint file of ``path`` (a run dir or a file)."""
-    from modem.runlog import load_checkpoint
-    from modem.trainer import _read_config
+    from modem.runlog import load_checkpoint, read_config
 
     if not path.exists():
         raise ModemUserError(f"no run directory or checkpoint at {path}")
     run_dir = path.parent if path.is_file() else path
     ckpt = path if path.is_file() else path / "checkpoint.pt"
-    cfg = _read_config(run_dir)
+    cfg = read_config(run_dir)
     if cfg.algo not in ALGOS:
         raise ModemUserError(
             f"modem diagnose reads MoDem / TD-MPC runs (algo {', '.join(ALGOS)}); "
@@ -175,8 +174,10 @@ def _load(path: Path):
 def diagnose(path: Path, states: int = 512, episodes: int = 2, log=None) -> dict[str, Any]:
     """Diagnose the checkpoint at ``path`` (a run directory or a checkpoint file) on its demos:
     prints a table, writes ``diagnose-<step>.json`` into the run directory, returns the dict."""
+    from modem.agent.build import build_agent
+    from modem.config.train import derive
+    from modem.demos.training import load_training_demos
     from modem.runner import _write, eval_episodes, make_eval_envs, pick_device
-    from modem.trainer import build_agent, derive, load_training_demos
 
     log = _write if log is None else log
     if states < 1:

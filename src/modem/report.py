@@ -25,7 +25,7 @@ from modem.errors import ModemUserError
 # algo on one task becomes part of the method's name)
 NOT_A_METHOD = ("task", "algo", "seed", "run_dir", "resume", "threads", "device", "tensorboard",
                 "wandb", "checkpoint_every", "video", "data_dir", "demo_dir", "eval_every",
-                "eval_episodes", "eval_parallel", "dapg_workers")  # fmt: skip
+                "eval_episodes", "eval_parallel", "dapg.workers", "video_format")  # fmt: skip
 BOOTSTRAP_SAMPLES = 2000
 LEVEL_STYLES = (("dimgrey", "--"), ("darkgrey", ":"), ("black", "-."))  # constant levels
 
@@ -59,13 +59,15 @@ def read_run(path: Path) -> Run | None:
     """One run directory, or None when it has no evaluation yet."""
     from omegaconf import OmegaConf
 
-    from modem.config.train import TrainConfig, augment_images, from_dict, to_dict
+    from modem.config.train import augment_images, flat_dict, from_dict
 
     saved = OmegaConf.to_container(OmegaConf.load(path / "config.yaml"), resolve=True)
-    # settings added since the run was made take their defaults, and "null = default" values
-    # are resolved, so that old and new runs of one method compare equal
-    config = {**to_dict(TrainConfig()), **saved}
-    config["augment"] = augment_images(from_dict(config))
+    # settings added since the run was made take their defaults (older layouts are mapped),
+    # and "null = default" values are resolved, so that old and new runs of one method compare
+    # equal; a baseline's settings group appears as <group>.<key>
+    cfg = from_dict(saved)
+    config = flat_dict(cfg)
+    config["augment"] = augment_images(cfg)
     eval_csv = path / "eval.csv"
     if not eval_csv.is_file():
         return None
@@ -342,3 +344,43 @@ def write_report(paths: list[str], out: Path, steps: list[int] | None = None) ->
     ])  # fmt: skip
     (out / "report.md").write_text(text + "\n")
     return text
+
+
+def plot_eval(run_dir: Path) -> Path | None:
+    """eval.csv -> eval.png (success, or return for dense tasks, with the 95% CI)."""
+    from modem.runlog import CsvLog, read_config
+
+    rows = CsvLog(run_dir / "eval.csv").rows()
+    if not rows:
+        return None
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    cfg = read_config(run_dir)
+    sparse = any(float(r["success"]) > 0 for r in rows) or cfg.task.startswith(("mw-", "adroit-"))
+    key = "success" if sparse else "return"
+    bc_rows = [r for r in rows if r["phase"] == "bc"]
+    rows = [r for r in rows if r["phase"] != "bc"]
+    fig, ax = plt.subplots(figsize=(6, 4))
+    if rows:
+        steps = np.array([float(r["step"]) for r in rows])
+        y = np.array([float(r[key]) for r in rows])
+        lo = np.array([float(r[f"{key}_ci_low"]) for r in rows])
+        hi = np.array([float(r[f"{key}_ci_high"]) for r in rows])
+        ax.plot(steps, y, marker="o", label=f"{cfg.algo} (planning)")
+        ax.fill_between(steps, lo, hi, alpha=0.25)
+    if bc_rows:  # the BC policy after phase 1, as a reference level
+        bc = float(bc_rows[-1][key])
+        ax.axhline(bc, color="grey", linestyle="--", label=f"BC policy after phase 1: {bc:.2f}")
+    ax.legend(loc="best", fontsize=8)
+    ax.set_xlabel("interaction steps")
+    ax.set_ylabel(f"eval {key}")
+    ax.set_title(f"{cfg.task}, algo={cfg.algo}, seed {cfg.seed}")
+    ax.grid(alpha=0.3)
+    out = run_dir / "eval.png"
+    fig.tight_layout()
+    fig.savefig(out, dpi=100)
+    plt.close(fig)
+    return out

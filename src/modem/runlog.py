@@ -2,7 +2,7 @@
 
 ::
 
-    <run_dir>/config.yaml      the resolved TrainConfig
+    <run_dir>/config.yaml      the resolved TrainConfig (save_config / read_config)
     <run_dir>/train.csv        losses and speed, one row per logged step
     <run_dir>/eval.csv         step, env_step, phase, success, return (+ CI), per evaluation
     <run_dir>/tb/              TensorBoard events (when tensorboard is installed and on)
@@ -16,11 +16,14 @@ import csv
 import os
 import time
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import torch
 
 from modem.errors import ModemUserError
+
+if TYPE_CHECKING:
+    from modem.config.train import TrainConfig
 
 
 class CsvLog:
@@ -56,10 +59,11 @@ class CsvLog:
         with self.path.open() as f:
             return list(csv.DictReader(f))
 
-    def truncate_after(self, step: int) -> int:
-        """Drop rows whose ``step`` is beyond ``step`` (redone after a resume); returns how many."""
+    def truncate_after(self, step: int, *, drop=None) -> int:
+        """Drop rows whose ``step`` is beyond ``step`` (redone after a resume), and rows for which
+        ``drop(row)`` is true; returns how many were dropped."""
         rows = self.rows()
-        keep = [r for r in rows if int(float(r["step"])) <= step]
+        keep = [r for r in rows if int(float(r["step"])) <= step and not (drop and drop(r))]
         if len(keep) != len(rows):
             self._rewrite(keep)
         return len(rows) - len(keep)
@@ -129,3 +133,25 @@ def load_checkpoint(path: Path) -> dict[str, Any]:
 
 def default_run_dir(task: str, algo: str, seed: int) -> Path:
     return Path("runs") / task / algo / f"{seed}-{time.strftime('%Y%m%d-%H%M%S')}"
+
+
+def save_config(cfg: TrainConfig, run_dir: Path) -> None:
+    """The run's resolved config as ``run_dir/config.yaml``."""
+    from omegaconf import OmegaConf
+
+    from modem.config.train import to_dict
+
+    run_dir.mkdir(parents=True, exist_ok=True)
+    OmegaConf.save(OmegaConf.create(to_dict(cfg)), run_dir / "config.yaml")
+
+
+def read_config(run_dir: Path) -> TrainConfig:
+    """The config a run directory was started with (older layouts are mapped by from_dict)."""
+    from omegaconf import OmegaConf
+
+    from modem.config.train import from_dict
+
+    path = run_dir / "config.yaml"
+    if not path.is_file():
+        raise ModemUserError(f"{run_dir} is not a run directory (no config.yaml)")
+    return from_dict(OmegaConf.to_container(OmegaConf.load(path), resolve=True))

@@ -12,6 +12,7 @@ from __future__ import annotations
 import math
 import time
 from abc import ABC, abstractmethod
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Protocol
@@ -28,10 +29,10 @@ EVAL_SEED_BASE = 10**9
 
 
 def _write(message: str) -> None:
-    """Print without breaking the progress bar."""
-    from tqdm import tqdm
+    """Print without breaking the progress bar; plain lines (no carriage returns) in a log."""
+    from modem.progress import write_line
 
-    tqdm.write(message)
+    write_line(message)
 
 
 @dataclass
@@ -43,6 +44,13 @@ class Progress:
     phase: str = "start"  # last completed phase: start | bc | seed | interact
     last_eval_step: int = -1
     last_success: float = float("nan")
+
+
+def _number(text: str) -> float | str:
+    try:
+        return float(text)
+    except ValueError:
+        return text
 
 
 # -- setup -------------------------------------------------------------------------------------
@@ -128,15 +136,50 @@ def eval_episodes(
     return successes, returns, frames
 
 
-def write_video(frames: list[np.ndarray], path: Path) -> Path:
-    """An animated GIF of one episode's frames (H, W, 3), written atomically."""
-    import imageio.v3 as iio
+VIDEO_FORMATS = ("mp4", "gif")
+VIDEO_FPS = 20  # one frame per interaction step
 
+
+def write_video(frames: list[np.ndarray], path: Path, video_format: str = "mp4") -> Path:
+    """One episode's frames (H, W, 3) as ``path`` with the suffix of ``video_format``
+    (``.mp4``: H.264, yuv420p, plays in browsers; ``.gif``), written atomically. A ``.mp4`` or
+    ``.gif`` suffix of ``path`` is replaced, any other name gets the suffix appended."""
+    if video_format not in VIDEO_FORMATS:
+        raise ValueError(f"video_format={video_format!r}; use one of {', '.join(VIDEO_FORMATS)}")
+    stem = path.with_suffix("") if path.suffix.lower() in (".mp4", ".gif") else path
+    path = stem.with_name(f"{stem.name}.{video_format}")
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    iio.imwrite(tmp, np.stack(frames), extension=".gif", duration=50, loop=0)
-    tmp.replace(path)
+    tmp = path.with_name(f".{stem.name}.tmp.{video_format}")  # hidden until complete
+    video = np.stack(frames)
+    try:
+        if video_format == "gif":
+            import imageio.v3 as iio
+
+            iio.imwrite(tmp, video, extension=".gif", duration=1000 // VIDEO_FPS, loop=0)
+        else:
+            _write_mp4(video, tmp)
+        tmp.replace(path)
+    finally:
+        tmp.unlink(missing_ok=True)
     return path
+
+
+def _write_mp4(video: np.ndarray, path: Path) -> None:
+    """H.264 in yuv420p, which needs even sizes: an odd width or height is padded by repeating
+    the last column / row (not rescaled)."""
+    import imageio_ffmpeg
+
+    _, h, w, _ = video.shape
+    video = np.pad(video, ((0, 0), (0, h % 2), (0, w % 2), (0, 0)), mode="edge")
+    writer = imageio_ffmpeg.write_frames(
+        str(path), (video.shape[2], video.shape[1]), fps=VIDEO_FPS, codec="libx264",
+        pix_fmt_out="yuv420p", macro_block_size=2, quality=8,
+        output_params=["-movflags", "+faststart"],
+    )  # fmt: skip
+    writer.send(None)  # starts ffmpeg
+    for frame in video:
+        writer.send(np.ascontiguousarray(frame, dtype=np.uint8))
+    writer.close()
 
 
 def summarize(name: str, values: list[float]) -> dict[str, float]:
@@ -186,11 +229,34 @@ class Runner(ABC):
 
     @property
     def complete(self) -> bool:
-        """True when a resumed run has nothing left to do."""
+        """True when a resumed run has nothing left to do (``close_run`` marks it)."""
         return self.progress.phase == "interact"
 
     def checkpoint(self) -> None:
         save_checkpoint(self.run_dir / "checkpoint.pt", self.state_dict())
+
+    def close_run(self, evaluate: Callable[[int, str], dict[str, float]]) -> dict[str, float]:
+        """The closing step of every run: ``evaluate(step, "final")`` unless the last step was
+        just evaluated, then the run marked complete in a checkpoint, then the log closed.
+        Evaluating first means a run killed during the final evaluation evaluates on resume;
+        returns the last evaluation row."""
+        if self.progress.last_eval_step != self.progress.step:
+            evaluate(self.progress.step, "final")
+        self.progress.phase = "interact"
+        self.checkpoint()
+        self.runlog.close()
+        if not self.last_eval:  # resumed right after its last evaluation: read it back
+            rows = self.runlog.eval.rows()
+            self.last_eval = {k: _number(v) for k, v in rows[-1].items()} if rows else {}
+        return self.last_eval
+
+    def discard_unsaved_logs(self, drop_train=None) -> None:
+        """Before a resume: drop what was logged after the checkpoint that is loaded (train rows
+        beyond its step, and ``drop_train(row)``; evaluations after its last one), so the
+        logs of a resumed run end exactly as an uninterrupted run's."""
+        p = self.progress
+        self.runlog.train.truncate_after(p.step, drop=drop_train)
+        self.runlog.eval.truncate_after(max(p.last_eval_step, -1))
 
     def check_finite(self, logs: dict[str, float], step: int) -> None:
         """Stop with the state saved when a loss became NaN or inf."""
@@ -262,7 +328,8 @@ class Runner(ABC):
             video=self.cfg.video, plan=plan,
         )  # fmt: skip
         if frames:
-            write_video(frames, self.run_dir / "videos" / f"eval-{step:07d}-{phase}.gif")
+            stem = self.run_dir / "videos" / f"eval-{step:07d}-{phase}"
+            write_video(frames, stem, self.cfg.video_format)
         row = {
             "step": step,
             "env_step": step * self.cfg.action_repeat,

@@ -3,6 +3,7 @@
     modem sweep task=mw-drawer-close,mw-coffee-push seed=1,2,3 algo=modem,tdmpc preset=quick
     modem sweep ... jobs=2 name=study             # two runs at a time on this machine (joblib)
     modem sweep ... launcher=slurm hydra.launcher.partition=gpu hydra.launcher.timeout_min=600
+    modem sweep ... launcher=submitit-local       # the SLURM code path (submitit) on this machine
 
 Every combination is one training run in ``runs/sweeps/<name>/<key=value,...>/``, named by the
 swept settings only (Hydra's ``override_dirname``; the fixed ones are in each ``config.yaml``),
@@ -10,21 +11,37 @@ so the layout is the same on every machine.
 Running the same sweep again continues it: finished runs are kept, interrupted ones resume
 from their last checkpoint, missing ones start. All combinations are checked before any work.
 Local parallel runs split the CPU threads between them (``threads`` unless you set it).
+A run that fails does not stop the others; its error is written to ``sweep-error.txt`` in its
+directory and the sweep ends by naming every failed run in one line each (with the log that
+holds the traceback). submitit's job folders and logs go to ``<sweep>/.submitit/<job id>/``.
 """
 
 from __future__ import annotations
 
 import itertools
 import os
+import re
+import shutil
 import sys
 import time
+import traceback
 from pathlib import Path
 
 from modem.errors import ModemUserError
 
-LAUNCHERS = {"local": "joblib", "sequential": "basic", "slurm": "submitit_slurm"}
+# launcher=<name> -> Hydra's launcher plugin; the submitit ones run each job in a process of
+# its own (submitit-local: on this machine, slurm: one SLURM job each) with its log in the sweep
+LAUNCHERS = {
+    "local": "joblib",
+    "sequential": "basic",
+    "submitit-local": "submitit_local",
+    "slurm": "submitit_slurm",
+}
+SUBMITIT = ("submitit-local", "slurm")
+SUBMITIT_LOCAL_TIMEOUT_MIN = 7 * 24 * 60  # submitit's local executor kills a job after this
 SWEEP_OPTIONS = ("jobs", "name", "launcher", "root")
 NOT_IN_DIRNAME = ("threads", "device", "tensorboard", "wandb")
+FAILURE_FILE = "sweep-error.txt"  # in a run directory: why the run's last sweep job failed
 
 
 def expand(overrides: list[str]) -> list[list[str]]:
@@ -64,32 +81,101 @@ def check_all(combinations: list[list[str]]) -> None:
             raise ModemUserError(f"in the sweep run {' '.join(combo)}: {exc}") from None
 
 
+def _cores() -> int:
+    """The CPU cores this process may use (a SLURM job's allocation, not the node's count)."""
+    if hasattr(os, "sched_getaffinity"):
+        return len(os.sched_getaffinity(0))
+    return os.cpu_count() or 1
+
+
+def _default_threads(cpus_per_task: int | None) -> int:
+    """Torch threads of a run that sets none: the launcher's ``cpus_per_task`` where given
+    (submitit), else the cores split over the runs this machine runs at once."""
+    if cpus_per_task:
+        return int(cpus_per_task)
+    return max(1, _cores() // int(os.environ.get("MODEM_SWEEP_JOBS", "1")))
+
+
+def _job_log(launcher_target: str) -> Path | None:
+    """The log file of this job where the launcher keeps one (submitit), else None."""
+    if "submitit" not in launcher_target:
+        return None
+    import submitit
+
+    return submitit.JobEnvironment().paths.stderr
+
+
 def _job(cfg) -> None:
-    """One Hydra job: train (or resume) the run of these settings in its own directory."""
+    """One Hydra job: train (or resume) the run of these settings in its own directory.
+
+    An error is printed with its traceback (into the job's log under submitit) and written to
+    the run's ``sweep-error.txt``, not raised, so the other runs of the sweep go on; run_sweep
+    reports every failed run at the end."""
     from hydra.core.hydra_config import HydraConfig
     from omegaconf import OmegaConf
 
-    from modem.config.train import TrainConfig
-    from modem.trainer import train
+    from modem.config.train import from_dict
+    from modem.entry import train
 
     hydra_cfg = HydraConfig.get()
     run_dir = Path(hydra_cfg.runtime.output_dir)
+    failure = run_dir / FAILURE_FILE
+    failure.unlink(missing_ok=True)
     values = OmegaConf.to_container(cfg, resolve=True)
     user_keys = {o.partition("=")[0] for o in hydra_cfg.overrides.task}
     values["run_dir"] = str(run_dir)
     if (run_dir / "checkpoint.pt").exists():
         values["resume"] = str(run_dir)
     if values.get("threads") is None:
-        jobs = int(os.environ.get("MODEM_SWEEP_JOBS", "1"))
-        values["threads"] = max(1, (os.cpu_count() or 1) // jobs)
+        values["threads"] = _default_threads(hydra_cfg.launcher.get("cpus_per_task"))
         user_keys.add("threads")
-    train(TrainConfig(**values), frozenset(user_keys | {"run_dir"}))
+    try:
+        train(from_dict(values), frozenset(user_keys | {"run_dir"}))
+    except Exception as exc:  # recorded for run_sweep, which names every failed run
+        trace = traceback.format_exc()
+        print(trace, file=sys.stderr, flush=True)
+        log = _job_log(str(hydra_cfg.launcher.get("_target_", "")))
+        message = " ".join(str(exc).split())
+        where = f"log {log}" if log else f"traceback in {failure}"
+        failure.write_text(f"{run_dir.name}: {type(exc).__name__}: {message} ({where})\n\n{trace}")
+
+
+def _launcher_args(launcher: str, jobs: int, jobs_given: bool, name: str) -> list[str]:
+    """Hydra overrides that carry ``jobs=N`` (at most N runs at a time) to the launcher, with
+    our defaults for the submitit ones (the user's ``hydra.launcher.*`` come later and win)."""
+    if launcher == "local":
+        return [f"hydra.launcher.n_jobs={jobs}"]
+    if launcher == "submitit-local":  # no queue: runs go in batches of `jobs`
+        return [f"hydra.sweeper.max_batch_size={jobs}", f"hydra.launcher.name=modem-{name}",
+                f"hydra.launcher.timeout_min={SUBMITIT_LOCAL_TIMEOUT_MIN}"]  # fmt: skip
+    if launcher == "slurm":  # without jobs=N, Hydra's array_parallelism (256)
+        parallel = [f"hydra.launcher.array_parallelism={jobs}"] if jobs_given else []
+        return [f"hydra.launcher.name=modem-{name}", *parallel]
+    return []
+
+
+def _submitit_failure(exc: Exception) -> str:
+    """One line for a submitit job that ended without a result (killed, out of memory, past
+    its time limit, or failed outside the training run): what happened and its log."""
+    text = str(exc)
+    log = re.search(r"(\S+_log\.err)", text)  # a FailedJobError names its logs
+    pickle = re.search(r"with path (\S+)_result\.pkl", text)  # an UncompletedJobError
+    path = log.group(1) if log else (pickle.group(1) + "_log.err" if pickle else "?")
+    if "failed during processing" in text:
+        trace = [line for line in text.split("-" * 22)[1].splitlines() if line.strip()]
+        what = f"failed: {trace[-1].strip()}" if trace else "failed"
+    else:
+        state = re.search(r"\(state: ([^)]*)\)", text)
+        what = f"ended without a result (state {state.group(1) if state else 'unknown'})"
+    return (f"a sweep job {what}; log {path}. The sweep's other jobs may still be running: "
+            "let them end before running the same command again")  # fmt: skip
 
 
 def run_sweep(args: list[str]) -> Path:
-    """``modem sweep key=a,b ... [jobs=N] [name=NAME] [launcher=local|sequential|slurm]``."""
+    """``modem sweep key=a,b ... [jobs=N] [name=NAME] [launcher=local|sequential|
+    submitit-local|slurm]``; raises ModemUserError naming every run that failed."""
     options = {k: v for k, _, v in (a.partition("=") for a in args) if k in SWEEP_OPTIONS}
-    hydra_args = [a for a in args if a.startswith("hydra.")]
+    hydra_args = [a for a in args if a.lstrip("+").startswith("hydra.")]  # +hydra.x adds a key
     settings = [a for a in args if a.partition("=")[0] not in SWEEP_OPTIONS and a not in hydra_args]
     if not settings:
         raise ModemUserError("usage: modem sweep key=a,b ... [jobs=N] [name=NAME] (see --help)")
@@ -104,6 +190,12 @@ def run_sweep(args: list[str]) -> Path:
         ) from None
     if jobs < 1:
         raise ModemUserError(f"jobs={jobs} is not allowed; use a number >= 1")
+    if launcher == "slurm" and shutil.which("sbatch") is None:
+        raise ModemUserError(
+            "launcher=slurm submits with SLURM's sbatch, which is not on PATH here: start the "
+            "sweep on the cluster's login node, or use launcher=submitit-local to run the same "
+            "code path (submitit, one process per run) on this machine"
+        )
     if any(s.partition("=")[0] in ("run_dir", "resume") for s in settings):
         raise ModemUserError("a sweep chooses each run's directory; do not set run_dir or resume")
     combinations = expand(settings)
@@ -111,7 +203,13 @@ def run_sweep(args: list[str]) -> Path:
     root = Path(options.get("root", "runs/sweeps")) / options.get(
         "name", time.strftime("%Y%m%d-%H%M%S")
     )
-    print(f"sweep: {len(combinations)} runs into {root} ({launcher}, {jobs} at a time)")
+    at_once = 1 if launcher == "sequential" else jobs
+    if launcher == "slurm":
+        pace = f"one SLURM job per run, {jobs if 'jobs' in options else 'up to 256'} at a time"
+    else:
+        pace = f"{at_once} at a time"
+    logs = f"; job logs in {root / '.submitit'}" if launcher in SUBMITIT else ""
+    print(f"sweep: {len(combinations)} runs into {root} ({launcher}, {pace}{logs})")
 
     import hydra
 
@@ -122,25 +220,58 @@ def run_sweep(args: list[str]) -> Path:
     fixed = [c.partition("=")[0] for c in settings if c.partition("=")[0] not in swept]
     exclude = ",".join([*NOT_IN_DIRNAME, *fixed])  # run folders are named by the swept keys
     subdir = "${hydra.job.override_dirname}" if swept else "run"
+    # absolute: a SLURM job need not start in this folder; submitit's folder defaults to
+    # ${hydra.sweep.dir}/.submitit/%j, so its job folders and logs are inside the sweep
     argv = [
         "modem-sweep", "--multirun",
         f"hydra/launcher={LAUNCHERS[launcher]}",
-        f"hydra.sweep.dir={root}", f"hydra.sweep.subdir={subdir}",
+        f"hydra.sweep.dir={root.absolute()}", f"hydra.sweep.subdir={subdir}",
         f"hydra.job.config.override_dirname.exclude_keys=[{exclude}]",
         "hydra.job.chdir=false", "hydra/job_logging=disabled", "hydra/hydra_logging=disabled",
-        *([f"hydra.launcher.n_jobs={jobs}"] if launcher == "local" else []),
+        *_launcher_args(launcher, jobs, "jobs" in options, root.name),
         *hydra_args, *settings,
     ]  # fmt: skip
-    os.environ["MODEM_SWEEP_JOBS"] = str(jobs if launcher == "local" else 1)
+    os.environ["MODEM_SWEEP_JOBS"] = str(1 if launcher == "slurm" else at_once)
+    for old in root.glob(f"*/{FAILURE_FILE}"):  # from an earlier attempt; the runs go again
+        old.unlink()
     # a package search path: with config_path=None Hydra would also search the working folder
     main = hydra.main(version_base="1.3", config_path="pkg://modem.config", config_name="train")(
         _job
     )
-    saved = sys.argv
+    saved_argv, saved_full_error = sys.argv, os.environ.get("HYDRA_FULL_ERROR")
     sys.argv = argv
+    os.environ["HYDRA_FULL_ERROR"] = "1"  # Hydra raises, instead of printing and exiting
     try:
         main()
+    except Exception as exc:
+        from hydra.errors import HydraException
+
+        if isinstance(exc, HydraException):  # e.g. a hydra.launcher.* key the launcher lacks
+            cause = f" ({str(exc.__cause__).splitlines()[0]})" if exc.__cause__ else ""
+            first, *rest = str(exc).splitlines() or [type(exc).__name__]
+            message = " ".join([first + cause, *rest])
+            raise ModemUserError(f"Hydra could not set up the sweep: {message}") from None
+        if launcher in SUBMITIT:
+            from submitit.core.utils import UncompletedJobError
+
+            if isinstance(exc, UncompletedJobError):
+                raise ModemUserError(_submitit_failure(exc)) from None
+        raise
     finally:
-        sys.argv = saved
+        sys.argv = saved_argv
+        if saved_full_error is None:
+            os.environ.pop("HYDRA_FULL_ERROR", None)
+        else:
+            os.environ["HYDRA_FULL_ERROR"] = saved_full_error
+        unformatted = root / ".submitit" / "%j"  # made (and left empty) by submitit's local jobs
+        if unformatted.is_dir() and not any(unformatted.iterdir()):
+            unformatted.rmdir()
+    failed = sorted(root.glob(f"*/{FAILURE_FILE}"))
+    if failed:
+        lines = [f.read_text().partition("\n")[0] for f in failed]
+        raise ModemUserError(
+            f"{len(failed)} of {len(combinations)} sweep runs failed (the others are done; the "
+            "same command runs the failed ones again):\n  " + "\n  ".join(lines)
+        )
     print(f"sweep done: {root}; summarise with `modem report {root}`")
     return root

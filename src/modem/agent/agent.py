@@ -13,7 +13,15 @@ import numpy as np
 import torch
 
 from modem.agent.augment import random_shift, shift_pad
-from modem.agent.losses import Batch, LossWeights, bc_loss, ema_update, policy_loss, tdmpc_loss
+from modem.agent.losses import (
+    Batch,
+    LossWeights,
+    bc_loss,
+    ema_update,
+    frozen_image_features,
+    policy_loss,
+    tdmpc_loss,
+)
 from modem.agent.planner import MPPIPlanner, PlannerConfig, elite_scores, linear_schedule
 from modem.agent.pretrained import FrozenImageEncoder
 from modem.agent.world_model import ModelSizes, WorldModel
@@ -309,10 +317,13 @@ class TDMPCAgent:
         ``n_demo``: the first rows of the batch that are demos (the BC terms of
         :class:`AnchorConfig` use them). ``train_encoder=False`` / ``train_policy=False`` keep
         the encoder / the policy as they are (MoDem-V2 ``freeze_bc`` during model pretraining).
+        A frozen image encoder runs once on the batch; its features serve the model, the target
+        and the BC model (:func:`~modem.agent.losses.frozen_image_features`).
         """
         anchor = self.cfg.anchor
         batch = self.augment(batch)
         self.model.train()
+        image_features = frozen_image_features(self.model, batch)
         frozen = [] if train_encoder else [
             p for p in self.model.encoder.parameters() if p.requires_grad
         ]  # fmt: skip
@@ -327,6 +338,7 @@ class TDMPCAgent:
                 bc_model=self.bc_model if anchor.ibrl else None,
                 bc_rows=n_demo if (anchor.bc_encoder > 0 and train_encoder) else 0,
                 bc_weight=anchor.bc_encoder,
+                image_features=image_features,
             )
             self.optim.zero_grad(set_to_none=True)
             loss.backward()

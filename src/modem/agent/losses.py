@@ -49,11 +49,34 @@ class LossWeights:
     policy_std: float = 0.05  # noise of pi(z') in the TD target (TD-MPC: min_std)
 
 
-def _encode_steps(model: WorldModel, batch: Batch, steps: slice) -> torch.Tensor:
-    """Encode o_t for t in ``steps``: [T, B, Z]. State inputs go in one pass; images one time
-    step at a time, so that only B frames at a time are ever converted to float."""
+def frozen_image_features(model: WorldModel, batch: Batch) -> torch.Tensor | None:
+    """The frozen image encoder's features of o_0..o_H, [H+1, B, F], computed once (no grad);
+    None without a frozen encoder or images.
+
+    The online model, its EMA target and the BC model hold equal ResNets (deep copies that
+    never train: no gradient, no optimiser, and the EMA of equal weights leaves them equal), so
+    these features serve all three (``tdmpc_loss(image_features=...)``): one ResNet pass per
+    update instead of one per network and time step."""
+    frozen = model.encoder.frozen
+    if frozen is None or batch.rgb is None:
+        return None
+    steps, b = batch.rgb.shape[:2]
+    return frozen(batch.rgb.flatten(0, 1)).view(steps, b, frozen.output_dim)
+
+
+def _encode_steps(
+    model: WorldModel, batch: Batch, steps: slice, image_features: torch.Tensor | None = None
+) -> torch.Tensor:
+    """Encode o_t for t in ``steps``: [T, B, Z]. State inputs (and precomputed frozen-encoder
+    ``image_features`` [H+1, B, F] of all steps) go in one pass; images one time step at a
+    time, so that only B frames at a time are ever converted to float."""
     rgb = batch.rgb[steps] if batch.rgb is not None else None
     state = batch.state[steps] if batch.state is not None else None
+    if image_features is not None:
+        feats = image_features[steps]
+        flat_state = None if state is None else state.flatten(0, 1)
+        z = model.encode(None, flat_state, feats.flatten(0, 1))
+        return z.view(feats.shape[0], -1, z.shape[-1])
     if rgb is None:
         assert state is not None
         z = model.encode(None, state.flatten(0, 1))
@@ -72,6 +95,7 @@ def tdmpc_loss(
     bc_model: WorldModel | None = None,
     bc_rows: int = 0,
     bc_weight: float = 0.0,
+    image_features: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor, list[torch.Tensor], dict[str, float]]:
     """The TD-MPC world-model loss.
 
@@ -82,21 +106,26 @@ def tdmpc_loss(
     and the frozen BC policy's action has the higher target min-Q. ``bc_rows`` > 0: the first
     ``bc_rows`` samples are demos, and ``bc_weight`` times the BC error of pi(z_0) on them is
     added (its gradient reaches the encoder; the policy is not in this loss's optimiser).
+
+    ``image_features`` (:func:`frozen_image_features`): the frozen image encoder's features of
+    o_0..o_H, used by every network here instead of running its own copy of the ResNet.
     """
     horizon = batch.horizon
+    feats = image_features
     with torch.no_grad():
-        next_online = _encode_steps(model, batch, slice(1, None))  # z'_t = h(o_{t+1})
-        next_target = _encode_steps(target, batch, slice(1, None))  # h_target(o_{t+1})
+        next_online = _encode_steps(model, batch, slice(1, None), feats)  # z'_t = h(o_{t+1})
+        next_target = _encode_steps(target, batch, slice(1, None), feats)  # h_target(o_{t+1})
         flat_next = next_online.flatten(0, 1)
         next_pi = model.pi(flat_next, w.policy_std)
         pairs = len(model.q_heads) // 2  # each pair bootstraps from its own target pair
         q_next = _pair_min(target.q_all(flat_next, next_pi))  # (pairs, N, 1)
         if bc_model is not None:
-            bc_next = bc_model.pi(_encode_steps(bc_model, batch, slice(1, None)).flatten(0, 1))
+            bc_z = _encode_steps(bc_model, batch, slice(1, None), feats)
+            bc_next = bc_model.pi(bc_z.flatten(0, 1))
             q_next = torch.maximum(q_next, _pair_min(target.q_all(flat_next, bc_next)))
         td_target = batch.reward + w.gamma * q_next.view(pairs, horizon, -1)  # (P, H, B)
 
-    z = _encode_steps(model, batch, slice(0, 1))[0]
+    z = _encode_steps(model, batch, slice(0, 1), feats)[0]
     rollout = [z]  # z_0..z_H; the latent rollout first, then every head once on all steps
     for t in range(horizon):
         rollout.append(model.dynamics(torch.cat([rollout[-1], batch.action[t]], dim=-1)))

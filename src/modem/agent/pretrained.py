@@ -17,6 +17,10 @@ The architecture (basic or bottleneck blocks, blocks per stage, width) is read f
 ResNet-18/34/50 (and small test networks of the same layout) load with strict key and shape
 checks. Files are read with ``torch.load(weights_only=True)``: no code is unpickled.
 
+A run reads its file once: :func:`check_resnet_file` (called by the config check, to fail before
+any work) keeps what it read in a one-entry cache, which the next :func:`load_resnet` of the
+same unchanged file takes (see ``_PENDING``).
+
 Preprocessing as R3M's forward: uint8 pixels / 255, resized so the short side is 256 and
 centre-cropped to 224 unless the image is already 224 x 224, then ImageNet normalisation
 (mean 0.485 0.456 0.406, std 0.229 0.224 0.225). Each frame of a stack is encoded on its own and
@@ -136,12 +140,16 @@ def _fail(path: Path, why: str) -> ModemUserError:
     )
 
 
+def _weights_file(path: str | Path) -> Path:
+    """The checkpoint file of ``path`` (an R3M folder means its ``model.pt``)."""
+    path = Path(path).expanduser()
+    return path / "model.pt" if path.is_dir() else path
+
+
 def read_resnet_state_dict(path: str | Path) -> tuple[dict[str, torch.Tensor], str]:
     """The ResNet weights in ``path`` with torchvision key names, and the format they came in
-    ("r3m" or "torchvision")."""
-    path = Path(path).expanduser()
-    if path.is_dir():
-        path = path / "model.pt"
+    ("r3m" or "torchvision"). Always reads the file (no cache)."""
+    path = _weights_file(path)
     if not path.is_file():
         raise _fail(path, "no such file")
     try:
@@ -189,9 +197,51 @@ def infer_architecture(state: dict[str, torch.Tensor]) -> tuple[bool, tuple[int,
     return bottleneck, blocks, int(state["conv1.weight"].shape[0])
 
 
+# What check_resnet_file read, for the next load_resnet: {(resolved file, mtime_ns, size, inode):
+# (state dict, format)}, at most one entry. It holds one checkpoint's ResNet weights (float32:
+# ~45 MB for ResNet-18, ~94 MB for ResNet-50) from the config check until the agent is built;
+# load_resnet takes the entry out (and drops a stale one), so nothing stays held after that.
+# A file changed in between (new mtime, size or inode) is read again.
+_PENDING: dict[tuple[str, int, int, int], tuple[dict[str, torch.Tensor], str]] = {}
+
+
+def _file_key(path: Path) -> tuple[str, int, int, int] | None:
+    """(resolved path, mtime_ns, size, inode) of the file ``path``; None if it is not one."""
+    try:
+        st = path.stat()
+    except OSError:
+        return None
+    return str(path.resolve()), st.st_mtime_ns, st.st_size, st.st_ino
+
+
+def check_resnet_file(path: str | Path) -> None:
+    """Raise ModemUserError unless ``path`` holds ResNet weights (read as
+    :func:`read_resnet_state_dict` does). The weights read are kept for the next
+    :func:`load_resnet` of the same unchanged file, so a run reads its checkpoint once; a
+    second check of that file reads nothing."""
+    file = _weights_file(path)
+    key = _file_key(file)
+    if key is not None and key in _PENDING:
+        return
+    weights = read_resnet_state_dict(path)
+    _PENDING.clear()
+    if key is not None and _file_key(file) == key:  # unchanged while it was read
+        _PENDING[key] = weights
+
+
+def _take_resnet_state_dict(path: str | Path) -> tuple[dict[str, torch.Tensor], str]:
+    """:func:`read_resnet_state_dict`, served from what :func:`check_resnet_file` kept when it
+    is the same unchanged file; the cache is empty afterwards either way."""
+    key = _file_key(_weights_file(path))
+    cached = _PENDING.pop(key, None) if key is not None else None
+    _PENDING.clear()
+    return cached if cached is not None else read_resnet_state_dict(path)
+
+
 def load_resnet(path: str | Path) -> tuple[ResNet, str]:
-    """A frozen (eval-mode, no-grad) ResNet from ``path``, and a one-line description."""
-    state, fmt = read_resnet_state_dict(path)
+    """A frozen (eval-mode, no-grad) ResNet from ``path``, and a one-line description. The
+    file is read unless :func:`check_resnet_file` just read it (unchanged since)."""
+    state, fmt = _take_resnet_state_dict(path)
     bottleneck, blocks, width = infer_architecture(state)
     net = ResNet(bottleneck, blocks, width)
     missing, unexpected = net.load_state_dict(state, strict=False)

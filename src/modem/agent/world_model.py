@@ -215,8 +215,15 @@ class WorldModel(nn.Module):
             if isinstance(module, MLP):
                 module.bf16_hidden = bf16
 
-    def encode(self, rgb: torch.Tensor | None, state: torch.Tensor | None) -> torch.Tensor:
-        return self.encoder(rgb, state)
+    def encode(
+        self,
+        rgb: torch.Tensor | None,
+        state: torch.Tensor | None,
+        image_features: torch.Tensor | None = None,
+    ) -> torch.Tensor:
+        """Latent z of (rgb, state); ``image_features``: the frozen encoder's features of
+        ``rgb`` computed beforehand (then ``rgb`` is not needed)."""
+        return self.encoder(rgb, state, image_features)
 
     def next(self, z: torch.Tensor, a: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """One latent step: (next latent, predicted reward (B, 1))."""

@@ -6,8 +6,8 @@ The run, top to bottom (:meth:`DAPGRunner.run`):
 1. ``initialise``: BC of the Gaussian MLP policy on the demos (skipped with ``demos=0``: plain
    NPG from the initial policy), an evaluation of the mean action at step 0 (phase ``init``), a
    checkpoint.
-2. ``iteration`` until ``steps`` interaction steps: ``dapg_trajectories`` episodes with the
-   stochastic policy (``dapg_workers`` processes), GAE advantages from the value baseline, one
+2. ``iteration`` until ``steps`` interaction steps: ``dapg.trajectories`` episodes with the
+   stochastic policy (``dapg.workers`` processes), GAE advantages from the value baseline, one
    normalised NPG step on the RL samples plus the demo term ``lam_0 * lam_1 ** k``
    (:func:`modem.baselines.npg.dapg_update`), then the baseline refit on the new returns. One
    train.csv row per iteration; evaluations every ``eval_every`` steps, checkpoints every
@@ -41,6 +41,7 @@ from modem.baselines.npg import (
     mean_action,
 )
 from modem.config.train import TrainConfig, to_dict
+from modem.demos.training import load_training_demos
 from modem.envs import ModemEnv
 from modem.errors import ModemUserError
 from modem.runner import Progress, Runner, _write, make_train_env
@@ -162,8 +163,8 @@ class MeanActionAgent:
 
 def build_policy(cfg: TrainConfig, state_dim: int, action_dim: int) -> GaussianMLP:
     return GaussianMLP(
-        state_dim, action_dim, (cfg.dapg_hidden, cfg.dapg_hidden),
-        init_log_std=cfg.dapg_init_log_std, min_log_std=cfg.dapg_min_log_std, seed=cfg.seed,
+        state_dim, action_dim, (cfg.dapg.hidden, cfg.dapg.hidden),
+        init_log_std=cfg.dapg.init_log_std, min_log_std=cfg.dapg.min_log_std, seed=cfg.seed,
     )  # fmt: skip
 
 
@@ -175,13 +176,11 @@ class DAPGRunner(Runner):
         if cfg.obs != "state":
             raise ModemUserError(f"algo=dapg is state-based; use obs=state, not {cfg.obs!r}")
         super().__init__(cfg, run_dir, log)
-        from modem.trainer import load_training_demos
-
         spec = self.env.task_spec
         self.policy = build_policy(cfg, spec.state_dim, spec.action_dim)
         self.baseline = ValueBaseline(
-            spec.state_dim, cfg.dapg_vf_hidden, lr=cfg.dapg_vf_lr,
-            weight_decay=cfg.dapg_vf_weight_decay, seed=cfg.seed + 1,
+            spec.state_dim, cfg.dapg.vf_hidden, lr=cfg.dapg.vf_lr,
+            weight_decay=cfg.dapg.vf_weight_decay, seed=cfg.seed + 1,
         )  # fmt: skip
         self.demos = load_training_demos(cfg, log)
         self.demo_states: np.ndarray | None = None
@@ -196,12 +195,12 @@ class DAPGRunner(Runner):
     def initialise(self) -> None:
         """BC on the demos (if any), the step-0 evaluation, a checkpoint."""
         cfg = self.cfg
-        if self.demo_states is not None and self.demo_actions is not None and cfg.dapg_bc_epochs:
+        if self.demo_states is not None and self.demo_actions is not None and cfg.dapg.bc_epochs:
             n = len(self.demo_states)
-            self.print(f"DAPG: BC initialisation, {cfg.dapg_bc_epochs} epochs on {n} demo steps")
+            self.print(f"DAPG: BC initialisation, {cfg.dapg.bc_epochs} epochs on {n} demo steps")
             logs = behaviour_clone(
-                self.policy, self.demo_states, self.demo_actions, epochs=cfg.dapg_bc_epochs,
-                batch_size=cfg.dapg_bc_batch_size, lr=cfg.dapg_bc_lr, rng=self.rng,
+                self.policy, self.demo_states, self.demo_actions, epochs=cfg.dapg.bc_epochs,
+                batch_size=cfg.dapg.bc_batch_size, lr=cfg.dapg.bc_lr, rng=self.rng,
             )  # fmt: skip
             self.check_finite(logs, 0)
             self.runlog.log("train", {"step": 0, "phase": "bc", **logs})
@@ -214,7 +213,7 @@ class DAPGRunner(Runner):
         cfg = self.cfg
         start = time.perf_counter()
         paths = sampler.collect(
-            self.policy.numpy_weights(), self.progress.episode, cfg.dapg_trajectories
+            self.policy.numpy_weights(), self.progress.episode, cfg.dapg.trajectories
         )
         collect_s = time.perf_counter() - start
         steps = sum(len(p.rewards) for p in paths)
@@ -226,28 +225,28 @@ class DAPGRunner(Runner):
                 f"all {len(paths)} episodes of iteration {self.iteration} hit simulator "
                 "instability; nothing to learn from"
             )
-        returns = [discounted_sum(p.rewards, cfg.dapg_gamma) for p in good]
+        returns = [discounted_sum(p.rewards, cfg.dapg.gamma) for p in good]
         advantages = [
-            gae_advantages(p.rewards, self.baseline.predict(p.states), cfg.dapg_gamma,
-                           cfg.dapg_gae_lambda, p.terminated)
+            gae_advantages(p.rewards, self.baseline.predict(p.states), cfg.dapg.gamma,
+                           cfg.dapg.gae_lambda, p.terminated)
             for p in good
         ]  # fmt: skip
-        weight = demo_weight(cfg.dapg_lambda0, cfg.dapg_lambda1, self.iteration)
+        weight = demo_weight(cfg.dapg.lambda0, cfg.dapg.lambda1, self.iteration)
         step = dapg_update(
             self.policy,
             np.concatenate([p.states for p in good]),
             np.concatenate([p.actions for p in good]),
             np.concatenate(advantages),
-            step_size=cfg.dapg_step_size,
-            cg_iterations=cfg.dapg_cg_iterations,
-            damping=cfg.dapg_cg_damping,
+            step_size=cfg.dapg.step_size,
+            cg_iterations=cfg.dapg.cg_iterations,
+            damping=cfg.dapg.cg_damping,
             demo_obs=self.demo_states,
             demo_act=self.demo_actions,
             demo_adv=weight if self.demo_states is not None else 0.0,
         )
         vf_before, vf_after = self.baseline.fit(
-            [p.states for p in good], returns, epochs=cfg.dapg_vf_epochs,
-            batch_size=cfg.dapg_vf_batch_size, rng=self.rng,
+            [p.states for p in good], returns, epochs=cfg.dapg.vf_epochs,
+            batch_size=cfg.dapg.vf_batch_size, rng=self.rng,
         )  # fmt: skip
         self.iteration += 1
         episode_returns = [float(p.rewards.sum()) for p in paths]
@@ -283,14 +282,14 @@ class DAPGRunner(Runner):
         self.print(
             f"{cfg.task} ({spec.suite}), algo=dapg, obs=state, {demos}, policy "
             f"{sum(p.numel() for p in self.policy.trainable()):,} parameters, "
-            f"{cfg.dapg_trajectories} episodes per iteration on {cfg.dapg_workers} worker(s), "
+            f"{cfg.dapg.trajectories} episodes per iteration on {cfg.dapg.workers} worker(s), "
             f"run dir {self.run_dir}"
         )
         self._steps_at_start = self.progress.step
         if self.progress.phase == "start":
             self.initialise()
         if self.progress.phase == "bc":
-            sampler = Sampler(cfg, self.env, cfg.dapg_workers)
+            sampler = Sampler(cfg, self.env, cfg.dapg.workers)
             try:
                 last_ckpt = self.progress.step
                 while self.progress.step < cfg.steps:
@@ -313,15 +312,11 @@ class DAPGRunner(Runner):
                         last_ckpt = self.progress.step
             finally:
                 sampler.close()
-            self.progress.phase = "interact"
-            self.checkpoint()
-        final = self.last_eval
-        if self.progress.last_eval_step != self.progress.step or not final:
-            final = self.evaluate_agent(
-                MeanActionAgent(self.policy), self.progress.step, "final", plan=False
+        return self.close_run(
+            lambda step, phase: self.evaluate_agent(
+                MeanActionAgent(self.policy), step, phase, plan=False
             )
-        self.runlog.close()
-        return final
+        )
 
     # -- checkpoints ------------------------------------------------------------------------
     def state_dict(self) -> dict[str, Any]:

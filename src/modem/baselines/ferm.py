@@ -4,15 +4,15 @@ replay buffer and random-shift augmentation.
 
 The run, top to bottom (:meth:`FERMRunner.run`):
 
-1. ``phase_pretrain``: ``ferm_pretrain_updates`` CURL updates on the demo frames only (the
+1. ``phase_pretrain``: ``ferm.pretrain_updates`` CURL updates on the demo frames only (the
    replay buffer holds nothing else yet), the key encoder following by EMA (FERM's
    ``--warmup_cpc 1600 --warmup_cpc_ema``); then the untrained policy on the pretrained
    encoder is evaluated at step 0 (phase ``init``).
 2. ``phase_seed``: ``seed_steps`` interaction steps with uniform random actions, no updates
    (FERM's ``--init_steps``).
 3. ``phase_interact``: one SAC update before every interaction step (critic every update,
-   actor and temperature every ``ferm_actor_update_every``, target EMA every
-   ``ferm_target_update_every``; CURL every ``ferm_curl_every``), on uniform batches of the
+   actor and temperature every ``ferm.actor_update_every``, target EMA every
+   ``ferm.target_update_every``; CURL every ``ferm.curl_every``), on uniform batches of the
    replay buffer, demos included; evaluation every ``eval_every`` steps, checkpoints every
    ``checkpoint_every``.
 
@@ -27,12 +27,12 @@ Differences from the FERM code, each for a reason:
   switch it off).
 - One Adam optimiser for the CURL loss (encoder + W). CURL/FERM step two Adam optimisers over
   the encoder (``encoder_optimizer`` and ``cpc_optimizer``, whose parameters include it), which
-  applies the contrastive gradient twice; with ``ferm_lr`` = 1e-3 it is one step here.
+  applies the contrastive gradient twice; with ``ferm.lr`` = 1e-3 it is one step here.
 - Replay: the shared :class:`EpisodeBuffer` with horizon 1, whose priorities are never updated
   (uniform sampling, as FERM's buffer); it leaves the last transition of every episode out of
   sampling (it zeroes the last ``horizon`` start priorities), 1 in 100 on Meta-World.
-- The CURL loss during RL is on (``ferm_curl_every=1``, curl_sac); FERM's released sim script
-  runs rad_sac, without it: ``ferm_curl_every=0``.
+- The CURL loss during RL is on (``ferm.curl_every=1``, curl_sac); FERM's released sim script
+  runs rad_sac, without it: ``ferm.curl_every=0``.
 """
 
 from __future__ import annotations
@@ -40,7 +40,7 @@ from __future__ import annotations
 import copy
 import math
 import time
-from dataclasses import dataclass, replace
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -49,6 +49,7 @@ import torch
 
 from modem.agent.augment import random_shift, shift_pad
 from modem.agent.buffer import EpisodeBuffer, sample_mixed
+from modem.agent.build import buffer_spec
 from modem.agent.losses import Batch
 from modem.baselines.curl import Bilinear, info_nce
 from modem.baselines.sac import (
@@ -63,9 +64,9 @@ from modem.baselines.sac import (
     weight_init,
 )
 from modem.config.train import TrainConfig, augment_images, to_dict
+from modem.demos.training import add_demos, load_training_demos
 from modem.envs import ModemEnv, TaskSpec
 from modem.runner import Progress, Runner, _write
-from modem.trainer import add_demos, buffer_spec, load_training_demos
 
 # CURL/FERM's Adam betas: actor and critic (--actor_beta/--critic_beta 0.9), temperature
 # (--alpha_beta 0.5); the encoder/CURL optimiser uses PyTorch's default (0.9, 0.999).
@@ -80,7 +81,7 @@ def _f(value: torch.Tensor) -> float:
 
 @dataclass(frozen=True)
 class FERMConfig:
-    """What the FERM agent needs (the ``ferm_*`` settings, plus two shared ones)."""
+    """What the FERM agent needs (the ``ferm.*`` settings, plus two shared ones)."""
 
     batch_size: int = 128
     lr: float = 1e-3
@@ -100,19 +101,9 @@ class FERMConfig:
 
     @classmethod
     def from_train(cls, cfg: TrainConfig) -> FERMConfig:
+        own = {k: v for k, v in asdict(cfg.ferm).items() if k != "pretrain_updates"}
         return cls(
-            batch_size=cfg.ferm_batch_size,
-            lr=cfg.ferm_lr,
-            alpha_lr=cfg.ferm_alpha_lr,
-            init_temperature=cfg.ferm_init_temperature,
-            gamma=cfg.ferm_gamma,
-            critic_tau=cfg.ferm_critic_tau,
-            encoder_tau=cfg.ferm_encoder_tau,
-            actor_update_every=cfg.ferm_actor_update_every,
-            target_update_every=cfg.ferm_target_update_every,
-            curl_every=cfg.ferm_curl_every,
-            feature_dim=cfg.ferm_feature_dim,
-            hidden=cfg.ferm_hidden,
+            **own,
             num_channels=cfg.num_channels,
             augment=augment_images(cfg),
             bf16=cfg.precision == "bf16",
@@ -387,7 +378,7 @@ class FERMRunner(Runner):
 
     def sample(self) -> Batch:
         batch, _ = sample_mixed(
-            self.replay, None, self.cfg.ferm_batch_size, 0.0, self.rng, self.device, 1
+            self.replay, None, self.cfg.ferm.batch_size, 0.0, self.rng, self.device, 1
         )
         return batch
 
@@ -419,7 +410,7 @@ class FERMRunner(Runner):
     # -- the phases ------------------------------------------------------------------------
     def phase_pretrain(self) -> None:
         """Contrastive pretraining of the encoder on the demos, then the step-0 evaluation."""
-        n = self.cfg.ferm_pretrain_updates
+        n = self.cfg.ferm.pretrain_updates
         self.print(f"pretraining the encoder: {n} contrastive updates on the demos")
         means = _Mean()
         start = time.perf_counter()
@@ -495,10 +486,9 @@ class FERMRunner(Runner):
             if self.progress.step - last_ckpt >= cfg.checkpoint_every:
                 self.checkpoint()
                 last_ckpt = self.progress.step
-        self.checkpoint()
 
     def run(self) -> dict[str, float]:
-        from tqdm import tqdm
+        from modem.progress import progress_bar
 
         cfg = self.cfg
         spec = self.env.task_spec
@@ -510,18 +500,9 @@ class FERMRunner(Runner):
         self._steps_at_start = self.progress.step
         if self.progress.phase == "start":
             self.phase_pretrain()
-        with tqdm(
-            total=cfg.steps, initial=self.progress.step, unit="step", dynamic_ncols=True
-        ) as bar:
+        with progress_bar(cfg.steps, self.progress.step) as bar:
             if self.progress.phase == "pretrain":
                 self.phase_seed(bar)
             if self.progress.phase == "seed":
                 self.phase_interact(bar)
-        # the final evaluation (unless one was just done at this step) comes before the run is
-        # marked complete, so that a run killed during it evaluates again on resume
-        if self.progress.last_eval_step != self.progress.step:
-            self.evaluate(self.progress.step, "final")
-        self.progress.phase = "interact"
-        self.checkpoint()
-        self.runlog.close()
-        return self.last_eval
+        return self.close_run(self.evaluate)

@@ -46,7 +46,8 @@ class EnvSmokeConfig:
 class EvalConfig:
     checkpoint: str = ""  # a run directory or its checkpoint.pt
     episodes: int = 30
-    video: bool = False  # GIF of the first episode next to the checkpoint
+    video: bool = False  # an mp4 of the first episode next to the checkpoint
+    video_format: str | None = None  # mp4 | gif; null = the run's video_format
     plan: bool = True  # false = the policy alone, no planning (MoDem / TD-MPC runs)
 
 
@@ -71,14 +72,15 @@ class DemosCollectConfig:
 
 @dataclass
 class DemosShowConfig:
-    path: str = ""  # demo file
+    path: str = ""  # demo file, reference-format demo folder or local Minari dataset id
+    task: str | None = None  # task of a reference folder / Minari dataset (files record theirs)
     out: str | None = None  # contact sheet PNG; null = next to the file (<name>.png)
     columns: int = 8  # frames per episode in the contact sheet
 
 
 @dataclass
 class DemosCheckConfig:
-    path: str = ""  # demo file
+    path: str = ""  # demo file, reference-format demo folder or local Minari dataset id
     task: str | None = None  # check against this task; null = the task recorded in the file
     allow_failed: bool = False  # accept episodes that never succeed
 

@@ -3,7 +3,7 @@ defaults are resolved (REFERENCE.md). The trainer only reads the resolved, froze
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, fields, replace
+from dataclasses import asdict, dataclass, field, fields, replace
 from typing import Any
 
 from modem.errors import ModemUserError
@@ -16,6 +16,67 @@ DEVICES = ("auto", "cpu", "cuda")
 ITERATIONS = {"adroit": 8, "metaworld": 4, "dmcontrol": 6, "gym": 6}
 DEMO_FRACTION = {"adroit": (0.75, 0.25), "metaworld": (0.5, 0.25), "dmcontrol": (0.75, 0.25),
                  "gym": (0.5, 0.25)}  # fmt: skip
+
+
+@dataclass
+class DapgConfig:
+    """algo=dapg (``dapg.<key>=value``): defaults of the DAPG code's Adroit config
+    (aravindr93/hand_dapg dapg/examples/dapg.txt + job_script.py) and of the mjrl classes it
+    builds (aravindr93/mjrl)."""
+
+    trajectories: int = 200  # rollouts per NPG iteration (dapg.txt rl_num_traj)
+    # worker processes collecting them (dapg.txt num_cpu=5; every rollout has its own seeds, so
+    # the count changes speed only, never the result)
+    workers: int = 2
+    hidden: int = 32  # Gaussian MLP policy, two tanh layers (dapg.txt policy_size (32, 32))
+    # normalised NPG step delta: alpha = sqrt(delta / g'F^-1 g), so the mean KL per update is
+    # about delta / 2 (dapg.txt rl_step_size; mjrl dapg.py kl_dist = delta / 2)
+    step_size: float = 0.05
+    gamma: float = 0.995  # dapg.txt rl_gamma
+    gae_lambda: float = 0.97  # dapg.txt rl_gae
+    lambda0: float = 0.01  # demo-term weight lam_0 ... (dapg.txt lam_0 1e-2)
+    lambda1: float = 0.95  # ... times lam_1 ** iteration (dapg.txt lam_1)
+    bc_epochs: int = 5  # BC initialisation, MSE of the mean (dapg.txt bc_epochs)
+    bc_batch_size: int = 32  # dapg.txt bc_batch_size
+    bc_lr: float = 1e-3  # dapg.txt bc_learn_rate (Adam)
+    cg_iterations: int = 10  # mjrl DAPG FIM_invert_args iters
+    cg_damping: float = 1e-4  # mjrl DAPG FIM_invert_args damping (F + damping * I)
+    init_log_std: float = 0.0  # mjrl MLP init_log_std (BC sets log std(demo actions))
+    min_log_std: float = -3.0  # mjrl MLP min_log_std (log std is clamped there)
+    vf_hidden: int = 128  # value baseline, two ReLU layers (mjrl MLPBaseline (128, 128))
+    vf_epochs: int = 2  # dapg.txt vf_epochs
+    vf_batch_size: int = 64  # dapg.txt vf_batch_size
+    vf_lr: float = 1e-3  # dapg.txt vf_learn_rate (Adam)
+    vf_weight_decay: float = 1e-3  # job_script.py MLPBaseline reg_coef (Adam weight decay)
+
+
+@dataclass
+class FermConfig:
+    """algo=ferm (``ferm.<key>=value``): defaults of the FERM code (PhilipZRH/ferm: train.py
+    argparse defaults, scripts/ferm_sim.sh overrides), which match CURL's (MishaLaskin/curl
+    train.py). Shared keys used as they are: seed_steps (random-action steps, FERM --init_steps
+    1000), augment (image shift by image_size/21 px; FERM crops 84 of 100 px), num_channels
+    (FERM --num_filters 32), frame_stack, action_repeat, steps, eval_*, checkpoint_every."""
+
+    pretrain_updates: int = 1600  # contrastive updates on the demos (ferm_sim --warmup_cpc)
+    batch_size: int = 128  # ferm_sim.sh --batch_size 128 (CURL's train.py default: 32)
+    lr: float = 1e-3  # actor, critic and encoder/CURL Adam (--critic_lr/--actor_lr 0.001)
+    alpha_lr: float = 1e-4  # temperature Adam, betas (0.5, 0.999) (--alpha_lr/--alpha_beta)
+    init_temperature: float = 0.1  # initial alpha (--init_temperature)
+    gamma: float = 0.99  # discount (--discount)
+    critic_tau: float = 0.01  # Q-head EMA (--critic_tau)
+    encoder_tau: float = 0.05  # encoder EMA = CURL key encoder (--encoder_tau)
+    actor_update_every: int = 2  # actor + alpha every N critic updates (--actor_update_freq)
+    target_update_every: int = 2  # EMA every N updates (--critic_target_update_freq)
+    curl_every: int = 1  # CURL loss every N RL updates; 0 = off (FERM's ferm_sim.sh runs
+    # rad_sac, which has no CURL loss during RL; curl_sac's cpc_update_freq is 1)
+    feature_dim: int = 50  # encoder output (--encoder_feature_dim)
+    hidden: int = 1024  # actor and Q MLP width (--hidden_dim)
+
+
+# the settings group of each baseline with settings of its own: ``<algo>.<key>=value``, saved in
+# config.yaml only for runs of that algo
+GROUPS: dict[str, type] = {"dapg": DapgConfig, "ferm": FermConfig}
 
 
 @dataclass
@@ -106,7 +167,8 @@ class TrainConfig:
     eval_every: int = 1000  # interaction steps
     eval_episodes: int = 30
     eval_parallel: int = 10  # evaluation episodes run side by side (batched planning)
-    video: bool = False  # a GIF of the first episode of each evaluation (image runs)
+    video: bool = False  # a video of the first episode of each evaluation (image runs)
+    video_format: str = "mp4"  # mp4 (H.264, plays in browsers) | gif
     checkpoint_every: int = 5000  # interaction steps (rounded to episode ends)
     run_dir: str | None = None  # null = runs/<task>/<algo>/<seed>-<time>
     resume: str | None = None  # a run directory to continue
@@ -117,51 +179,9 @@ class TrainConfig:
     # image encoder: conv (learned, REFERENCE.md) | frozen:<path> (a pretrained ResNet: an R3M
     # model.pt or a torchvision-style state dict; algo=bc-frozen needs it, MoDem may use it)
     encoder: str = "conv"
-    # DAPG (algo=dapg): defaults of the DAPG code's Adroit config (aravindr93/hand_dapg
-    # dapg/examples/dapg.txt + job_script.py) and of the mjrl classes it builds (aravindr93/mjrl)
-    dapg_trajectories: int = 200  # rollouts per NPG iteration (dapg.txt rl_num_traj)
-    # worker processes collecting them (dapg.txt num_cpu=5; every rollout has its own seeds, so
-    # the count changes speed only, never the result)
-    dapg_workers: int = 2
-    dapg_hidden: int = 32  # Gaussian MLP policy, two tanh layers (dapg.txt policy_size (32, 32))
-    # normalised NPG step delta: alpha = sqrt(delta / g'F^-1 g), so the mean KL per update is
-    # about delta / 2 (dapg.txt rl_step_size; mjrl dapg.py kl_dist = delta / 2)
-    dapg_step_size: float = 0.05
-    dapg_gamma: float = 0.995  # dapg.txt rl_gamma
-    dapg_gae_lambda: float = 0.97  # dapg.txt rl_gae
-    dapg_lambda0: float = 0.01  # demo-term weight lam_0 ... (dapg.txt lam_0 1e-2)
-    dapg_lambda1: float = 0.95  # ... times lam_1 ** iteration (dapg.txt lam_1)
-    dapg_bc_epochs: int = 5  # BC initialisation, MSE of the mean (dapg.txt bc_epochs)
-    dapg_bc_batch_size: int = 32  # dapg.txt bc_batch_size
-    dapg_bc_lr: float = 1e-3  # dapg.txt bc_learn_rate (Adam)
-    dapg_cg_iterations: int = 10  # mjrl DAPG FIM_invert_args iters
-    dapg_cg_damping: float = 1e-4  # mjrl DAPG FIM_invert_args damping (F + damping * I)
-    dapg_init_log_std: float = 0.0  # mjrl MLP init_log_std (BC sets log std(demo actions))
-    dapg_min_log_std: float = -3.0  # mjrl MLP min_log_std (log std is clamped there)
-    dapg_vf_hidden: int = 128  # value baseline, two ReLU layers (mjrl MLPBaseline (128, 128))
-    dapg_vf_epochs: int = 2  # dapg.txt vf_epochs
-    dapg_vf_batch_size: int = 64  # dapg.txt vf_batch_size
-    dapg_vf_lr: float = 1e-3  # dapg.txt vf_learn_rate (Adam)
-    dapg_vf_weight_decay: float = 1e-3  # job_script.py MLPBaseline reg_coef (Adam weight decay)
-    # FERM (algo=ferm): defaults of the FERM code (PhilipZRH/ferm: train.py argparse defaults,
-    # scripts/ferm_sim.sh overrides), which match CURL's (MishaLaskin/curl train.py). Shared
-    # keys used as they are: seed_steps (random-action steps, FERM --init_steps 1000), augment
-    # (image shift by image_size/21 px; FERM crops 84 of 100 px), num_channels (FERM
-    # --num_filters 32), frame_stack, action_repeat, steps, eval_*, checkpoint_every.
-    ferm_pretrain_updates: int = 1600  # contrastive updates on the demos (ferm_sim --warmup_cpc)
-    ferm_batch_size: int = 128  # ferm_sim.sh --batch_size 128 (CURL's train.py default: 32)
-    ferm_lr: float = 1e-3  # actor, critic and encoder/CURL Adam (--critic_lr/--actor_lr 0.001)
-    ferm_alpha_lr: float = 1e-4  # temperature Adam, betas (0.5, 0.999) (--alpha_lr/--alpha_beta)
-    ferm_init_temperature: float = 0.1  # initial alpha (--init_temperature)
-    ferm_gamma: float = 0.99  # discount (--discount)
-    ferm_critic_tau: float = 0.01  # Q-head EMA (--critic_tau)
-    ferm_encoder_tau: float = 0.05  # encoder EMA = CURL key encoder (--encoder_tau)
-    ferm_actor_update_every: int = 2  # actor + alpha every N critic updates (--actor_update_freq)
-    ferm_target_update_every: int = 2  # EMA every N updates (--critic_target_update_freq)
-    ferm_curl_every: int = 1  # CURL loss every N RL updates; 0 = off (FERM's ferm_sim.sh runs
-    # rad_sac, which has no CURL loss during RL; curl_sac's cpc_update_freq is 1)
-    ferm_feature_dim: int = 50  # encoder output (--encoder_feature_dim)
-    ferm_hidden: int = 1024  # actor and Q MLP width (--hidden_dim)
+    # the baselines' own settings (saved only for their runs): dapg.<key>, ferm.<key>
+    dapg: DapgConfig = field(default_factory=DapgConfig)
+    ferm: FermConfig = field(default_factory=FermConfig)
 
 
 # The reduced-compute preset: state input, smaller planner and networks, short seeding, so a
@@ -189,6 +209,7 @@ class Phases:
     bc_init: bool  # phases 2-3 start from the BC weights (else the agent is re-initialised)
     oversample: bool
     demos_in_replay: bool  # demos appended to the replay buffer (tdmpc-demos, oversample off)
+    bc_only: bool = False  # phase 1 is the whole run (algo=bc | bc-frozen): no interaction
 
 
 # remedies=anchored (issue 11): what keeps MoDem at or above its BC policy at small budgets
@@ -232,7 +253,7 @@ def resolve(overrides: list[str]) -> TrainConfig:
 
     from modem.config import compose
 
-    cfg = TrainConfig(**OmegaConf.to_container(compose("train", overrides), resolve=True))
+    cfg = from_dict(OmegaConf.to_container(compose("train", overrides), resolve=True))
     cfg = apply_preset(cfg, {o.partition("=")[0] for o in overrides})
     check(cfg)
     return cfg
@@ -250,6 +271,7 @@ def check(cfg: TrainConfig) -> None:
     allowed("oversample_schedule", SCHEDULES)
     allowed("device", DEVICES)
     allowed("precision", ("fp32", "bf16"))
+    allowed("video_format", ("mp4", "gif"))
     if cfg.reward is not None:
         allowed("reward", ("sparse", "dense"))
         if cfg.demos > 0 and cfg.algo in ("modem", "tdmpc-demos", "ferm"):
@@ -290,36 +312,22 @@ def check(cfg: TrainConfig) -> None:
         )
     if cfg.encoder.startswith("frozen:") and "rgb" not in cfg.obs:
         raise ModemUserError(f"encoder={cfg.encoder} needs image observations; obs={cfg.obs!r}")
-    if cfg.encoder.startswith("frozen:"):  # fail before any work; the file is read at start
-        from modem.agent.pretrained import read_resnet_state_dict
+    if cfg.encoder.startswith("frozen:"):  # fail before any work; building the agent then
+        from modem.agent.pretrained import check_resnet_file  # reuses what this read
 
-        read_resnet_state_dict(cfg.encoder.partition(":")[2])
+        check_resnet_file(cfg.encoder.partition(":")[2])
     if cfg.algo == "dapg" and cfg.obs != "state":
         raise ModemUserError(
             f"algo=dapg is state-based (the paper's oracle); use obs=state, not {cfg.obs!r}"
         )
     if cfg.algo == "dapg":
-        check_dapg(cfg)
+        check_dapg(cfg.dapg)
     if cfg.algo == "ferm" and "rgb" not in cfg.obs:
         raise ModemUserError(
             f"algo=ferm learns from pixels; use obs=rgb+state or obs=rgb, not {cfg.obs!r}"
         )
-    if cfg.algo == "ferm":  # the ranges of the ferm_* settings
-        ferm_rules = {
-            "ferm_batch_size": (lambda v: v >= 2, ">= 2 (InfoNCE needs negatives in the batch)"),
-            **{k: (lambda v: v >= 1, ">= 1") for k in ("ferm_actor_update_every",
-               "ferm_target_update_every", "ferm_feature_dim", "ferm_hidden")},
-            **{k: (lambda v: v >= 0, ">= 0") for k in ("ferm_pretrain_updates",
-               "ferm_curl_every")},
-            **{k: (lambda v: v > 0, "> 0") for k in ("ferm_lr", "ferm_alpha_lr",
-               "ferm_init_temperature")},
-            **{k: (lambda v: 0 < v <= 1, "in (0, 1]") for k in ("ferm_critic_tau",
-               "ferm_encoder_tau")},
-            "ferm_gamma": (lambda v: 0 <= v < 1, "in [0, 1)"),
-        }  # fmt: skip
-        for key, (ok, rule) in ferm_rules.items():
-            if not ok(getattr(cfg, key)):
-                raise ModemUserError(f"{key}={getattr(cfg, key)} is not allowed; it must be {rule}")
+    if cfg.algo == "ferm":
+        check_ferm(cfg.ferm)
     check_anchor(cfg)
     if cfg.algo in ("modem", "tdmpc-demos", "bc", "bc-frozen", "ferm") and cfg.demos == 0:
         raise ModemUserError(
@@ -369,28 +377,42 @@ def check_anchor(cfg: TrainConfig) -> None:
         )
 
 
-def check_dapg(cfg: TrainConfig) -> None:
-    """The ranges of the ``dapg_*`` settings (algo=dapg)."""
-    at_least_one = ("dapg_trajectories", "dapg_workers", "dapg_hidden", "dapg_bc_batch_size",
-                    "dapg_cg_iterations", "dapg_vf_hidden", "dapg_vf_epochs",
-                    "dapg_vf_batch_size")  # fmt: skip
-    for key in at_least_one:
-        if getattr(cfg, key) < 1:
-            raise ModemUserError(f"{key}={getattr(cfg, key)} is not allowed; it must be >= 1")
-    for key in ("dapg_step_size", "dapg_bc_lr", "dapg_vf_lr"):
-        if not getattr(cfg, key) > 0:
-            raise ModemUserError(f"{key}={getattr(cfg, key)} is not allowed; it must be > 0")
-    for key in ("dapg_bc_epochs", "dapg_lambda0", "dapg_cg_damping", "dapg_vf_weight_decay"):
-        if getattr(cfg, key) < 0:
-            raise ModemUserError(f"{key}={getattr(cfg, key)} is not allowed; it must be >= 0")
-    for key in ("dapg_gamma", "dapg_gae_lambda", "dapg_lambda1"):
-        if not 0 <= getattr(cfg, key) <= 1:
-            raise ModemUserError(f"{key}={getattr(cfg, key)} is not allowed; it must be in [0, 1]")
-    if cfg.dapg_init_log_std < cfg.dapg_min_log_std:
+def _rules(group: str, settings: Any, rules: dict[str, tuple[Any, str]]) -> None:
+    for key, (ok, rule) in rules.items():
+        value = getattr(settings, key)
+        if not ok(value):
+            raise ModemUserError(f"{group}.{key}={value} is not allowed; it must be {rule}")
+
+
+def check_dapg(d: DapgConfig) -> None:
+    """The ranges of the ``dapg.*`` settings (algo=dapg)."""
+    at_least_one = ("trajectories", "workers", "hidden", "bc_batch_size", "cg_iterations",
+                    "vf_hidden", "vf_epochs", "vf_batch_size")  # fmt: skip
+    _rules("dapg", d, {
+        **{k: (lambda v: v >= 1, ">= 1") for k in at_least_one},
+        **{k: (lambda v: v > 0, "> 0") for k in ("step_size", "bc_lr", "vf_lr")},
+        **{k: (lambda v: v >= 0, ">= 0") for k in ("bc_epochs", "lambda0", "cg_damping",
+                                                   "vf_weight_decay")},
+        **{k: (lambda v: 0 <= v <= 1, "in [0, 1]") for k in ("gamma", "gae_lambda", "lambda1")},
+    })  # fmt: skip
+    if d.init_log_std < d.min_log_std:
         raise ModemUserError(
-            f"dapg_init_log_std={cfg.dapg_init_log_std} is below "
-            f"dapg_min_log_std={cfg.dapg_min_log_std}; the log std is clamped there"
+            f"dapg.init_log_std={d.init_log_std} is below dapg.min_log_std={d.min_log_std}; "
+            "the log std is clamped there"
         )
+
+
+def check_ferm(f: FermConfig) -> None:
+    """The ranges of the ``ferm.*`` settings (algo=ferm)."""
+    _rules("ferm", f, {
+        "batch_size": (lambda v: v >= 2, ">= 2 (InfoNCE needs negatives in the batch)"),
+        **{k: (lambda v: v >= 1, ">= 1") for k in ("actor_update_every", "target_update_every",
+                                                   "feature_dim", "hidden")},
+        **{k: (lambda v: v >= 0, ">= 0") for k in ("pretrain_updates", "curl_every")},
+        **{k: (lambda v: v > 0, "> 0") for k in ("lr", "alpha_lr", "init_temperature")},
+        **{k: (lambda v: 0 < v <= 1, "in (0, 1]") for k in ("critic_tau", "encoder_tau")},
+        "gamma": (lambda v: 0 <= v < 1, "in [0, 1)"),
+    })  # fmt: skip
 
 
 def phases(cfg: TrainConfig) -> Phases:
@@ -406,8 +428,9 @@ def phases(cfg: TrainConfig) -> Phases:
     # trained to seed with, and the agent starts afresh after seeding
     bc_init = bc_pretrain
     bc_pretrain = bc_pretrain or bc_seeding
-    demos_in_replay = cfg.demos > 0 and not oversample and cfg.algo not in ("bc", "bc-frozen")
-    return Phases(bc_pretrain, bc_seeding, bc_init, oversample, demos_in_replay)
+    bc_only = cfg.algo in ("bc", "bc-frozen")
+    demos_in_replay = cfg.demos > 0 and not oversample and not bc_only
+    return Phases(bc_pretrain, bc_seeding, bc_init, oversample, demos_in_replay, bc_only)
 
 
 def env_reward(cfg: TrainConfig) -> str | None:
@@ -424,15 +447,47 @@ def augment_images(cfg: TrainConfig) -> bool:
 
 
 def to_dict(cfg: TrainConfig) -> dict[str, Any]:
-    return asdict(cfg)
+    """The config as saved in config.yaml: a baseline's settings group only for its own runs."""
+    values = asdict(cfg)
+    for group in GROUPS:
+        if cfg.algo != group:
+            del values[group]
+    return values
 
 
 def from_dict(values: dict[str, Any]) -> TrainConfig:
+    """A config from saved or composed values: a group as a nested dict (``{"dapg": {...}}``)
+    or as ``<group>.<key>`` entries (``flat_dict``); the flat ``dapg_<key>`` / ``ferm_<key>``
+    of run directories from before the groups are mapped to them; a missing group takes its
+    defaults."""
+    values = dict(values)
     names = {f.name for f in fields(TrainConfig)}
+    groups: dict[str, dict[str, Any]] = {}
+    for group, cls in GROUPS.items():
+        saved = values.pop(group, None) or {}
+        groups[group] = dict(saved.items() if isinstance(saved, dict) else vars(saved).items())
+        for sep in (".", "_"):  # <group>.<key>, and <group>_<key>: the old flat layout
+            for key in [k for k in values if k.startswith(f"{group}{sep}")]:
+                groups[group][key[len(group) + 1 :]] = values.pop(key)
+        unknown = set(groups[group]) - {f.name for f in fields(cls)}
+        if unknown:
+            raise ModemUserError(
+                f"unknown {group} settings in the saved config: "
+                + ", ".join(f"{group}.{k}" for k in sorted(unknown))
+            )
     unknown = set(values) - names
     if unknown:
         raise ModemUserError(f"unknown settings in the saved config: {', '.join(sorted(unknown))}")
-    return TrainConfig(**values)
+    return TrainConfig(**values, **{group: GROUPS[group](**groups[group]) for group in GROUPS})
+
+
+def flat_dict(cfg: TrainConfig) -> dict[str, Any]:
+    """``to_dict`` with the group settings as ``<group>.<key>`` entries (reports, tables)."""
+    values = to_dict(cfg)
+    for group in GROUPS:
+        for key, value in (values.pop(group, None) or {}).items():
+            values[f"{group}.{key}"] = value
+    return values
 
 
 @dataclass(frozen=True)

@@ -1,111 +1,35 @@
-"""Validation of demo sets against their task: shapes, values, lengths, success."""
+"""``modem demos check``: the problems of a demo file, reference folder or Minari dataset.
+
+The validation itself lives in :mod:`modem.demos.validate` (shared with ``load_demos`` and
+training's demo loading); its names are re-exported here.
+"""
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 from pathlib import Path
 
-import numpy as np
-
-from modem.demos.format import DemoSet, load_demos
+from modem.demos.inputs import TaskNeeded, read_any
+from modem.demos.validate import TaskDims, find_problems, task_dims, validate
 from modem.errors import ModemUserError
 
-
-@dataclass(frozen=True)
-class TaskDims:
-    """What a demo set of a task must match (from the task's env)."""
-
-    task: str
-    action_dim: int
-    proprio_dim: int
-    state_dim: int
-    episode_length: int
-    reward_type: str
-
-
-def task_dims(task: str) -> TaskDims:
-    from modem.envs import make_env
-
-    env = make_env(task, obs="state")
-    dims = TaskDims(
-        task=env.task_spec.task,
-        action_dim=env.core.action_dim,
-        proprio_dim=env.core.proprio_dim,
-        state_dim=env.core.state_dim,
-        episode_length=env.task_spec.episode_length,
-        reward_type=env.task_spec.reward_type,
-    )
-    env.close()
-    return dims
-
-
-def find_problems(demos: DemoSet, dims: TaskDims, *, require_success: bool = True) -> list[str]:
-    """Everything wrong with ``demos`` for ``dims``, one line per problem (empty = valid)."""
-    out: list[str] = []
-    if demos.task != dims.task:
-        out.append(f"recorded for task {demos.task!r}, checked against {dims.task!r}")
-    for i, ep in enumerate(demos.episodes):
-        where = f"data/demo_{i}"
-        t = ep.actions.shape[0] if ep.actions.ndim == 2 else -1
-        expected = {
-            "actions": (t, dims.action_dim),
-            "obs/proprio": (t + 1, dims.proprio_dim),
-            "obs/state": (t + 1, dims.state_dim),
-            "rewards": (t,),
-            "success": (t,),
-        }
-        arrays = {
-            "actions": ep.actions,
-            "obs/proprio": ep.proprio,
-            "obs/state": ep.states,
-            "rewards": ep.rewards,
-            "success": ep.success,
-        }
-        if ep.frames is not None:
-            size = demos.image_size or ep.frames.shape[-1]
-            expected["obs/rgb"] = (t + 1, 3, size, size)
-            arrays["obs/rgb"] = ep.frames
-            if ep.frames.dtype != np.uint8:
-                out.append(f"{where}: obs/rgb has dtype {ep.frames.dtype}, expected uint8")
-        if ep.sim_states is not None and ep.sim_states.shape[0] != t + 1:
-            out.append(f"{where}: states has {ep.sim_states.shape[0]} rows, expected {t + 1}")
-        for key, shape in expected.items():
-            if arrays[key].shape != shape:
-                out.append(f"{where}: {key} has shape {arrays[key].shape}, expected {shape}")
-        for key in ("actions", "obs/proprio", "obs/state", "rewards"):
-            if not np.all(np.isfinite(arrays[key])):
-                out.append(f"{where}: {key} contains NaN or inf")
-        finite = np.isfinite(ep.actions)
-        if np.any(np.abs(ep.actions[finite]) > 1 + 1e-6):
-            worst = float(np.abs(ep.actions[finite]).max())
-            out.append(f"{where}: actions outside [-1, 1] (max |a| = {worst:.3g})")
-        if demos.episode_length and t != demos.episode_length:
-            out.append(
-                f"{where}: {t} steps, but the set says episode_length={demos.episode_length}"
-            )
-        elif t != dims.episode_length:
-            out.append(f"{where}: {t} steps, but {dims.task} episodes have {dims.episode_length}")
-        if require_success and dims.reward_type == "sparse" and not ep.succeeded:
-            out.append(f"{where}: the episode never succeeds (failed demonstration)")
-    return out
+__all__ = ["TaskDims", "check_file", "find_problems", "task_dims", "validate"]
 
 
 def check_file(
     path: str | Path, task: str | None = None, *, require_success: bool = True
 ) -> list[str]:
-    """Problems of the demo file at ``path`` (prefixed with the file name)."""
+    """Problems of the demos at ``path`` (prefixed with ``path``), an empty list when valid.
+
+    ``path`` is a demo file, a reference-format folder or a Minari dataset id, read as
+    ``modem demos convert`` reads it (Minari replays without frames: their frames would be our
+    own renders). What stops it being read at all (missing, damaged, or declaring more data
+    than it stores) is the one problem returned; a reference folder or Minari id whose task is
+    not known raises :class:`~modem.demos.inputs.TaskNeeded` asking for ``task=``."""
     try:
-        demos = load_demos(path)
+        demos = read_any(path, task, verb="check", image_size=None)
+    except TaskNeeded:
+        raise
     except ModemUserError as exc:
         return [str(exc)]
     dims = task_dims(task or demos.task)
     return [f"{path}: {p}" for p in find_problems(demos, dims, require_success=require_success)]
-
-
-def validate(demos: DemoSet, task: str, *, origin: str = "demos") -> None:
-    """Raise :class:`ModemUserError` listing the problems of ``demos`` for ``task``."""
-    problems = find_problems(demos, task_dims(task))
-    if problems:
-        shown = "\n  ".join(problems[:10])
-        more = f"\n  ... and {len(problems) - 10} more" if len(problems) > 10 else ""
-        raise ModemUserError(f"{origin} do not fit {task}:\n  {shown}{more}")

@@ -24,89 +24,23 @@ robot-learning tools already parse (``data/demo_<i>/obs/<key>``, ``actions``, ``
 
 from __future__ import annotations
 
-import contextlib
 import json
+import re
 import time
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from modem.demos.episodes import DemoEpisode, DemoSet, package_versions
+from modem.demos.safety import check_memory, checked_dataset
+from modem.demos.validate import validate
 from modem.errors import ModemUserError
+
+__all__ = ["DemoEpisode", "DemoSet", "load_demos", "package_versions", "save_demos"]
 
 FORMAT = "modem.demos"
 FORMAT_VERSION = 1
-
-
-@dataclass
-class DemoEpisode:
-    """One demonstration: T actions, T+1 observations."""
-
-    frames: np.ndarray | None  # uint8 (T+1, 3, H, W), or None for state-only sets
-    proprio: np.ndarray  # float32 (T+1, Q)
-    states: np.ndarray  # float32 (T+1, S)
-    actions: np.ndarray  # float32 (T, A)
-    rewards: np.ndarray  # float32 (T,)
-    success: np.ndarray  # bool (T,)
-    sim_states: np.ndarray | None = None  # float64 (T+1, P)
-    seed: int | None = None
-    info: dict[str, Any] = field(default_factory=dict)
-
-    def __len__(self) -> int:
-        return int(self.actions.shape[0])
-
-    @property
-    def succeeded(self) -> bool:
-        return bool(np.any(self.success))
-
-    @property
-    def first_success(self) -> int | None:
-        """Index of the first interaction step whose success signal is true (1-based)."""
-        hits = np.flatnonzero(self.success)
-        return int(hits[0]) + 1 if hits.size else None
-
-    @property
-    def total_return(self) -> float:
-        return float(np.sum(self.rewards))
-
-
-@dataclass
-class DemoSet:
-    """Demonstrations of one task from one source, with what is needed to check them."""
-
-    task: str
-    suite: str
-    source: str
-    image_size: int | None
-    camera: str
-    action_repeat: int
-    episodes: list[DemoEpisode]
-    episode_length: int | None = None
-    versions: dict[str, str] = field(default_factory=dict)
-    info: dict[str, Any] = field(default_factory=dict)
-
-    @property
-    def action_dim(self) -> int:
-        return int(self.episodes[0].actions.shape[1])
-
-    @property
-    def proprio_dim(self) -> int:
-        return int(self.episodes[0].proprio.shape[1])
-
-    @property
-    def state_dim(self) -> int:
-        return int(self.episodes[0].states.shape[1])
-
-
-def package_versions() -> dict[str, str]:
-    from importlib import metadata
-
-    out = {}
-    for name in ("modem", "mujoco", "metaworld", "dm_control", "gymnasium-robotics", "gymnasium"):
-        with contextlib.suppress(metadata.PackageNotFoundError):
-            out[name] = metadata.version(name)
-    return out
 
 
 def save_demos(demos: DemoSet, path: str | Path) -> Path:
@@ -186,13 +120,89 @@ def load_demos(
 ) -> DemoSet:
     """Read a demo set; frames are resized (bilinear) when ``image_size`` differs. With
     ``task``, the set is also checked against that task's env (dims, lengths, values, success)
-    and any problem raises :class:`ModemUserError` naming the file."""
+    and any problem raises :class:`ModemUserError` naming the file.
+
+    Every dataset's shape is checked against its episode's ``num_samples`` and the file's
+    dims before it is read (and its size against the bytes stored), so a damaged or crafted
+    file is refused in one line naming file, episode and dataset instead of being allocated.
+    """
     demos = _read(Path(path), image_size, max_episodes)
     if task is not None:
-        from modem.demos.check import validate
-
         validate(demos, task, origin=str(path))
     return demos
+
+
+EPISODE_NAME = re.compile(r"demo_(\d+)")
+
+
+def _int_attr(
+    attrs: Any, key: str, where: str, *, default: int | None = None, minimum: int = 0
+) -> int:
+    value = attrs.get(key, default)
+    if value is None:
+        raise ModemUserError(f"{where}: attribute {key} is missing")
+    number = None
+    if np.ndim(value) == 0 and isinstance(value, int | np.integer | float | np.floating):
+        number = int(value) if float(value).is_integer() else None
+    if number is None or number < minimum:
+        raise ModemUserError(
+            f"{where}: attribute {key}={value!r} is not a whole number >= {minimum}"
+        )
+    return number
+
+
+def _str_attr(attrs: Any, key: str, where: str) -> str:
+    value = attrs.get(key)
+    if not isinstance(value, str):
+        raise ModemUserError(f"{where}: attribute {key} is missing or not a string")
+    return value
+
+
+def _json_attr(attrs: Any, key: str, where: str) -> dict:
+    raw = attrs.get(key, "{}")
+    try:
+        value = json.loads(raw)
+    except (TypeError, ValueError):
+        value = None
+    if not isinstance(value, dict):
+        raise ModemUserError(f"{where}: attribute {key} is not a JSON object")
+    return value
+
+
+def _require_hard_link(group: Any, key: str, where: str) -> None:
+    import h5py
+
+    if not isinstance(group.get(key, getlink=True), h5py.HardLink):
+        raise ModemUserError(f"{where}: {key} is a link to elsewhere; refusing to follow it")
+
+
+def _episode_datasets(g: Any, where: str, attrs: dict[str, int | None]) -> dict[str, Any]:
+    """The datasets of episode group ``g``, each checked against ``num_samples`` and the file's
+    dims before anything is read."""
+    missing = [k for k in REQUIRED_EPISODE_KEYS if k not in g]
+    if missing:
+        raise ModemUserError(f"{where} is missing {', '.join(missing)}")
+    _require_hard_link(g, "obs", where)
+    t = _int_attr(g.attrs, "num_samples", where)
+    if t < 1:
+        raise ModemUserError(f"{where}: num_samples={t}; an episode needs at least one step")
+    size = attrs["image_size"]
+    expected: dict[str, tuple[tuple[int | None, ...], str]] = {
+        "actions": ((t, attrs["action_dim"]), "action_dim"),
+        "rewards": ((t,), ""),
+        "success": ((t,), ""),
+        "obs/proprio": ((t + 1, attrs["proprio_dim"]), "proprio_dim"),
+        "obs/state": ((t + 1, attrs["state_dim"]), "state_dim"),
+        "obs/rgb": ((t + 1, 3, size, size), "image_size"),
+        "states": ((t + 1, None), ""),
+    }
+    out = {}
+    for key, (shape, dim) in expected.items():
+        if key not in g:
+            continue
+        why = f"num_samples={t}" + (f" and {dim}={attrs[dim]}" if dim and attrs[dim] else "")
+        out[key] = checked_dataset(g, key, where, shape, why)
+    return out
 
 
 def _read(path: Path, image_size: int | None, max_episodes: int | None) -> DemoSet:
@@ -211,47 +221,66 @@ def _read(path: Path, image_size: int | None, max_episodes: int | None) -> DemoS
                 "reference-format folders and Minari datasets are converted with "
                 "`modem demos convert`."
             )
-        if int(f.attrs["format_version"]) > FORMAT_VERSION:
+        version = _int_attr(f.attrs, "format_version", str(path))
+        if version > FORMAT_VERSION:
             raise ModemUserError(
-                f"{path}: format version {f.attrs['format_version']} is newer than this modem "
+                f"{path}: format version {version} is newer than this modem "
                 f"reads ({FORMAT_VERSION}); upgrade modem."
             )
-        if "data" not in f or not len(f["data"]):
+        if "data" not in f or not isinstance(f["data"], h5py.Group) or not len(f["data"]):
             raise ModemUserError(f"{path}: holds no episodes (missing data/demo_<i>)")
-        names = sorted(f["data"], key=lambda n: int(n.split("_")[-1]))
-        episodes = []
+        _require_hard_link(f, "data", str(path))
+        # dims the datasets must match (0 or missing: not recorded, so not checked)
+        attrs = {
+            key: _int_attr(f.attrs, key, str(path), default=0) or None
+            for key in ("image_size", "action_dim", "proprio_dim", "state_dim")
+        }
+        names = list(f["data"])
+        bad = [n for n in names if not EPISODE_NAME.fullmatch(n)]
+        if bad:
+            raise ModemUserError(f"{path}: data/{bad[0]} is not named demo_<i>")
+        names.sort(key=lambda n: int(n.split("_")[-1]))
+        groups = []  # first every episode's datasets are checked, then they are read
         for name in names[:max_episodes]:
+            where = f"{path}: data/{name}"
+            _require_hard_link(f["data"], name, where)
             g = f["data"][name]
-            missing = [k for k in REQUIRED_EPISODE_KEYS if k not in g]
-            if missing:
-                raise ModemUserError(f"{path}: data/{name} is missing {', '.join(missing)}")
-            frames = g["obs/rgb"][()] if "obs/rgb" in g else None
+            if not isinstance(g, h5py.Group):
+                raise ModemUserError(f"{where} is not an episode group")
+            groups.append((where, g, _episode_datasets(g, where, attrs)))
+        check_memory(
+            sum(d.size * d.dtype.itemsize for _, _, ds in groups for d in ds.values()),
+            f"{path}: the {len(groups)} episodes",
+        )
+        episodes = []
+        for where, g, ds in groups:
+            frames = ds["obs/rgb"][()] if "obs/rgb" in ds else None
             if frames is not None and image_size is not None:
                 frames = _resize_frames(frames, image_size)
-            seed = int(g.attrs.get("seed", -1))
+            seed = _int_attr(g.attrs, "seed", where, default=-1, minimum=-1)
             episodes.append(
                 DemoEpisode(
                     frames=frames,
-                    proprio=g["obs/proprio"][()],
-                    states=g["obs/state"][()],
-                    actions=g["actions"][()],
-                    rewards=g["rewards"][()],
-                    success=g["success"][()].astype(bool),
-                    sim_states=g["states"][()] if "states" in g else None,
+                    proprio=ds["obs/proprio"][()],
+                    states=ds["obs/state"][()],
+                    actions=ds["actions"][()],
+                    rewards=ds["rewards"][()],
+                    success=ds["success"][()].astype(bool),
+                    sim_states=ds["states"][()] if "states" in ds else None,
                     seed=None if seed < 0 else seed,
-                    info=json.loads(g.attrs.get("info", "{}")),
+                    info=_json_attr(g.attrs, "info", where),
                 )
             )
-        stored_size = int(f.attrs["image_size"]) or None
+        stored_size = attrs["image_size"]
         return DemoSet(
-            task=str(f.attrs["task"]),
-            suite=str(f.attrs["suite"]),
-            source=str(f.attrs["source"]),
+            task=_str_attr(f.attrs, "task", str(path)),
+            suite=_str_attr(f.attrs, "suite", str(path)),
+            source=_str_attr(f.attrs, "source", str(path)),
             image_size=image_size if (image_size and stored_size) else stored_size,
-            camera=str(f.attrs["camera"]),
-            action_repeat=int(f.attrs["action_repeat"]),
+            camera=_str_attr(f.attrs, "camera", str(path)),
+            action_repeat=_int_attr(f.attrs, "action_repeat", str(path)),
             episodes=episodes,
-            episode_length=int(f.attrs["episode_length"]) or None,
-            versions=json.loads(f.attrs.get("versions", "{}")),
-            info=json.loads(f.attrs.get("info", "{}")),
+            episode_length=_int_attr(f.attrs, "episode_length", str(path), default=0) or None,
+            versions=_json_attr(f.attrs, "versions", str(path)),
+            info=_json_attr(f.attrs, "info", str(path)),
         )

@@ -16,8 +16,8 @@ from typing import Any
 
 import numpy as np
 
-from modem.demos.format import DemoSet
-from modem.demos.sources import ProgressFn, demo_set_from_env, rollout
+from modem.demos.episodes import DemoSet
+from modem.demos.recording import ProgressFn, demo_set_from_env, rollout
 from modem.envs import ModemEnv, make_env
 
 

@@ -6,7 +6,8 @@ from pathlib import Path
 
 import numpy as np
 
-from modem.demos.format import DemoSet
+from modem.demos.episodes import DemoSet
+from modem.demos.inputs import input_kind
 
 
 def episode_table(demos: DemoSet) -> str:
@@ -43,3 +44,14 @@ def contact_sheet(demos: DemoSet, path: str | Path, columns: int = 8) -> Path | 
     path.parent.mkdir(parents=True, exist_ok=True)
     iio.imwrite(path, np.concatenate(rows, axis=0))
     return path
+
+
+def default_sheet_path(path: str | Path) -> Path:
+    """Where ``modem demos show`` puts the contact sheet of ``path`` when no ``out=`` is given:
+    beside a demo file (``<name>.png``) or a reference folder (``<folder>.png``); for a Minari
+    id, ``runs/demos/<id with / as _>.png``."""
+    kind = input_kind(path)
+    if kind == "minari":
+        return Path("runs/demos") / (str(path).replace("/", "_") + ".png")
+    p = Path(path)
+    return p.parent / (p.name + ".png") if kind == "reference" else p.with_suffix(".png")

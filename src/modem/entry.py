@@ -1,0 +1,146 @@
+"""The entry points the CLI and sweeps call: start a run, resume one, evaluate a checkpoint.
+
+They pick the runner of ``cfg.algo`` (:class:`~modem.trainer.Trainer` for MoDem and its TD-MPC
+/ BC configurations, or a baseline of :mod:`modem.baselines`); this is the only module that
+knows every runner.
+"""
+
+from __future__ import annotations
+
+from dataclasses import replace
+from pathlib import Path
+
+from modem.config.train import TrainConfig
+from modem.errors import ModemUserError
+from modem.runlog import load_checkpoint, read_config, save_config
+from modem.runner import (
+    Runner,
+    _write,
+    eval_episodes,
+    make_eval_envs,
+    pick_device,
+    summarize,
+    write_video,
+)
+
+
+def make_runner(cfg: TrainConfig, run_dir: Path, log=_write, *, resume: bool = False) -> Runner:
+    """The runner of ``cfg.algo``: :class:`~modem.trainer.Trainer` (MoDem and its TD-MPC / BC
+    configurations) or a baseline of :mod:`modem.baselines`."""
+    from modem.baselines import runner_class
+    from modem.trainer import Trainer
+
+    cls = runner_class(cfg.algo) or Trainer
+    return cls(cfg, run_dir, log, resume=resume)
+
+
+def train(cfg: TrainConfig, user_keys: frozenset[str] = frozenset(), log=_write) -> Path:
+    """Run (or, with ``cfg.resume``, continue) a training run; returns its run directory."""
+    from modem.config.train import apply_preset, check
+    from modem.runlog import default_run_dir
+
+    if cfg.resume:
+        return resume_run(Path(cfg.resume), log=log)
+    cfg = apply_preset(cfg, set(user_keys))
+    check(cfg)
+    run_dir = Path(cfg.run_dir) if cfg.run_dir else default_run_dir(cfg.task, cfg.algo, cfg.seed)
+    if (run_dir / "checkpoint.pt").exists():
+        raise ModemUserError(
+            f"{run_dir} already holds a run; continue it with resume={run_dir} "
+            "or choose another run_dir"
+        )
+    stale = [p for p in (run_dir / "train.csv", run_dir / "eval.csv") if p.exists()]
+    if stale:  # an attempt killed before its first checkpoint: it starts again from nothing
+        log(f"{run_dir}: no checkpoint; the logs of an unfinished first attempt are replaced")
+        for path in stale:
+            path.unlink()
+    save_config(cfg, run_dir)
+    make_runner(cfg, run_dir, log).run()
+    return _finish(run_dir, log)
+
+
+def resume_run(run_dir: Path, log=_write) -> Path:
+    """Continue a run from its last checkpoint (any kill, SIGKILL included). What was logged
+    after that checkpoint is dropped and redone, so the logs end as an uninterrupted run's."""
+    cfg = read_config(run_dir)
+    state = load_checkpoint(run_dir / "checkpoint.pt")
+    runner = make_runner(cfg, run_dir, log, resume=True)
+    runner.load_state_dict(state)
+    step = runner.progress.step
+    if runner.complete:
+        log(f"{run_dir} is already complete (step {step}); nothing to resume")
+        return run_dir
+    logged = [int(float(r["step"])) for r in runner.runlog.train.rows()]
+    reached = max(logged, default=step)
+    runner.discard_unsaved_logs()
+    log(
+        f"resuming {run_dir} at step {step} (phase {runner.progress.phase} done); "
+        f"{max(0, reached - step)} steps logged after the checkpoint are redone"
+    )
+    runner.run()
+    return _finish(run_dir, log)
+
+
+def _finish(run_dir: Path, log) -> Path:
+    from modem.report import plot_eval
+
+    png = plot_eval(run_dir)
+    log(f"done: {run_dir}" + (f"; eval curve {png}" if png else ""))
+    return run_dir
+
+
+def evaluate_checkpoint(
+    path: Path,
+    episodes: int,
+    video: bool = False,
+    log=_write,
+    *,
+    plan: bool = True,
+    video_format: str | None = None,
+) -> dict:
+    """Load a run's checkpoint and evaluate it for ``episodes`` episodes: planning, or with
+    ``plan=False`` the policy alone (DAPG and FERM have no planner: the same either way).
+    ``video``: the first episode as ``eval-<step>.mp4`` (or ``video_format``, default the
+    run's) next to the checkpoint."""
+    from modem.agent.build import build_agent
+    from modem.baselines import runner_class
+    from modem.config.train import derive
+
+    run_dir = path.parent if path.is_file() else path
+    ckpt = path if path.is_file() else path / "checkpoint.pt"
+    cfg = read_config(run_dir)
+    state = load_checkpoint(ckpt)
+    if video and "rgb" not in cfg.obs:
+        raise ModemUserError(f"video=true needs an image run; {run_dir} has obs={cfg.obs}")
+    video_format = video_format or cfg.video_format
+    if video_format not in ("mp4", "gif"):
+        raise ModemUserError(f"video_format={video_format!r} is not allowed; use mp4 or gif")
+    envs = make_eval_envs(replace(cfg, eval_episodes=episodes))
+    cls = runner_class(cfg.algo)
+    device = pick_device(cfg.device)
+    if cls is not None:
+        agent = cls.eval_agent(cfg, envs[0], state, device)
+    else:
+        d = derive(cfg, envs[0].task_spec.suite, envs[0].task_spec.episode_length)
+        agent = build_agent(
+            cfg, d, envs[0], device, model_state=state["model"], bc_state=state.get("bc_model")
+        )
+        agent.target.load_state_dict(state["target"])  # IBRL's choice reads the target's Q
+        plan = plan and not d.phases.bc_only  # BC runs have only their policy
+    step = int(state["progress"]["step"])
+    successes, returns, frames = eval_episodes(agent, envs, cfg, step, episodes, video, plan=plan)
+    result = {
+        "step": step,
+        "episodes": episodes,
+        **summarize("success", successes),
+        **summarize("return", returns),
+    }
+    if frames:
+        result["video"] = str(write_video(frames, run_dir / f"eval-{step}", video_format))
+    log(
+        f"{ckpt}: success {result['success']:.2f} [{result['success_ci_low']:.2f}, "
+        f"{result['success_ci_high']:.2f}], return {result['return']:.1f} "
+        f"[{result['return_ci_low']:.1f}, {result['return_ci_high']:.1f}] over {episodes} "
+        "episodes" + ("" if plan else ", policy only")
+    )
+    return result
