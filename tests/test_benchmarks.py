@@ -55,3 +55,32 @@ def test_benchmark_runs_at_tiny_size(script, args, table, tmp_path):
     if script == "train_loop.py":
         out = tmp_path / "runs" / "benchmarks" / "train_loop.json"
     assert json.loads(out.read_text())
+
+
+@pytest.mark.parametrize("reference", [None, "."], ids=["missing", "not-a-checkout"])
+def test_reference_speed_without_reference_exits_2(reference, tmp_path):
+    args = [] if reference is None else ["--reference", str(tmp_path / reference)]
+    proc = subprocess.run([sys.executable, str(BENCH / "reference_speed.py"), *args],
+                          cwd=tmp_path, capture_output=True, text=True, timeout=120)  # fmt: skip
+    assert proc.returncode == 2
+    assert proc.stdout == ""
+    assert len(proc.stderr.strip().splitlines()) == 1
+    assert "--reference PATH" in proc.stderr and "git clone" in proc.stderr
+
+
+def test_reference_speed_runs_at_tiny_size(tmp_path):
+    """Needs a checkout of facebookresearch/modem at $MODEM_REFERENCE (skipped otherwise)."""
+    reference = os.environ.get("MODEM_REFERENCE")
+    if not reference or not any((Path(reference) / d / "algorithm" / "tdmpc.py").is_file()
+                                for d in (".", "src")):  # fmt: skip
+        pytest.skip("set MODEM_REFERENCE to a checkout of facebookresearch/modem")
+    out = tmp_path / "result.json"
+    args = ["--reference", reference, "--sizes", "32", "--batch", "8", "--repeats", "1",
+            "--threads", "1", "--out", str(out)]  # fmt: skip
+    proc = subprocess.run([sys.executable, str(BENCH / "reference_speed.py"), *args],
+                          cwd=tmp_path, capture_output=True, text=True, timeout=300)  # fmt: skip
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert "| 32 * | update |" in proc.stdout
+    result = json.loads(out.read_text())
+    params = result["sizes"][0]["params"]
+    assert params["reference"] == params["ours"]  # the same networks on both sides
