@@ -228,6 +228,8 @@ def test_update_with_frozen_encoder_and_policy_trains_only_the_rest():
         ({"q_pairs": 0}, "q_pairs=0 is not allowed"),
         ({"mix_unit": "hour"}, "mix_unit='hour' is not allowed"),
         ({"value_std_w": -10.0}, "value_std_w=-10.0 needs an ensemble"),
+        ({"handover_gate": True}, "handover_gate=true gates the per-episode handover"),
+        ({"handover_gate": True, "mix_steps": 100}, "it needs mix_steps > 0 and mix_unit=episode"),
     ],
 )
 def test_remedy_config_errors(changes, message):
@@ -394,3 +396,65 @@ def test_mix_per_episode_keeps_one_controller_for_the_whole_episode():
         assert agent.last_decision["bc_centred"] == float(drawn.float().mean())
     agent.act_batch(obs, step=300, first=True, eval_mode=True)  # a new episode: p = 1
     assert agent.last_decision["bc_centred"] == 0.0
+
+
+# -- the handover gate (ours) ----------------------------------------------------------------
+def test_the_handover_gate_closes_while_the_planner_trails_bc():
+    from modem.agent.handover import HandoverGate
+
+    gate = HandoverGate(window=3, min_episodes=2, floor=0.5)
+    assert gate.planner_probability(0.8, eval_mode=True) == 0.8  # no evidence: the schedule
+    for r in (-50.0, -40.0):
+        gate.record(bc=True, episode_return=r)
+    gate.record(bc=False, episode_return=-90.0)
+    assert not gate.closed  # one planner episode is not enough
+    gate.record(bc=False, episode_return=-80.0)
+    assert gate.closed  # planner mean -85 < BC mean -45
+    assert gate.planner_probability(0.8, eval_mode=True) == 0.0  # evaluation: the BC policy
+    assert gate.planner_probability(0.8, eval_mode=False) == 0.5  # training: at most floor
+    assert gate.planner_probability(0.3, eval_mode=False) == 0.3
+    for r in (-10.0, -10.0, -10.0):  # the planner catches up: the window keeps the last 3
+        gate.record(bc=False, episode_return=r)
+    assert list(gate.planner_returns) == [-10.0, -10.0, -10.0] and not gate.closed
+    assert gate.planner_probability(0.8, eval_mode=True) == 0.8
+    again = HandoverGate(window=3, min_episodes=2)
+    again.load_state_dict(gate.state_dict())
+    assert again.state_dict() == gate.state_dict() and again.closed == gate.closed
+
+
+def test_a_closed_gate_makes_the_agent_evaluate_with_the_bc_policy():
+    agent = make_agent(AnchorConfig(mix_start=0, mix_steps=10, bc_centre_std=0.0,
+                                    mix_unit="episode", handover_gate=True))  # fmt: skip
+    agent.snapshot_bc()
+    obs = {"state": np.zeros(3, np.float32)}
+    for bc, ret in ((True, -20.0), (False, -90.0)) * 5:  # training episodes: BC is better
+        agent._episode_bc = torch.tensor([bc])
+        agent.record_episode(ret)
+    assert agent.gate.closed
+    obs_batch = [obs] * 32
+    agent.act_batch(obs_batch, step=1000, first=True, eval_mode=True)  # schedule says p = 1
+    assert agent.last_decision["bc_centred"] == 1.0
+    agent.act_batch(obs_batch, step=1000, first=True, eval_mode=False)  # training: about half
+    assert 0.2 < agent.last_decision["bc_centred"] < 0.8
+    for _ in range(10):  # the planner's next 10 episodes (its window) return more: open
+        agent._episode_bc = torch.tensor([False])
+        agent.record_episode(-5.0)
+    agent.act_batch(obs_batch, step=1000, first=True, eval_mode=True)
+    assert agent.last_decision["bc_centred"] == 0.0
+
+
+def test_a_gated_run_logs_the_gate_and_keeps_its_evidence_in_the_checkpoint(tmp_path, demo_cache):
+    import csv
+
+    from modem.config.train import apply_preset
+    from modem.entry import train
+    from modem.runlog import load_checkpoint
+
+    keys = {"remedies", "handover_gate"}
+    cfg = TrainConfig(**TINY, remedies="anchored", handover_gate=True, run_dir=str(tmp_path / "r"))
+    run = train(apply_preset(cfg, keys), frozenset(keys))
+    with (run / "train.csv").open() as f:
+        closed = [r["handover_gate_closed"] for r in csv.DictReader(f) if r["phase"] == "interact"]
+    assert closed and set(closed) <= {"0.0", "1.0"}
+    gate = load_checkpoint(run / "checkpoint.pt")["handover_gate"]
+    assert len(gate["bc"]) + len(gate["planner"]) == len(closed)  # one return per episode (< 10)

@@ -128,6 +128,7 @@ class Trainer(Runner):
             "replay": self.replay.state_dict(),
             "demo_buffer": None if self.demo_buffer is None else self.demo_buffer.state_dict(),
             "bc_model": None if a.bc_model is None else a.bc_model.state_dict(),
+            "handover_gate": None if a.gate is None else a.gate.state_dict(),
         }
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
@@ -139,6 +140,8 @@ class Trainer(Runner):
         a.bc_optim.load_state_dict(state["bc_optim"])
         if state.get("bc_model") is not None:  # checkpoints before issue 11 have none
             a.snapshot_bc().load_state_dict(state["bc_model"])
+        if a.gate is not None and state.get("handover_gate") is not None:
+            a.gate.load_state_dict(state["handover_gate"])
         a.updates = int(state["agent_updates"])
         a.generator.set_state(state["agent_rng"])
         torch.set_rng_state(state["torch_rng"])
@@ -287,9 +290,12 @@ class Trainer(Runner):
                 return action
 
             ret, success = self.run_episode(act)
+            self.agent.record_episode(ret)  # the handover gate's evidence (handover_gate)
             logs = self.updates(self.progress.step - start_step, start_step)
             if bc_shares:  # the share of this episode's actions that were the BC policy's
                 logs["bc_action_share"] = float(np.mean(bc_shares))
+            if self.agent.gate is not None:
+                logs["handover_gate_closed"] = float(self.agent.gate.closed)
             bar.update(self.progress.step - bar.n)
             self.log_episode(ret, success, "interact", logs)
             if self.eval_due():

@@ -13,6 +13,7 @@ import numpy as np
 import torch
 
 from modem.agent.augment import random_shift, shift_pad
+from modem.agent.handover import HandoverGate
 from modem.agent.losses import (
     Batch,
     LossWeights,
@@ -46,6 +47,9 @@ class AnchorConfig:
       BC policy's action, std ``bc_centre_std``, picked by min-Q; 0 = the BC action itself).
       ``mix_steps=0`` = off. ``mix_unit=episode``: one draw per episode (drawn at its first
       step), so an episode is acted by one of the two from start to end, not alternately.
+    - ``handover_gate`` (ours, :mod:`modem.agent.handover`; needs ``mix_unit=episode``): while
+      the planner's recent training episodes return less than the BC policy's, evaluation acts
+      with the BC policy and training gives the planner at most half of the episodes.
     """
 
     bc_weight: float = 0.0
@@ -55,6 +59,7 @@ class AnchorConfig:
     mix_steps: int = 0
     mix_unit: str = "step"  # step (MoDem-V2: a new draw every decision) | episode
     bc_centre_std: float = 0.1
+    handover_gate: bool = False  # ours: hold the handover while the planner trails BC (handover.py)
 
     @property
     def needs_bc_model(self) -> bool:
@@ -133,6 +138,7 @@ class TDMPCAgent:
         self.bc_model: WorldModel | None = None
         self.last_decision: dict[str, float] = {}  # share of BC actions in the last act call
         self._episode_bc: torch.Tensor | None = None  # mix_unit=episode: this episode's draw
+        self.gate = HandoverGate() if config.anchor.handover_gate else None
 
     def snapshot_bc(self) -> WorldModel:
         """Keep a frozen copy of the current model as the BC policy (called after phase 1)."""
@@ -148,6 +154,11 @@ class TDMPCAgent:
         target.requires_grad_(False)
         self.target = target
         return target
+
+    def record_episode(self, episode_return: float) -> None:
+        """After a training episode (one environment): its return, for the handover gate."""
+        if self.gate is not None and self._episode_bc is not None and len(self._episode_bc) == 1:
+            self.gate.record(bc=bool(self._episode_bc[0]), episode_return=episode_return)
 
     # -- acting ------------------------------------------------------------------------------
     def _obs_tensors(
@@ -222,6 +233,8 @@ class TDMPCAgent:
         n = z.shape[0]
         use_bc = torch.zeros(n, dtype=torch.bool, device=z.device)
         p_plan = anchor.planner_probability(step)
+        if self.gate is not None:
+            p_plan = self.gate.planner_probability(p_plan, eval_mode=eval_mode)
         per_episode = anchor.mix_unit == "episode"
         if (
             per_episode

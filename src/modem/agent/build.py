@@ -91,6 +91,7 @@ def build_agent(
             mix_steps=cfg.mix_steps,
             mix_unit=cfg.mix_unit,
             bc_centre_std=cfg.bc_centre_std,
+            handover_gate=cfg.handover_gate,
         ),
     )
     agent = TDMPCAgent(

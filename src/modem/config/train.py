@@ -141,6 +141,10 @@ class TrainConfig:
     # episode: no switching between the two controllers inside an episode)
     bc_centre_std: float = 0.1  # std of the BC-centred planner's candidates; 0 = act with the
     # frozen BC policy itself before the handover (exploration noise min_std in training)
+    # ours (modem/agent/handover.py): while the planner's last 10 training episodes return less
+    # than the BC policy's last 10, evaluation acts with the BC policy and training gives the
+    # planner at most half of the episodes; needs mix_steps > 0 and mix_unit=episode
+    handover_gate: bool = False
     # MoDem-V2's ensemble: q_pairs pairs of Q heads (each bootstraps from its own target pair;
     # the policy maximises their mean of pair minima); the planner scores a sequence by
     # value_min_w * min + value_mean_w * mean + value_std_w * std over every head's return
@@ -368,6 +372,11 @@ def check_anchor(cfg: TrainConfig) -> None:
         raise ModemUserError(
             f"{', '.join(needs_bc)} need(s) the BC policy of phase 1 as the agent's start "
             f"(algo=modem with demos and bc_pretrain on); algo={cfg.algo}, demos={cfg.demos}" + hint
+        )
+    if cfg.handover_gate and (cfg.mix_steps <= 0 or cfg.mix_unit != "episode"):
+        raise ModemUserError(
+            "handover_gate=true gates the per-episode handover: it needs mix_steps > 0 and "
+            f"mix_unit=episode; mix_steps={cfg.mix_steps}, mix_unit={cfg.mix_unit}" + hint
         )
     needs_demo_batches = [k for k in ("bc_weight", "bc_encoder") if getattr(cfg, k) > 0]
     if needs_demo_batches and not p.oversample:
