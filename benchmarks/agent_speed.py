@@ -3,6 +3,7 @@
     python benchmarks/agent_speed.py                    # state, 64, 84 and 224 px, batch 256
     python benchmarks/agent_speed.py --sizes 0 64 --repeats 5 --device cpu
     python benchmarks/agent_speed.py --sizes 64 --batch 32 --precision fp32 --frozen resnet18
+    python benchmarks/agent_speed.py --sizes 0 64 --precision fp32 --compile both
 
 Per input size: median milliseconds (after one warm-up) of (a) sampling a batch of 256
 sub-trajectories (H=5) from a prioritised buffer holding 20 episodes of 100 steps, (b) one
@@ -17,6 +18,11 @@ the update is timed twice more: as it is (the ResNet runs once on the batch and 
 serve model, target and BC model) and with every network running its own copy of the ResNet
 (the update before issue 12); their ratio is printed. ``tiny`` is the tests' ResNet (one basic
 block per stage, width 8).
+
+``--compile`` (= ``on``): the agent with ``compile=true`` (``modem.agent.compiled``: the update's
+losses and the planner's inner loop compiled; CUDA graphs on a GPU); ``both``: each row eager,
+then compiled. A compiled row adds the seconds its first update and first planning call took
+(compilation, once per graph and process) and times the rest as usual after that warm-up.
 """
 
 from __future__ import annotations
@@ -41,20 +47,32 @@ from modem.agent.pretrained import ARCHITECTURES, FrozenImageEncoder, ResNet
 T, A = 100, 4
 
 
-def timed(fn, repeats: int) -> float:
+def timed(fn, repeats: int, first: list[float] | None = None) -> float:
+    """Median ms of ``repeats`` calls after a warm-up call (its seconds appended to ``first``)."""
+    return timed_alternately([fn], repeats, first)[0]
+
+
+def timed_alternately(fns, repeats: int, first: list[float] | None = None) -> list[float]:
+    """Median ms of each of ``fns``, called in turn ``repeats`` times after a warm-up call of
+    each (their seconds appended to ``first``): taking turns keeps a changing machine load out
+    of their ratio."""
+
     def sync() -> None:  # GPU work is asynchronous: time it to completion
         if torch.cuda.is_available():
             torch.cuda.synchronize()
 
-    fn()  # warm-up
-    times = []
-    for _ in range(repeats):
+    def once(fn) -> float:
         sync()
         start = time.perf_counter()
         fn()
         sync()
-        times.append(time.perf_counter() - start)
-    return 1000 * statistics.median(times)
+        return time.perf_counter() - start
+
+    warm = [once(fn) for fn in fns]  # warm-up (compilation, with compile=true)
+    if first is not None:
+        first.extend(warm)
+    times = [[once(fn) for fn in fns] for _ in range(repeats)]
+    return [1000 * statistics.median(column) for column in zip(*times, strict=True)]
 
 
 FROZEN_ARCHS = {**{k: (*v, 64) for k, v in ARCHITECTURES.items()}, "tiny": (False, (1,) * 4, 8)}
@@ -73,7 +91,9 @@ def bench_size(
     device: torch.device,
     precision: str = "fp32",
     frozen: str | None = None,
-) -> dict:
+    compiles: tuple[bool, ...] = (False,),
+) -> list[dict]:
+    """One row per setting of ``compiles`` (eager, compiled, or both: timed taking turns)."""
     rng = np.random.default_rng(0)
     images = size > 0
     state_dim = 8 if images else 39
@@ -89,9 +109,13 @@ def bench_size(
                         rng.standard_normal(T).astype(np.float32))  # fmt: skip
     frozen = frozen if images else None
     encoder = FrozenImageEncoder(ResNet(*FROZEN_ARCHS[frozen]), 2) if frozen else None
-    agent = TDMPCAgent(action_dim=A, image_channels=6 if images else None,
-                       image_size=size or None, state_dim=state_dim, device=device,
-                       config=AgentConfig(precision=precision), frozen=encoder)  # fmt: skip
+    agents = [
+        TDMPCAgent(action_dim=A, image_channels=6 if images else None, image_size=size or None,
+                   state_dim=state_dim, device=device, frozen=encoder,
+                   config=AgentConfig(precision=precision,
+                                      **({"compile": True} if compile else {})))
+        for compile in compiles
+    ]  # fmt: skip  (compile only when on: older commits, timed by speed_vs_commit, lack it)
 
     def sample(horizon=None):
         return sample_mixed(buf, None, batch, 0.0, rng, device, horizon)[0]
@@ -99,24 +123,41 @@ def bench_size(
     obs = {"state": np.zeros(state_dim, np.float32)}
     if images:
         obs["rgb"] = np.zeros((6, size, size), np.uint8)
-    row = {
-        "input": (f"{size} px" if images else "state")
-        + (f" frozen {frozen}" if frozen else "")
-        + ("" if precision == "fp32" else " bf16"),
-        "params": agent.model.parameter_count(),
-        "sample_ms": timed(sample, repeats),
-        "update_ms": timed(lambda: agent.update(sample()), repeats),
-        "bc_ms": timed(lambda: agent.bc_update(sample(horizon=1)), repeats),
-        "plan_ms": {},
-    }
-    if frozen:
-        row["update_unshared_ms"] = timed(lambda: unshared_update(agent, sample()), repeats)
+    first_update: list[float] = []
+    first_plan: list[float] = []
+    sample_ms = timed(sample, repeats)
+    update_ms = timed_alternately(
+        [lambda a=a: a.update(sample()) for a in agents], repeats, first_update
+    )
+    bc_ms = timed_alternately([lambda a=a: a.bc_update(sample(horizon=1)) for a in agents], repeats)
+    plan_ms: dict[int, list[float]] = {}
     for iterations in (4, 6, 8):
-        agent.planner.cfg = PlannerConfig(iterations=iterations)
-        row["plan_ms"][iterations] = timed(
-            lambda: agent.act(obs, step=30_000, first=False, eval_mode=False), repeats
-        )
-    return row
+        for a in agents:
+            a.planner.cfg = PlannerConfig(iterations=iterations)
+        plan_ms[iterations] = timed_alternately(
+            [lambda a=a: a.act(obs, step=30_000, first=False, eval_mode=False) for a in agents],
+            repeats, first_plan,
+        )  # fmt: skip
+    rows = []
+    for i, (agent, compile) in enumerate(zip(agents, compiles, strict=True)):
+        row = {
+            "input": (f"{size} px" if images else "state")
+            + (f" frozen {frozen}" if frozen else "")
+            + ("" if precision == "fp32" else " bf16")
+            + (" compiled" if compile else ""),
+            "params": agent.model.parameter_count(),
+            "sample_ms": sample_ms,
+            "update_ms": update_ms[i],
+            "bc_ms": bc_ms[i],
+            "plan_ms": {k: v[i] for k, v in plan_ms.items()},
+        }
+        if frozen and not compile:  # (the unshared ResNets would be compiled into the loss)
+            row["update_unshared_ms"] = timed(lambda a=agent: unshared_update(a, sample()), repeats)
+        if compile:  # the first calls, compilation included
+            row["first_update_s"] = first_update[i]
+            row["first_plan_s"] = first_plan[i]
+        rows.append(row)
+    return rows
 
 
 def main() -> None:
@@ -127,6 +168,8 @@ def main() -> None:
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--precision", nargs="+", default=["fp32", "bf16"])
     parser.add_argument("--frozen", choices=sorted(FROZEN_ARCHS), default=None)
+    parser.add_argument("--compile", nargs="?", const="on", default="off",
+                        choices=("off", "on", "both"))  # fmt: skip
     parser.add_argument("--out", default="runs/benchmarks/agent_speed.json")
     args = parser.parse_args()
     device = torch.device(args.device)
@@ -134,16 +177,25 @@ def main() -> None:
     print("| input | params | sample ms | update ms | BC iteration ms | plan ms (4/6/8 it) |")
     print("|---|---|---|---|---|---|")
     rows = []
+    compiles = {"off": (False,), "on": (True,), "both": (False, True)}[args.compile]
     for size in args.sizes:
         for precision in args.precision:
-            r = bench_size(size, args.batch, args.repeats, device, precision, args.frozen)
-            rows.append(r)
-            plans = " / ".join(f"{v:.0f}" for v in r["plan_ms"].values())
-            print(
-                f"| {r['input']} | {r['params']:,} | {r['sample_ms']:.0f} | {r['update_ms']:.0f} "
-                f"| {r['bc_ms']:.0f} | {plans} |",
-                flush=True,
-            )
+            for r in bench_size(
+                size, args.batch, args.repeats, device, precision, args.frozen, compiles
+            ):
+                rows.append(r)
+                plans = " / ".join(f"{v:.0f}" for v in r["plan_ms"].values())
+                print(
+                    f"| {r['input']} | {r['params']:,} | {r['sample_ms']:.0f} "
+                    f"| {r['update_ms']:.0f} | {r['bc_ms']:.0f} | {plans} |",
+                    flush=True,
+                )
+                if "first_update_s" in r:
+                    print(
+                        f"({r['input']}: first update {r['first_update_s']:.1f} s, first "
+                        f"planning call {r['first_plan_s']:.1f} s, compilation included)",
+                        flush=True,
+                    )
     for r in rows:
         if "update_unshared_ms" in r:
             print(

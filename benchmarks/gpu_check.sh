@@ -3,9 +3,10 @@
 # new GPU machine; everything it prints also goes to one text file:
 #
 #     bash benchmarks/gpu_check.sh [OUT_DIR]        # default runs/benchmarks/gpu
-#     GPU_CHECK_DRY_RUN=1 bash benchmarks/gpu_check.sh /tmp/gpu_dry   # CPU, tiny sizes, ~2 min
+#     GPU_CHECK_DRY_RUN=1 bash benchmarks/gpu_check.sh /tmp/gpu_dry   # CPU, tiny sizes, ~4 min
 #
 # Output: OUT_DIR/gpu_check.txt (all tables and logs), OUT_DIR/agent_speed_{fp32,bf16}.json,
+# OUT_DIR/agent_speed_compiled.json,
 # OUT_DIR/train_run/ (the short run's train.csv / eval.csv). Steps, with their time caps:
 #
 # 1. (~15 s) machine: GPU name, driver, memory (nvidia-smi), torch + CUDA versions, git commit.
@@ -13,15 +14,19 @@
 #    precision fp32 and once bf16: sample / update / BC iteration / planning (4/6/8 iterations)
 #    milliseconds; after each, peak GPU memory (torch.cuda.max_memory_allocated, and reserved)
 #    and host peak RSS of that process.
-#    Compiled (torch.compile) rows: agent_speed.py has no --compile flag yet (see the TODO).
-# 3. (the rest of the budget, <= 270 s) a short real run, cut by `timeout`:
+# 3. (<= 150 s) the same with --compile (compile=true: the update's losses and the planner's
+#    inner loop compiled, CUDA graphs where shapes are static), fp32 then bf16 in one process:
+#    the same columns, plus the seconds of the first update and first planning call
+#    (compilation included); a row not finished within the cap is not printed.
+# 4. (what is left of the budget, <= 270 s) a short real run, cut by `timeout`:
 #    modem train task=mw-assembly image_size=224 steps=5000 seed_steps=1000 device=cuda with
 #    fewer BC / pretraining updates and small evaluations so that all phases start in time;
 #    it is stopped with SIGTERM, prints its peak GPU memory and host RSS, and the script then
 #    prints interaction steps/s per phase from its train.csv.
 #
-# GPU_CHECK_DRY_RUN=1 runs the same steps on the CPU at 32 px with tiny networks and a 75 s run
-# (checks the script, not the GPU). PYTHON=... picks the interpreter (default .venv/bin/python).
+# GPU_CHECK_DRY_RUN=1 runs the same steps on the CPU at 32 px with tiny networks and a 75 s run,
+# the compiled row in fp32 only (checks the script, not the GPU; about 4 minutes, most of it
+# the CPU compiling). PYTHON=... picks the interpreter (default .venv/bin/python).
 # The replay-memory and quick-preset train-loop benchmarks are CPU / disk measurements and are
 # not part of this check (benchmarks/replay_memory.py, benchmarks/train_loop.py).
 set -euo pipefail
@@ -36,12 +41,14 @@ export MODEM_CACHE="${MODEM_CACHE:-$OUT/cache}"  # demos collected for the run s
 
 if [[ "$DRY" == 1 ]]; then
     DEVICE=cpu SIZE=32 BATCH=16 REPEATS=1 SPEED_CAP=100 RUN_CAP=75
+    COMPILE_CAP=200 COMPILE_PRECISIONS=(fp32)
     RUN_ARGS=(task=mw-assembly image_size=32 steps=5000 seed_steps=100 pretrain_updates=5
               demos=1 bc_updates=5 batch_size=16 samples=16 elites=4 iterations=1 mlp_dim=32
               enc_dim=16 latent_dim=8 eval_every=100000 eval_episodes=1 eval_parallel=1
               checkpoint_every=100000 tensorboard=false device=cpu threads=1)
 else
     DEVICE=cuda SIZE=224 BATCH=256 REPEATS=5 SPEED_CAP=100 RUN_CAP=270
+    COMPILE_CAP=150 COMPILE_PRECISIONS=(fp32 bf16)
     RUN_ARGS=(task=mw-assembly image_size=224 steps=5000 seed_steps=1000 pretrain_updates=200
               bc_updates=200 eval_every=100000 eval_episodes=10 eval_parallel=10
               checkpoint_every=100000 tensorboard=false device=cuda)
@@ -128,9 +135,13 @@ EOF
             --repeats "$REPEATS" --precision "$precision" --out "$OUT/agent_speed_$precision.json" \
             || echo "agent_speed $precision failed or ran past ${SPEED_CAP} s (exit $?)"
     done
-    # TODO(compile): agent_speed.py has no --compile flag yet; once it has one, add the
-    # compiled fp32 / bf16 rows here (same command with --compile) and their compile time.
-    echo "compiled rows: not measured (TODO: benchmarks/agent_speed.py has no --compile flag)"
+    echo
+    echo "== agent_speed $SIZE px, ${COMPILE_PRECISIONS[*]}, compiled (cap ${COMPILE_CAP} s)"
+    timeout -k 10 "$COMPILE_CAP" "$PY" -c "$PEAKS_PY" "agent_speed compiled" \
+        benchmarks/agent_speed.py --device "$DEVICE" --sizes "$SIZE" --batch "$BATCH" \
+        --repeats "$REPEATS" --precision "${COMPILE_PRECISIONS[@]}" --compile \
+        --out "$OUT/agent_speed_compiled.json" \
+        || echo "agent_speed compiled failed or ran past ${COMPILE_CAP} s (exit $?)"
 
     local left=$((BUDGET_S - SECONDS - 15)) cap="$RUN_CAP"
     ((left < cap)) && cap="$left"

@@ -69,6 +69,26 @@ class PointReach(gym.Env):
 gym.register("ModemTestPointReach-v0", entry_point=PointReach, max_episode_steps=40)
 
 
+class DivergingPointReach(PointReach):
+    """PointReach whose state becomes NaN at its 5th step (the simulator "diverges") in
+    episodes reset with a seed divisible by 5 below 10**9 (training seeds, not evaluation's)."""
+
+    def reset(self, *, seed=None, options=None):
+        self.diverges = seed is not None and seed % 5 == 0 and seed < 10**9
+        self.t = 0
+        return super().reset(seed=seed, options=options)
+
+    def step(self, action):
+        obs, reward, terminated, truncated, info = super().step(action)
+        self.t += 1
+        if self.diverges and self.t >= 5:
+            obs = np.full_like(obs, np.nan)
+        return obs, reward, terminated, truncated, info
+
+
+gym.register("ModemTestDivergingReach-v0", entry_point=DivergingPointReach, max_episode_steps=40)
+
+
 class FakeCore(SimCore):
     """A core whose success, reward and instability are scripted per simulator step.
 

@@ -47,10 +47,11 @@ class ConstantPolicy(nn.Module):
         zero = torch.zeros(z.shape[0], 1)
         return zero, zero
 
-    def pi(self, z, std=0.0):
+    def pi(self, z, std=0.0, noise=None):
         mu = self.action.expand(z.shape[0], -1)
         if std > 0:
-            mu = (mu + (torch.randn_like(mu) * std).clamp(-0.3, 0.3)).clamp(-1, 1)
+            noise = torch.randn_like(mu) if noise is None else noise
+            mu = (mu + (noise * std).clamp(-0.3, 0.3)).clamp(-1, 1)
         return mu
 
 
@@ -268,7 +269,7 @@ class HeadsModel(nn.Module):
     def next(self, z, a):
         return z, torch.zeros(z.shape[0], 1)
 
-    def pi(self, z, std=0.0):
+    def pi(self, z, std=0.0, noise=None):
         return torch.zeros(z.shape[0], 2)
 
     def q(self, z, a):

@@ -18,6 +18,11 @@ TINY_TRAIN = ["task=mw-reach", "steps=150", "seed_steps=100", "pretrain_updates=
               "checkpoint_every=100"]  # fmt: skip
 
 AGENT_ARGS = ["--sizes", "0", "--repeats", "1", "--batch", "16", "--precision", "fp32"]
+# conftest's numpy-rendered env (20-step episodes), imported by the workers as a user's module
+NUM_ENVS_ARGS = ["task=gym:conftest:ModemTestPointReach-v0", "obs=rgb+state", "image_size=24",
+                 "num_channels=4", "algo=tdmpc", "demos=0", "steps=80", "seed_steps=40",
+                 "pretrain_updates=5", "samples=16", "elites=4", "iterations=1", "mlp_dim=32",
+                 "enc_dim=16", "latent_dim=8"]  # fmt: skip
 SPEED_ARGS = ["--baseline", "HEAD", "--sizes", "0", "--rounds", "1", "--repeats", "1",
               "--batch", "16"]  # fmt: skip
 
@@ -32,6 +37,7 @@ SPEED_ARGS = ["--baseline", "HEAD", "--sizes", "0", "--rounds", "1", "--repeats"
         ("train_loop.py", TINY_TRAIN, "| part | seconds | share |"),
         ("speed_vs_commit.py", SPEED_ARGS, "| state | update |"),
         ("phase3_drift_probe.py", [*TINY_TRAIN, "updates=10"], "| encoder frozen, policy trains |"),
+        ("num_envs.py", NUM_ENVS_ARGS, "| seeding | 40 |"),
     ],
 )
 def test_benchmark_runs_at_tiny_size(script, args, table, tmp_path):
@@ -44,16 +50,19 @@ def test_benchmark_runs_at_tiny_size(script, args, table, tmp_path):
         "train_loop.py": [],
         "speed_vs_commit.py": [],
         "phase3_drift_probe.py": [],
+        "num_envs.py": [],
     }[script]
     env = {**os.environ, "MODEM_CACHE": str(tmp_path / "cache")}
+    if script == "num_envs.py":
+        env["PYTHONPATH"] = os.pathsep.join([str(Path(__file__).parent), env.get("PYTHONPATH", "")])
     proc = subprocess.run([sys.executable, str(BENCH / script), *args, *extra], cwd=tmp_path,
                           env=env, capture_output=True, text=True, timeout=300)  # fmt: skip
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert table in proc.stdout
     if script in ("speed_vs_commit.py", "phase3_drift_probe.py"):  # print their table only
         return
-    if script == "train_loop.py":
-        out = tmp_path / "runs" / "benchmarks" / "train_loop.json"
+    if script in ("train_loop.py", "num_envs.py"):
+        out = tmp_path / "runs" / "benchmarks" / script.replace(".py", ".json")
     assert json.loads(out.read_text())
 
 

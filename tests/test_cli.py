@@ -96,7 +96,7 @@ def test_unknown_setting_suggests_close_keys_and_points_to_help(capsys):
     assert err.count("\n") == 1 and len(err) < 200  # one line, not the list of all ~100 keys
     assert "unknown setting 'eval_episode'" in err and "Did you mean: eval_episodes" in err
     assert "`modem train --help` lists every setting" in err
-    assert main(["train", "num_env=2"]) == 2  # nothing close: the pointer alone
+    assert main(["train", "frobnicate=2"]) == 2  # nothing close: the pointer alone
     err = capsys.readouterr().err
     assert "Did you mean" not in err and "modem train --help" in err and len(err) < 200
     assert main(["demos", "collect", "sources=human"]) == 2

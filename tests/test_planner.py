@@ -25,7 +25,7 @@ class QuadraticModel(nn.Module):
         zero = torch.zeros(z.shape[0], 1)
         return zero, zero
 
-    def pi(self, z, std=0.0):
+    def pi(self, z, std=0.0, noise=None):
         if self.pi_action is None:
             return torch.zeros(z.shape[0], 3)
         return self.pi_action.expand(z.shape[0], 3)

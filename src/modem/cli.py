@@ -197,7 +197,12 @@ def cmd_eval(args: list[str]) -> int:
             "usage: modem eval checkpoint=RUN_DIR_OR_FILE [episodes=30] [plan=false]"
         )
     result = evaluate_checkpoint(
-        Path(cfg.checkpoint), cfg.episodes, cfg.video, plan=cfg.plan, video_format=cfg.video_format
+        Path(cfg.checkpoint),
+        cfg.episodes,
+        cfg.video,
+        plan=cfg.plan,
+        video_format=cfg.video_format,
+        num_envs=cfg.num_envs,
     )
     if "video" in result:
         print(f"video: {result['video']}")

@@ -11,14 +11,17 @@ from dataclasses import replace
 from pathlib import Path
 
 from modem.config.train import TrainConfig
+from modem.envs.workers import EnvWorkers
 from modem.errors import ModemUserError
 from modem.runlog import load_checkpoint, read_config, save_config
 from modem.runner import (
     Runner,
     _write,
     eval_episodes,
+    eval_width,
     make_eval_envs,
     pick_device,
+    start_workers,
     summarize,
     write_video,
 )
@@ -55,7 +58,11 @@ def train(cfg: TrainConfig, user_keys: frozenset[str] = frozenset(), log=_write)
         for path in stale:
             path.unlink()
     save_config(cfg, run_dir)
-    make_runner(cfg, run_dir, log).run()
+    runner = make_runner(cfg, run_dir, log)
+    try:
+        runner.run()
+    finally:
+        runner.close()  # its environment workers (num_envs > 1)
     return _finish(run_dir, log)
 
 
@@ -65,19 +72,22 @@ def resume_run(run_dir: Path, log=_write) -> Path:
     cfg = read_config(run_dir)
     state = load_checkpoint(run_dir / "checkpoint.pt")
     runner = make_runner(cfg, run_dir, log, resume=True)
-    runner.load_state_dict(state)
-    step = runner.progress.step
-    if runner.complete:
-        log(f"{run_dir} is already complete (step {step}); nothing to resume")
-        return run_dir
-    logged = [int(float(r["step"])) for r in runner.runlog.train.rows()]
-    reached = max(logged, default=step)
-    runner.discard_unsaved_logs()
-    log(
-        f"resuming {run_dir} at step {step} (phase {runner.progress.phase} done); "
-        f"{max(0, reached - step)} steps logged after the checkpoint are redone"
-    )
-    runner.run()
+    try:
+        runner.load_state_dict(state)
+        step = runner.progress.step
+        if runner.complete:
+            log(f"{run_dir} is already complete (step {step}); nothing to resume")
+            return run_dir
+        logged = [int(float(r["step"])) for r in runner.runlog.train.rows()]
+        reached = max(logged, default=step)
+        runner.discard_unsaved_logs()
+        log(
+            f"resuming {run_dir} at step {step} (phase {runner.progress.phase} done); "
+            f"{max(0, reached - step)} steps logged after the checkpoint are redone"
+        )
+        runner.run()
+    finally:
+        runner.close()  # its environment workers (num_envs > 1)
     return _finish(run_dir, log)
 
 
@@ -97,11 +107,14 @@ def evaluate_checkpoint(
     *,
     plan: bool = True,
     video_format: str | None = None,
+    num_envs: int | None = None,
 ) -> dict:
     """Load a run's checkpoint and evaluate it for ``episodes`` episodes: planning, or with
     ``plan=False`` the policy alone (DAPG and FERM have no planner: the same either way).
     ``video``: the first episode as ``eval-<step>.mp4`` (or ``video_format``, default the
-    run's) next to the checkpoint."""
+    run's) next to the checkpoint. ``num_envs`` (default the run's): > 1 runs the episodes
+    in that many environment workers (the run's ``eval_parallel`` side by side, spread over
+    them), which gives the episodes of an evaluation in this process."""
     from modem.agent.build import build_agent
     from modem.baselines import runner_class
     from modem.config.train import derive
@@ -115,20 +128,40 @@ def evaluate_checkpoint(
     video_format = video_format or cfg.video_format
     if video_format not in ("mp4", "gif"):
         raise ModemUserError(f"video_format={video_format!r} is not allowed; use mp4 or gif")
-    envs = make_eval_envs(replace(cfg, eval_episodes=episodes))
-    cls = runner_class(cfg.algo)
-    device = pick_device(cfg.device)
-    if cls is not None:
-        agent = cls.eval_agent(cfg, envs[0], state, device)
-    else:
-        d = derive(cfg, envs[0].task_spec.suite, envs[0].task_spec.episode_length)
-        agent = build_agent(
-            cfg, d, envs[0], device, model_state=state["model"], bc_state=state.get("bc_model")
+    num_envs = cfg.num_envs if num_envs is None else num_envs
+    if num_envs < 1:
+        raise ModemUserError(f"num_envs={num_envs} is not allowed; it must be >= 1")
+    width = eval_width(cfg, episodes)  # eval_parallel side by side, in workers or here
+    workers = None
+    if num_envs > 1:
+        workers = start_workers(cfg, min(num_envs, width), log, envs=width)
+    try:
+        if workers is not None:
+            envs: list | EnvWorkers = workers
+            spec_env = workers  # the agent is built from its task_spec
+        else:
+            envs = make_eval_envs(replace(cfg, eval_episodes=episodes))
+            spec_env = envs[0]
+        cls = runner_class(cfg.algo)
+        device = pick_device(cfg.device)
+        if cls is not None:
+            agent = cls.eval_agent(cfg, spec_env, state, device)
+        else:
+            spec = spec_env.task_spec
+            d = derive(cfg, spec.suite, spec.episode_length)
+            agent = build_agent(
+                cfg, d, spec_env, device, model_state=state["model"],
+                bc_state=state.get("bc_model"),
+            )  # fmt: skip
+            agent.target.load_state_dict(state["target"])  # IBRL's choice reads the target's Q
+            plan = plan and not d.phases.bc_only  # BC runs have only their policy
+        step = int(state["progress"]["step"])
+        successes, returns, frames = eval_episodes(
+            agent, envs, cfg, step, episodes, video, plan=plan, log=log, width=width
         )
-        agent.target.load_state_dict(state["target"])  # IBRL's choice reads the target's Q
-        plan = plan and not d.phases.bc_only  # BC runs have only their policy
-    step = int(state["progress"]["step"])
-    successes, returns, frames = eval_episodes(agent, envs, cfg, step, episodes, video, plan=plan)
+    finally:
+        if workers is not None:
+            workers.close()
     result = {
         "step": step,
         "episodes": episodes,

@@ -10,10 +10,11 @@ on one plot.
 from __future__ import annotations
 
 import math
+import os
 import time
 from abc import ABC, abstractmethod
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Protocol
 
@@ -22,10 +23,12 @@ import torch
 
 from modem.config.train import TrainConfig, env_reward, to_dict
 from modem.envs import ModemEnv, make_env
+from modem.envs.workers import EnvGroup, EnvWorkers, LocalEnvs
 from modem.errors import ModemUserError
 from modem.runlog import RunLog, save_checkpoint
 
 EVAL_SEED_BASE = 10**9
+EVAL_ATTEMPTS = 3  # tries of a group of evaluation episodes whose environment workers fail
 
 
 def _write(message: str) -> None:
@@ -62,9 +65,10 @@ def pick_device(name: str) -> torch.device:
     return torch.device(name)
 
 
-def make_train_env(cfg: TrainConfig, seed: int) -> ModemEnv:
-    return make_env(
-        cfg.task,
+def train_env_kwargs(cfg: TrainConfig, seed: int) -> dict[str, Any]:
+    """The ``make_env`` arguments of a run's envs (in this process or in a worker)."""
+    return dict(
+        task=cfg.task,
         obs=cfg.obs,
         image_size=cfg.image_size,
         frame_stack=cfg.frame_stack,
@@ -75,11 +79,42 @@ def make_train_env(cfg: TrainConfig, seed: int) -> ModemEnv:
     )
 
 
+def make_train_env(cfg: TrainConfig, seed: int) -> ModemEnv:
+    return make_env(**train_env_kwargs(cfg, seed))
+
+
+def available_cores() -> int:
+    """The cores this process may run on (its affinity mask where the OS has one)."""
+    if hasattr(os, "sched_getaffinity"):
+        return len(os.sched_getaffinity(0))
+    return os.cpu_count() or 1
+
+
+def eval_width(cfg: TrainConfig, episodes: int | None = None) -> int:
+    """Evaluation episodes side by side: ``eval_parallel``, at most one per episode."""
+    return max(1, min(cfg.eval_parallel, cfg.eval_episodes if episodes is None else episodes))
+
+
+def start_workers(
+    cfg: TrainConfig, processes: int, log=_write, envs: int | None = None
+) -> EnvWorkers:
+    """``processes`` environment workers for ``num_envs`` > 1, holding ``envs`` envs (default
+    one each) between them; a warning, not an error, when there are more workers than cores
+    available (they then share them)."""
+    cores = available_cores()
+    if processes > cores:
+        log(
+            f"warning: num_envs={processes} is more than the {cores} cores this process may "
+            "use; the workers share them (slower per worker, the same results)"
+        )
+    kwargs = train_env_kwargs(cfg, EVAL_SEED_BASE + cfg.seed)
+    return EnvWorkers(kwargs, processes, envs=max(processes, envs or processes))
+
+
 def make_eval_envs(cfg: TrainConfig) -> list[ModemEnv]:
     """``eval_parallel`` evaluation envs (at most one per evaluation episode); every episode is
     reset with its own seed, so their construction seed does not matter."""
-    count = max(1, min(cfg.eval_parallel, cfg.eval_episodes))
-    return [make_train_env(cfg, EVAL_SEED_BASE + cfg.seed) for _ in range(count)]
+    return [make_train_env(cfg, EVAL_SEED_BASE + cfg.seed) for _ in range(eval_width(cfg))]
 
 
 # -- evaluation --------------------------------------------------------------------------------
@@ -99,41 +134,82 @@ class EvalAgent(Protocol):
 
 def eval_episodes(
     agent: EvalAgent,
-    envs: list[ModemEnv],
+    envs: list[ModemEnv] | EnvWorkers,
     cfg: TrainConfig,
     step: int,
     episodes: int,
     video: bool = False,
     *,
     plan: bool = True,
+    log=_write,
+    width: int | None = None,
 ) -> tuple[list[float], list[float], list[np.ndarray]]:
     """Evaluation episodes on fixed seeds (episode j: ``EVAL_SEED_BASE + 1000 seed + j``),
-    ``len(envs)`` at a time side by side with batched planning without noise (``plan``) or
-    the policy. Returns successes, returns, and the frames of the first episode when ``video``."""
+    ``width`` (default ``len(envs)``) at a time side by side with batched planning without
+    noise (``plan``) or the policy; ``envs`` are envs of this process or environment workers
+    (``num_envs`` > 1), which give the same episodes. A group of episodes whose worker failed
+    is run again on a new worker. Returns successes, returns, and the frames of the first
+    episode when ``video``."""
+    group = envs if isinstance(envs, EnvWorkers) else LocalEnvs(envs)
+    width = len(group) if width is None else min(width, len(group))
     successes: list[float] = []
     returns: list[float] = []
     frames: list[np.ndarray] = []
-    for first_episode in range(0, episodes, len(envs)):
-        group = envs[: min(len(envs), episodes - first_episode)]
-        obs = [env.reset(seed=EVAL_SEED_BASE + cfg.seed * 1000 + first_episode + k)[0]
-               for k, env in enumerate(group)]  # fmt: skip
-        ret, success, done = [0.0] * len(group), [False] * len(group), [False] * len(group)
-        for t in range(group[0].task_spec.episode_length):
-            actions = agent.act_batch(obs, step=step, first=t == 0, eval_mode=True, plan=plan)
-            for k, env in enumerate(group):
-                if done[k]:  # ended early (simulator instability): its last obs stands in
-                    continue
-                obs[k], reward, _, truncated, info = env.step(actions[k])
-                ret[k] += reward
-                success[k] = bool(info["success"])
-                done[k] = truncated
-                if video and first_episode == 0 and k == 0 and env.task_spec.has_rgb:
-                    frames.append(obs[k]["rgb"][-3:].transpose(1, 2, 0))  # the frame just rendered
-            if all(done):
+    for first_episode in range(0, episodes, width):
+        last = min(first_episode + width, episodes)
+        seeds = [EVAL_SEED_BASE + cfg.seed * 1000 + j for j in range(first_episode, last)]
+        for _ in range(EVAL_ATTEMPTS):
+            result = _eval_group(agent, group, seeds, step, plan, video and first_episode == 0)
+            failed = dict(group.failed)
+            for k, why in group.restart_failed():
+                log(f"evaluation at step {step}: environment worker {k} replaced ({why})")
+            if result is not None:
                 break
-        successes += [float(s) for s in success]
+            log(
+                f"evaluation at step {step}: episodes {first_episode}-{last - 1} are run again "
+                f"({len(failed)} worker(s) failed)"
+            )
+        else:
+            raise RuntimeError(
+                f"evaluation at step {step}: environment workers failed {EVAL_ATTEMPTS} times in "
+                f"a row ({'; '.join(failed.values())})"
+            )
+        success, ret, group_frames = result
+        successes += [float(x) for x in success]
         returns += ret
+        frames = frames or group_frames
     return successes, returns, frames
+
+
+def _eval_group(
+    agent: EvalAgent, group: EnvGroup, seeds: list[int], step: int, plan: bool, video: bool
+) -> tuple[list[bool], list[float], list[np.ndarray]] | None:
+    """One group of evaluation episodes side by side (env k reset with ``seeds[k]``); None when
+    a worker failed on the way."""
+    obs = group.reset(seeds)
+    if any(o is None for o in obs):
+        return None
+    n = len(seeds)
+    ret, success, done = [0.0] * n, [False] * n, [False] * n
+    frames: list[np.ndarray] = []
+    for t in range(group.task_spec.episode_length):
+        actions = agent.act_batch(obs, step=step, first=t == 0, eval_mode=True, plan=plan)
+        # an episode that ended early (simulator instability): its last obs stands in
+        results = group.step({k: actions[k] for k in range(n) if not done[k]})
+        for k, result in results.items():
+            if result is None:
+                return None
+            obs[k], reward, _, truncated, info = result
+            ret[k] += reward
+            success[k] = bool(info["success"])
+            done[k] = truncated
+            if info["unstable"]:  # a worker's simulator that diverged is replaced afterwards
+                group.retire(k, "simulator instability")
+            if video and k == 0 and group.task_spec.has_rgb:
+                frames.append(obs[k]["rgb"][-3:].transpose(1, 2, 0))  # the frame just rendered
+        if all(done):
+            break
+    return success, ret, frames
 
 
 VIDEO_FORMATS = ("mp4", "gif")
@@ -196,6 +272,48 @@ def summarize(name: str, values: list[float]) -> dict[str, float]:
     return {name: mean, f"{name}_ci_low": mean - half, f"{name}_ci_high": mean + half}
 
 
+# -- training episodes side by side --------------------------------------------------------------
+class ActBatch(Protocol):
+    """Actions (N, A) for the N observations of episodes side by side at their step ``t``."""
+
+    def __call__(self, observations: list[dict[str, np.ndarray]], t: int) -> np.ndarray: ...
+
+
+@dataclass(frozen=True)
+class EpisodeResult:
+    """One training episode of ``Runner.run_episodes``."""
+
+    index: int  # training episode index (its seed is seed * 1_000_003 + index)
+    steps: int  # interaction steps taken
+    end_step: int  # progress.step after it, the batch's episodes counted in index order
+    ret: float
+    success: bool
+    dropped: str | None  # why it was not added to the replay (None: it was)
+
+
+@dataclass
+class _Collected:
+    """What one episode of a side-by-side batch has collected so far."""
+
+    index: int
+    frames: list[np.ndarray] = field(default_factory=list)
+    states: list[np.ndarray] = field(default_factory=list)
+    actions: list[np.ndarray] = field(default_factory=list)
+    rewards: list[float] = field(default_factory=list)
+    success: bool = False
+    dropped: str | None = None
+
+    def observe(self, obs: dict[str, np.ndarray]) -> bool:
+        """Keep the newest frame and the state; False for a non-finite state."""
+        if "rgb" in obs:
+            self.frames.append(obs["rgb"][-3:])
+        if "state" in obs:
+            if not np.all(np.isfinite(obs["state"])):
+                return False
+            self.states.append(obs["state"])
+        return True
+
+
 # -- the shared base ---------------------------------------------------------------------------
 class Runner(ABC):
     """A training run in ``run_dir``: env, evaluation envs, run log, progress counters."""
@@ -208,7 +326,13 @@ class Runner(ABC):
             torch.set_num_threads(cfg.threads)
         self.device = pick_device(cfg.device)
         self.env = make_train_env(cfg, cfg.seed)
-        self.eval_envs = make_eval_envs(cfg)
+        # num_envs > 1: the training and evaluation episodes run in environment workers
+        self.workers: EnvWorkers | None = None
+        if cfg.num_envs > 1:  # one env per worker, eval_parallel spread over them
+            self.workers = start_workers(cfg, cfg.num_envs, log, envs=eval_width(cfg))
+            self.eval_envs: list[ModemEnv] = []
+        else:
+            self.eval_envs = make_eval_envs(cfg)
         self.progress = Progress()
         self.runlog = RunLog(
             run_dir, tensorboard=cfg.tensorboard, wandb=cfg.wandb, config=to_dict(cfg)
@@ -234,6 +358,11 @@ class Runner(ABC):
 
     def checkpoint(self) -> None:
         save_checkpoint(self.run_dir / "checkpoint.pt", self.state_dict())
+
+    def close(self) -> None:
+        """Stop the environment workers (``num_envs`` > 1); the run itself is unchanged."""
+        if self.workers is not None:
+            self.workers.close()
 
     def close_run(self, evaluate: Callable[[int, str], dict[str, float]]) -> dict[str, float]:
         """The closing step of every run: ``evaluate(step, "final")`` unless the last step was
@@ -319,13 +448,100 @@ class Runner(ABC):
             self.runlog.log("train", {"step": self.progress.step, "unstable_episode": 1})
         return ret, bool(success)
 
+    # -- training episodes side by side (num_envs > 1) -----------------------------------------
+    def episodes_to_run(self, until: int) -> int:
+        """How many episodes the next side-by-side batch runs: ``num_envs``, or fewer where
+        fewer full episodes reach the step ``until``, so that the batches run the episodes
+        (and seeds) of ``num_envs=1``."""
+        length = self.env.task_spec.episode_length
+        return max(1, min(self.cfg.num_envs, -(-(until - self.progress.step) // length)))
+
+    def run_episodes(self, act: ActBatch, count: int) -> list[EpisodeResult]:
+        """The batched counterpart of ``run_episode``: ``count`` training episodes side by side
+        in the environment workers, acted by ``act(observations, t)`` -> actions (count, A),
+        one call per step for all of them. Episode ``i`` (counted from ``progress.episode``)
+        keeps its seed ``seed * 1_000_003 + i``. The complete episodes are added to
+        ``self.replay`` in index order; one whose simulator became unstable, or whose worker
+        died or stopped answering, is dropped (the worker is replaced). ``progress.step`` moves
+        on by every step taken. Returns the episodes in index order; the caller logs them
+        (``log_dropped``, ``log_episode``)."""
+        pool = self.workers
+        assert pool is not None, "run_episodes needs environment workers (num_envs > 1)"
+        first = self.progress.episode
+        self.progress.episode += count
+        records = [_Collected(first + k) for k in range(count)]
+        obs = pool.reset([self.cfg.seed * 1_000_003 + r.index for r in records])
+        done = [False] * count
+        for k, o in enumerate(obs):
+            if o is None:
+                records[k].dropped = f"its environment worker failed at reset ({pool.failure(k)})"
+                done[k] = True
+            elif not records[k].observe(o):
+                records[k].dropped = "simulator instability at step 0"
+                pool.retire(k, "simulator instability")
+                done[k] = True
+        alive = next((o for o in obs if o is not None), None)
+        obs = [alive if o is None else o for o in obs]  # stand-ins for failed workers' rows
+        for t in range(pool.task_spec.episode_length):
+            if all(done):
+                break
+            actions = np.clip(np.asarray(act(obs, t), dtype=np.float32), -1, 1)
+            results = pool.step({k: actions[k] for k in range(count) if not done[k]})
+            for k, result in results.items():
+                rec = records[k]
+                if result is None:
+                    rec.dropped = f"its environment worker failed ({pool.failure(k)})"
+                    done[k] = True
+                    continue
+                obs[k], reward, _, truncated, info = result
+                rec.actions.append(actions[k])
+                rec.rewards.append(reward)
+                rec.success = bool(info["success"])
+                if info["unstable"] or not rec.observe(obs[k]):
+                    rec.dropped = f"simulator instability at step {len(rec.actions)}"
+                    pool.retire(k, "simulator instability")
+                    done[k] = True
+                elif truncated:
+                    done[k] = True
+        out = []
+        step = self.progress.step
+        for rec in records:
+            step += len(rec.actions)
+            if rec.dropped is None:
+                self.replay.add_episode(
+                    np.stack(rec.frames) if rec.frames else None,
+                    np.stack(rec.states) if rec.states else None,
+                    np.stack(rec.actions),
+                    np.asarray(rec.rewards, dtype=np.float32),
+                )
+            ret = float(sum(rec.rewards))
+            out.append(EpisodeResult(rec.index, len(rec.actions), step, ret, rec.success,
+                                     rec.dropped))  # fmt: skip
+        self.progress.step = step
+        for k, why in pool.restart_failed():
+            self.print(f"environment worker {k} replaced ({why})")
+        return out
+
+    def log_dropped(self, episode: EpisodeResult) -> None:
+        """The line and train.csv row of an episode ``run_episodes`` dropped (as ``run_episode``
+        logs an unstable one): ``unstable_episode``, or ``worker_failure`` for a worker that
+        died or stopped answering."""
+        assert episode.dropped is not None
+        self.print(
+            f"episode {episode.index + 1}: {episode.dropped}; episode dropped, run continues"
+        )
+        key = "unstable_episode" if episode.dropped.startswith("simulator") else "worker_failure"
+        self.runlog.log("train", {"step": episode.end_step, key: 1})
+
     def evaluate_agent(
         self, agent: EvalAgent, step: int, phase: str, *, plan: bool = True
     ) -> dict[str, float]:
-        """``eval_episodes`` fixed-seed episodes with ``agent``; one row of eval.csv."""
+        """``eval_episodes`` fixed-seed episodes with ``agent`` (in the environment workers
+        when there are some); one row of eval.csv."""
         successes, returns, frames = eval_episodes(
-            agent, self.eval_envs, self.cfg, step, self.cfg.eval_episodes,
-            video=self.cfg.video, plan=plan,
+            agent, self.eval_envs if self.workers is None else self.workers, self.cfg, step,
+            self.cfg.eval_episodes,
+            video=self.cfg.video, plan=plan, log=self.print, width=eval_width(self.cfg),
         )  # fmt: skip
         if frames:
             stem = self.run_dir / "videos" / f"eval-{step:07d}-{phase}"
@@ -351,18 +567,23 @@ class Runner(ABC):
         )
         return row
 
-    def eval_due(self) -> bool:
-        """True when ``progress.step`` crossed an ``eval_every`` boundary since the last eval."""
+    def eval_due(self, step: int | None = None) -> bool:
+        """True when ``step`` (default ``progress.step``) crossed an ``eval_every`` boundary
+        since the last eval."""
         every = self.cfg.eval_every
-        return self.progress.step // every > self.progress.last_eval_step // every
+        step = self.progress.step if step is None else step
+        return step // every > self.progress.last_eval_step // every
 
-    def log_episode(self, ret: float, success: bool, phase: str, logs: dict) -> None:
-        """One train.csv row per training episode."""
+    def log_episode(
+        self, ret: float, success: bool, phase: str, logs: dict, step: int | None = None
+    ) -> None:
+        """One train.csv row per training episode, at ``step`` (default ``progress.step``)."""
+        step = self.progress.step if step is None else step
         elapsed = time.perf_counter() - self._start
-        sps = (self.progress.step - self._steps_at_start) / max(elapsed, 1e-9)
+        sps = (step - self._steps_at_start) / max(elapsed, 1e-9)
         row = {
-            "step": self.progress.step,
-            "env_step": self.progress.step * self.cfg.action_repeat,
+            "step": step,
+            "env_step": step * self.cfg.action_repeat,
             "phase": phase,
             "episode_return": ret,
             "episode_success": float(success),

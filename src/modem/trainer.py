@@ -31,6 +31,17 @@ from modem.demos.training import add_demos, load_training_demos
 from modem.runlog import load_checkpoint
 from modem.runner import Progress, Runner, _write
 
+SEED_POLICY_STD = 0.05  # phase 2: std of the BC policy's exploration noise (REFERENCE.md)
+SEED_NOISE_CLIP = 0.3  # ... clipped at this, as WorldModel.pi(z, std) clips it
+
+
+def policy_noise(actions: np.ndarray, std: float) -> np.ndarray:
+    """``actions`` (N, A) plus Gaussian noise of ``std`` clipped at ``SEED_NOISE_CLIP``, then
+    clipped to [-1, 1]: what ``WorldModel.pi(z, std)`` adds, for the policy actions of
+    ``act_batch`` (torch's global generator, saved in checkpoints, as there)."""
+    noise = (torch.randn(actions.shape) * std).clamp(-SEED_NOISE_CLIP, SEED_NOISE_CLIP)
+    return np.clip(actions + noise.numpy(), -1.0, 1.0).astype(np.float32)
+
 
 # -- the run ---------------------------------------------------------------------------------
 class Trainer(Runner):
@@ -239,21 +250,26 @@ class Trainer(Runner):
             self.print(f"phase 2: seeding {cfg.seed_steps} steps ({how})")
         last_ckpt = self.progress.step
         bar.set_postfix(phase="seed")
-        while self.progress.step < min(cfg.seed_steps, cfg.steps):
-            if self.d.phases.bc_seeding:
-
-                def act(obs, t):
-                    return self.agent.act(
-                        obs, step=0, first=t == 0, eval_mode=False, plan=False, policy_std=0.05
-                    )
+        until = min(cfg.seed_steps, cfg.steps)
+        while self.progress.step < until:
+            if self.workers is not None:  # num_envs > 1: a batch of episodes side by side
+                self._seed_side_by_side(until)
             else:
+                if self.d.phases.bc_seeding:
 
-                def act(obs, t):
-                    return self.rng.uniform(-1, 1, self.env.action_space.shape)
+                    def act(obs, t):
+                        return self.agent.act(
+                            obs, step=0, first=t == 0, eval_mode=False, plan=False,
+                            policy_std=SEED_POLICY_STD,
+                        )  # fmt: skip
+                else:
 
-            ret, success = self.run_episode(act)
+                    def act(obs, t):
+                        return self.rng.uniform(-1, 1, self.env.action_space.shape)
+
+                ret, success = self.run_episode(act)
+                self.log_episode(ret, success, "seed", {})
             bar.update(self.progress.step - bar.n)
-            self.log_episode(ret, success, "seed", {})
             if self.progress.step - last_ckpt >= cfg.checkpoint_every:
                 self.checkpoint()
                 last_ckpt = self.progress.step
@@ -279,31 +295,83 @@ class Trainer(Runner):
         last_ckpt = self.progress.step
         bar.set_postfix(phase="interact", success=f"{self.progress.last_success:.2f}")
         while self.progress.step < cfg.steps:
-            start_step = self.progress.step
+            if self.workers is not None:  # num_envs > 1: a batch of episodes side by side
+                self._interact_side_by_side(bar)
+            else:
+                start_step = self.progress.step
 
-            bc_shares: list[float] = []
+                bc_shares: list[float] = []
 
-            def act(obs, t, start_step=start_step, bc_shares=bc_shares):
-                action = self.agent.act(obs, step=start_step + t, first=t == 0, eval_mode=False)
-                if "bc_action" in self.agent.last_decision:
-                    bc_shares.append(self.agent.last_decision["bc_action"])
-                return action
+                def act(obs, t, start_step=start_step, bc_shares=bc_shares):
+                    action = self.agent.act(obs, step=start_step + t, first=t == 0, eval_mode=False)
+                    if "bc_action" in self.agent.last_decision:
+                        bc_shares.append(self.agent.last_decision["bc_action"])
+                    return action
 
-            ret, success = self.run_episode(act)
-            self.agent.record_episode(ret)  # the handover gate's evidence (handover_gate)
-            logs = self.updates(self.progress.step - start_step, start_step)
-            if bc_shares:  # the share of this episode's actions that were the BC policy's
-                logs["bc_action_share"] = float(np.mean(bc_shares))
-            if self.agent.gate is not None:
-                logs["handover_gate_closed"] = float(self.agent.gate.closed)
-            bar.update(self.progress.step - bar.n)
-            self.log_episode(ret, success, "interact", logs)
-            if self.eval_due():
-                self.evaluate(self.progress.step, "interact")
-                bar.set_postfix(phase="interact", success=f"{self.progress.last_success:.2f}")
+                ret, success = self.run_episode(act)
+                self.agent.record_episode(ret)  # the handover gate's evidence (handover_gate)
+                logs = self.updates(self.progress.step - start_step, start_step)
+                if bc_shares:  # the share of this episode's actions that were the BC policy's
+                    logs["bc_action_share"] = float(np.mean(bc_shares))
+                if self.agent.gate is not None:
+                    logs["handover_gate_closed"] = float(self.agent.gate.closed)
+                bar.update(self.progress.step - bar.n)
+                self.log_episode(ret, success, "interact", logs)
+                if self.eval_due():
+                    self.evaluate(self.progress.step, "interact")
+                    bar.set_postfix(phase="interact", success=f"{self.progress.last_success:.2f}")
             if self.progress.step - last_ckpt >= cfg.checkpoint_every:
                 self.checkpoint()
                 last_ckpt = self.progress.step
+
+    # -- num_envs > 1: batches of episodes side by side in the environment workers --------
+    def _seed_side_by_side(self, until: int) -> None:
+        """One batch of seeding episodes: the BC policy plus clipped noise (one batched policy
+        call per step) or uniform random actions."""
+        a_dim = self.env.task_spec.action_dim
+
+        def act(observations, t):
+            if not self.d.phases.bc_seeding:
+                return self.rng.uniform(-1, 1, (len(observations), a_dim))
+            actions = self.agent.act_batch(
+                observations, step=0, first=t == 0, eval_mode=False, plan=False
+            )
+            return policy_noise(actions, SEED_POLICY_STD)
+
+        for episode in self.run_episodes(act, self.episodes_to_run(until)):
+            if episode.dropped is not None:
+                self.log_dropped(episode)
+            self.log_episode(episode.ret, episode.success, "seed", {}, step=episode.end_step)
+
+    def _interact_side_by_side(self, bar) -> None:
+        """One batch of phase-3 episodes planned together (one batched planning call per step,
+        at the step count of the batch's first episode), then, episode by episode in index
+        order, one update per interaction step, its train.csv row and the evaluation when
+        due, as ``num_envs=1`` does after each episode."""
+        start_step = self.progress.step
+        bc_shares: list[float] = []
+
+        def act(observations, t):
+            actions = self.agent.act_batch(
+                observations, step=start_step + t, first=t == 0, eval_mode=False
+            )
+            if "bc_action" in self.agent.last_decision:  # the batch's share, per step
+                bc_shares.append(self.agent.last_decision["bc_action"])
+            return actions
+
+        step = start_step
+        for episode in self.run_episodes(act, self.episodes_to_run(self.cfg.steps)):
+            logs = self.updates(episode.steps, step)
+            step = episode.end_step
+            if bc_shares:
+                logs["bc_action_share"] = float(np.mean(bc_shares))
+            if episode.dropped is not None:
+                self.log_dropped(episode)
+            self.log_episode(episode.ret, episode.success, "interact", logs, step=step)
+            if self.eval_due(step):
+                self.evaluate(step, "interact")
+                bar.set_postfix(phase="interact", success=f"{self.progress.last_success:.2f}")
+        bar.update(self.progress.step - bar.n)
 
     def run(self) -> dict[str, float]:
         from modem.progress import progress_bar

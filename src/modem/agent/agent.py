@@ -13,6 +13,7 @@ import numpy as np
 import torch
 
 from modem.agent.augment import random_shift, shift_pad
+from modem.agent.compiled import HotPaths, eager_notes, hot_paths
 from modem.agent.handover import HandoverGate
 from modem.agent.losses import (
     Batch,
@@ -87,6 +88,9 @@ class AgentConfig:
     losses: LossWeights = field(default_factory=LossWeights)
     planner: PlannerConfig = field(default_factory=PlannerConfig)
     anchor: AnchorConfig = field(default_factory=AnchorConfig)
+    # torch.compile the update's losses and the planner's inner loop (CUDA graphs on a GPU;
+    # modem.agent.compiled says what stays eager); same results as eager to float rounding
+    compile: bool = False
 
 
 class TDMPCAgent:
@@ -131,7 +135,13 @@ class TDMPCAgent:
             [*encoder_params, *self.model.policy.parameters()], lr=config.lr
         )
         self.generator = torch.Generator(device=self.device).manual_seed(seed)
-        self.planner = MPPIPlanner(self.model, action_dim, config.planner, self.generator)
+        # the update's and the planner's pure functions, compiled with compile=true
+        self.paths = hot_paths(config, self.device) if config.compile else HotPaths()
+        self.compile_notes = eager_notes(config, frozen is not None) if config.compile else []
+        self.planner = MPPIPlanner(
+            self.model, action_dim, config.planner, self.generator,
+            value_fn=self.paths.rollout_value, rollout_fn=self.paths.policy_rollout,
+        )  # fmt: skip
         self.updates = 0
         # the model as it was after phase 1 (frozen): the BC policy of the anchoring remedies
         # and of the diagnosis; None before phase 1 or without one
@@ -352,6 +362,7 @@ class TDMPCAgent:
                 bc_rows=n_demo if (anchor.bc_encoder > 0 and train_encoder) else 0,
                 bc_weight=anchor.bc_encoder,
                 image_features=image_features,
+                terms=self.paths.tdmpc_terms,
             )
             self.optim.zero_grad(set_to_none=True)
             loss.backward()
@@ -368,8 +379,9 @@ class TDMPCAgent:
             if anchor.bc_weight > 0 and n_demo > 0:
                 demo = (latents[0][:n_demo], batch.action[0, :n_demo])
             pi_loss, pi_logs = policy_loss(
-                self.model, latents, self.cfg.losses.rho, demo=demo, bc_weight=anchor.bc_weight
-            )
+                self.model, latents, self.cfg.losses.rho, demo=demo, bc_weight=anchor.bc_weight,
+                terms=self.paths.policy_terms,
+            )  # fmt: skip
             self.pi_optim.zero_grad(set_to_none=True)
             pi_loss.backward()
             torch.nn.utils.clip_grad_norm_(self.model.policy.parameters(), self.cfg.grad_clip)

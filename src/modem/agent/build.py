@@ -63,6 +63,7 @@ def build_agent(
         lr=cfg.lr,
         augment=augment_images(cfg),
         precision=cfg.precision,
+        compile=cfg.compile,
         sizes=ModelSizes(
             latent_dim=d.latent_dim,
             mlp_dim=cfg.mlp_dim,
@@ -104,6 +105,10 @@ def build_agent(
         seed=cfg.seed,
         frozen=frozen if frozen is not None else load_frozen_encoder(cfg, env, model_state, log),
     )
+    if log is not None and cfg.compile:
+        log("compile: " + ", ".join(f"{name} mode={mode}" for name, mode in agent.paths.modes))
+        for note in agent.compile_notes:
+            log(note)
     if model_state is not None:
         agent.model.load_state_dict(model_state)
     if bc_state is not None:

@@ -1,11 +1,15 @@
 """TD-MPC and behaviour-cloning objectives as pure functions of (model, batch).
 
 They return the loss to back-propagate and detached scalars for logging; the trainer does the
-backward pass, gradient clipping, optimiser steps and the EMA (REFERENCE.md, Losses).
+backward pass, gradient clipping, optimiser steps and the EMA (REFERENCE.md, Losses). The
+tensors of ``tdmpc_loss`` and ``policy_loss`` come from ``tdmpc_terms`` and ``policy_terms``:
+tensors in, tensors out, randomness passed in, which ``compile=true`` compiles
+(:mod:`modem.agent.compiled`).
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import NamedTuple
 
@@ -86,6 +90,20 @@ def _encode_steps(
     )
 
 
+def policy_noise(rows: int, action_dim: int, std: float, like: torch.Tensor) -> torch.Tensor | None:
+    """Standard normal draws (rows, A) for ``WorldModel.pi(z, std, noise)`` from the global
+    generator, as ``pi`` would draw them itself (None when ``std`` is 0: no noise, no draw);
+    drawn outside the pure functions so that their compiled and eager forms get the same."""
+    if std <= 0:
+        return None
+    return torch.randn(rows, action_dim, device=like.device, dtype=like.dtype)
+
+
+def scalars(stats: dict[str, torch.Tensor]) -> dict[str, float]:
+    """0-d tensors -> Python floats, in one device-to-host copy."""
+    return dict(zip(stats, torch.stack(list(stats.values())).tolist(), strict=True))
+
+
 def tdmpc_loss(
     model: WorldModel,
     target: WorldModel,
@@ -96,6 +114,7 @@ def tdmpc_loss(
     bc_rows: int = 0,
     bc_weight: float = 0.0,
     image_features: torch.Tensor | None = None,
+    terms: Callable[..., tuple] | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor, list[torch.Tensor], dict[str, float]]:
     """The TD-MPC world-model loss.
 
@@ -109,14 +128,45 @@ def tdmpc_loss(
 
     ``image_features`` (:func:`frozen_image_features`): the frozen image encoder's features of
     o_0..o_H, used by every network here instead of running its own copy of the ResNet.
+
+    ``terms``: the function computing the tensors, :func:`tdmpc_terms` (default) or its
+    compiled form (:mod:`modem.agent.compiled`); this wrapper draws its noise and does the
+    rest (the 1/H gradient scale, the logs as floats).
     """
+    h, b, a = batch.action.shape
+    noise = policy_noise(h * b, a, w.policy_std, batch.action)
+    loss, priority, latents, stats = (terms or tdmpc_terms)(
+        model, target, batch, w, bc_model=bc_model, bc_rows=bc_rows, bc_weight=bc_weight,
+        image_features=image_features, pi_noise=noise,
+    )  # fmt: skip
+    if loss.requires_grad:
+        loss.register_hook(lambda grad: grad * (1.0 / h))
+    return loss, priority, latents, scalars(stats)
+
+
+def tdmpc_terms(
+    model: WorldModel,
+    target: WorldModel,
+    batch: Batch,
+    w: LossWeights,
+    *,
+    bc_model: WorldModel | None,
+    bc_rows: int,
+    bc_weight: float,
+    image_features: torch.Tensor | None,
+    pi_noise: torch.Tensor | None,
+) -> tuple[torch.Tensor, torch.Tensor, list[torch.Tensor], dict[str, torch.Tensor]]:
+    """The tensors of :func:`tdmpc_loss`: (loss, priorities [B], latents z_0..z_H detached,
+    its logs as 0-d tensors). Tensors in, tensors out, no hooks and no random draws
+    (``pi_noise`` [H*B, A]: the noise of pi(z') in the TD target, or None without noise), so
+    that it can be compiled (:mod:`modem.agent.compiled`)."""
     horizon = batch.horizon
     feats = image_features
     with torch.no_grad():
         next_online = _encode_steps(model, batch, slice(1, None), feats)  # z'_t = h(o_{t+1})
         next_target = _encode_steps(target, batch, slice(1, None), feats)  # h_target(o_{t+1})
         flat_next = next_online.flatten(0, 1)
-        next_pi = model.pi(flat_next, w.policy_std)
+        next_pi = model.pi(flat_next, w.policy_std, pi_noise)
         pairs = len(model.q_heads) // 2  # each pair bootstraps from its own target pair
         q_next = _pair_min(target.q_all(flat_next, next_pi))  # (pairs, N, 1)
         if bc_model is not None:
@@ -151,18 +201,16 @@ def tdmpc_loss(
     if bc_rows > 0 and bc_weight > 0:
         bc_error = F.mse_loss(model.pi(z[:bc_rows]), batch.action[0, :bc_rows])
         loss = loss + bc_weight * bc_error
-    if loss.requires_grad:
-        loss.register_hook(lambda grad: grad * (1.0 / horizon))
-    logs = {
-        "consistency_loss": float(consistency.detach().mean()),
-        "reward_loss": float(reward_loss.detach().mean()),
-        "value_loss": float(value_loss.detach().mean()),
-        "total_loss": float(total.detach().mean()),
-        "weighted_loss": float(loss.detach()),
+    stats = {
+        "consistency_loss": consistency.detach().mean(),
+        "reward_loss": reward_loss.detach().mean(),
+        "value_loss": value_loss.detach().mean(),
+        "total_loss": total.detach().mean(),
+        "weighted_loss": loss.detach(),
     }
     if bc_error is not None:
-        logs["encoder_bc_loss"] = float(bc_error.detach())
-    return loss, priority.detach().clamp(max=w.clamp), latents, logs
+        stats["encoder_bc_loss"] = bc_error.detach()
+    return loss, priority.detach().clamp(max=w.clamp), latents, stats
 
 
 def policy_loss(
@@ -173,6 +221,7 @@ def policy_loss(
     *,
     demo: tuple[torch.Tensor, torch.Tensor] | None = None,
     bc_weight: float = 0.0,
+    terms: Callable[..., tuple] | None = None,
 ) -> tuple[torch.Tensor, dict[str, float]]:
     """-sum_t rho^t min(Q1, Q2)(sg(z_t), pi(sg(z_t))) (with more pairs of Q heads: the mean over
     pairs of each pair's min), with the Q heads frozen: only the policy receives gradients.
@@ -180,29 +229,49 @@ def policy_loss(
 
     ``demo`` = (latents z_0 of the demo samples, their actions) with ``bc_weight`` > 0: TD3+BC
     (Fujimoto & Gu 2021): the Q term divided by its batch mean magnitude (no gradient through
-    the divisor), plus ``bc_weight`` times the BC error ||pi(z_demo) - a_demo||^2."""
+    the divisor), plus ``bc_weight`` times the BC error ||pi(z_demo) - a_demo||^2.
+
+    ``terms``: :func:`policy_terms` (default) or its compiled form; this wrapper freezes the
+    Q heads around it and draws its noise."""
     q_params = [p for head in model.q_heads for p in head.parameters()]
+    rows = sum(z.shape[0] for z in latents)
+    noise = policy_noise(rows, model.action_dim, std, latents[0])
     for p in q_params:
         p.requires_grad_(False)
     try:
-        z = torch.cat(latents)  # one batched pass over all steps: (T*B, Z)
-        q = _pair_min(model.q_all(z, model.pi(z, std))).mean(0)  # mean over pairs of the min
-        per_step = q.view(len(latents), -1).mean(dim=1)  # (T,)
-        weights = rho ** torch.arange(len(latents), device=z.device, dtype=z.dtype)
-        loss = -(weights * per_step).sum()
-        logs: dict[str, float] = {}
-        if demo is not None and bc_weight > 0:
-            scale = q.detach().abs().mean().clamp(min=1e-6)
-            bc_error = F.mse_loss(model.pi(demo[0]), demo[1])
-            logs = {
-                "policy_q_loss": float(loss.detach()),
-                "policy_bc_loss": float(bc_error.detach()),
-            }
-            loss = loss / scale + bc_weight * bc_error
+        loss, stats = (terms or policy_terms)(
+            model, latents, rho, std, demo=demo, bc_weight=bc_weight, noise=noise
+        )
     finally:
         for p in q_params:
             p.requires_grad_(True)
-    return loss, {"policy_loss": float(loss.detach()), **logs}
+    return loss, scalars(stats)
+
+
+def policy_terms(
+    model: WorldModel,
+    latents: list[torch.Tensor],
+    rho: float,
+    std: float,
+    *,
+    demo: tuple[torch.Tensor, torch.Tensor] | None,
+    bc_weight: float,
+    noise: torch.Tensor | None,
+) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+    """The tensors of :func:`policy_loss` (its loss and logs as 0-d tensors), with the noise of
+    pi (``noise`` [T*B, A], or None) passed in; the Q heads must be frozen by the caller."""
+    z = torch.cat(latents)  # one batched pass over all steps: (T*B, Z)
+    q = _pair_min(model.q_all(z, model.pi(z, std, noise))).mean(0)  # mean over pairs of the min
+    per_step = q.view(len(latents), -1).mean(dim=1)  # (T,)
+    weights = rho ** torch.arange(len(latents), device=z.device, dtype=z.dtype)
+    loss = -(weights * per_step).sum()
+    stats: dict[str, torch.Tensor] = {}
+    if demo is not None and bc_weight > 0:
+        scale = q.detach().abs().mean().clamp(min=1e-6)
+        bc_error = F.mse_loss(model.pi(demo[0]), demo[1])
+        stats = {"policy_q_loss": loss.detach(), "policy_bc_loss": bc_error.detach()}
+        loss = loss / scale + bc_weight * bc_error
+    return loss, {"policy_loss": loss.detach(), **stats}
 
 
 def bc_loss(

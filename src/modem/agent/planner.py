@@ -5,6 +5,7 @@ Batched over samples: only the horizon and the iterations are Python loops.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import torch
@@ -68,9 +69,65 @@ class PlannerConfig:
         return linear_schedule(self.min_std_start, self.min_std_end, self.min_std_steps, step)
 
 
+def rollout_value(
+    model: torch.nn.Module,
+    z: torch.Tensor,
+    actions: torch.Tensor,
+    end_noise: torch.Tensor | None,
+    *,
+    gamma: float,
+    policy_std: float,
+    weights: tuple[float, float, float] = (1.0, 0.0, 0.0),
+) -> torch.Tensor:
+    """The inner loop of an MPPI iteration: the latent rollout of the N states ``z`` (N, Z)
+    under ``actions`` (H, N, A) and its score, the discounted predicted rewards + gamma^H times
+    the value at the end, where pi acts with noise ``policy_std * end_noise`` (``end_noise``
+    (N, A), or None): min(Q1, Q2) for TD-MPC's weights (1, 0, 0), else ``weights`` = (min, mean,
+    std) over every head's return (MoDem-V2's ensemble). (N, 1). Tensors in, tensors out:
+    compiled with compile=true."""
+    g, discount = torch.zeros(z.shape[0], 1, device=z.device), 1.0
+    for t in range(actions.shape[0]):
+        z, reward = model.next(z, actions[t])
+        g = g + discount * reward
+        discount *= gamma
+    end_action = model.pi(z, policy_std, end_noise)
+    if weights == (1.0, 0.0, 0.0) and len(getattr(model, "q_heads", ())) <= 2:
+        q1, q2 = model.q(z, end_action)
+        return g + discount * torch.min(q1, q2)
+    returns = g + discount * model.q_all(z, end_action)  # (K, N, 1), every head
+    value = weights[0] * returns.min(0).values + weights[1] * returns.mean(0)
+    if weights[2]:
+        value = value + weights[2] * returns.std(0)
+    return value
+
+
+def policy_rollout(
+    model: torch.nn.Module,
+    z: torch.Tensor,
+    count: int,
+    horizon: int,
+    std: float,
+    noise: list[torch.Tensor] | None,
+) -> torch.Tensor:
+    """``count`` rollouts of the policy in the latent model from each of the N states ``z``
+    (N, Z), with pi's noise ``std * noise[t]`` (N * count, A) at step t (None: no noise):
+    actions (H, N, count, A). Tensors in, tensors out: compiled with compile=true."""
+    n = z.shape[0]
+    steps = []
+    zp = z.repeat_interleave(count, dim=0)
+    for t in range(horizon):
+        action_t = model.pi(zp, std, None if noise is None else noise[t])
+        steps.append(action_t.view(n, count, -1))
+        if t + 1 < horizon:
+            zp, _ = model.next(zp, action_t)
+    return torch.stack(steps)
+
+
 class MPPIPlanner:
     """``plan(z, step, first, eval_mode)`` -> action (A,). ``model`` provides ``next(z, a)``,
-    ``q(z, a)`` and ``pi(z, std)`` (a :class:`~modem.agent.world_model.WorldModel`)."""
+    ``q(z, a)`` and ``pi(z, std, noise)`` (a :class:`~modem.agent.world_model.WorldModel`).
+    ``value_fn`` / ``rollout_fn``: :func:`rollout_value` and :func:`policy_rollout`, or their
+    compiled forms (:mod:`modem.agent.compiled`)."""
 
     def __init__(
         self,
@@ -78,11 +135,16 @@ class MPPIPlanner:
         action_dim: int,
         config: PlannerConfig,
         generator: torch.Generator | None = None,
+        *,
+        value_fn: Callable[..., torch.Tensor] = rollout_value,
+        rollout_fn: Callable[..., torch.Tensor] = policy_rollout,
     ) -> None:
         self.model = model
         self.action_dim = action_dim
         self.cfg = config
         self.generator = generator
+        self.value_fn = value_fn
+        self.rollout_fn = rollout_fn
         self._prev_mean: torch.Tensor | None = None
         # ``record_stats``: after each plan, ``last_stats`` holds the last iteration's spread of
         # sample values, the share of elites (and of the chosen elite) that came from policy
@@ -95,27 +157,22 @@ class MPPIPlanner:
             return torch.randn(*shape, device=device, generator=self.generator)
         return torch.randn(*shape, device=device)
 
+    def _pi_noise(self, rows: int, std: float, device: torch.device) -> torch.Tensor | None:
+        """pi's noise draws (rows, A), from the global generator as ``pi`` would draw them."""
+        if std <= 0:
+            return None
+        return torch.randn(rows, self.action_dim, device=device)
+
     @torch.no_grad()
     def value(self, z: torch.Tensor, actions: torch.Tensor, horizon: int) -> torch.Tensor:
-        """Discounted predicted rewards + gamma^H min Q at the end: (N, 1) for z (N, Z),
-        actions (H, N, A)."""
-        g, discount = torch.zeros(z.shape[0], 1, device=z.device), 1.0
-        for t in range(horizon):
-            z, reward = self.model.next(z, actions[t])
-            g = g + discount * reward
-            discount *= self.cfg.gamma
+        """Discounted predicted rewards + gamma^H min Q at the end (:func:`rollout_value`):
+        (N, 1) for z (N, Z), actions (H, N, A)."""
         cfg = self.cfg
-        end_action = self.model.pi(z, cfg.policy_std)
-        if (cfg.value_min_w, cfg.value_mean_w, cfg.value_std_w) == (1.0, 0.0, 0.0) and len(
-            getattr(self.model, "q_heads", ())
-        ) <= 2:
-            q1, q2 = self.model.q(z, end_action)
-            return g + discount * torch.min(q1, q2)
-        returns = g + discount * self.model.q_all(z, end_action)  # (K, N, 1), every head
-        value = cfg.value_min_w * returns.min(0).values + cfg.value_mean_w * returns.mean(0)
-        if cfg.value_std_w:
-            value = value + cfg.value_std_w * returns.std(0)
-        return value
+        return self.value_fn(
+            self.model, z, actions[:horizon], self._pi_noise(z.shape[0], cfg.policy_std, z.device),
+            gamma=cfg.gamma, policy_std=cfg.policy_std,
+            weights=(cfg.value_min_w, cfg.value_mean_w, cfg.value_std_w),
+        )  # fmt: skip
 
     @torch.no_grad()
     def plan(self, z: torch.Tensor, *, step: int, first: bool, eval_mode: bool) -> torch.Tensor:
@@ -127,16 +184,10 @@ class MPPIPlanner:
         self, z: torch.Tensor, count: int, horizon: int, std: float
     ) -> torch.Tensor:
         """``count`` rollouts of the policy (plus clipped noise ``std``) in the latent model from
-        each of the N states ``z`` (N, Z): actions (H, N, count, A)."""
-        n = z.shape[0]
-        out = torch.empty(horizon, n, count, self.action_dim, device=z.device)
-        zp = z.repeat_interleave(count, dim=0)
-        for t in range(horizon):
-            action_t = self.model.pi(zp, std)
-            out[t] = action_t.view(n, count, self.action_dim)
-            if t + 1 < horizon:
-                zp, _ = self.model.next(zp, action_t)
-        return out
+        each of the N states ``z`` (N, Z): actions (H, N, count, A) (:func:`policy_rollout`)."""
+        rows = z.shape[0] * count
+        noise = None if std <= 0 else [self._pi_noise(rows, std, z.device) for _ in range(horizon)]
+        return self.rollout_fn(self.model, z, count, horizon, std, noise)
 
     @torch.no_grad()
     def plan_batch(

@@ -230,12 +230,16 @@ class WorldModel(nn.Module):
         za = torch.cat([z, a], dim=-1)
         return self.dynamics(za), self.reward(za)
 
-    def pi(self, z: torch.Tensor, std: float = 0.0) -> torch.Tensor:
-        """Deterministic policy tanh(pi(z)); with ``std`` > 0, plus clipped Gaussian noise."""
+    def pi(
+        self, z: torch.Tensor, std: float = 0.0, noise: torch.Tensor | None = None
+    ) -> torch.Tensor:
+        """Deterministic policy tanh(pi(z)); with ``std`` > 0, plus clipped Gaussian noise:
+        ``std`` times ``noise`` (standard normal draws shaped like the action, drawn here when
+        None; the compiled paths pass theirs in, :mod:`modem.agent.compiled`), clipped to 0.3."""
         mu = torch.tanh(self.policy(z))
         if std > 0:
-            noise = (torch.randn_like(mu) * std).clamp(-0.3, 0.3)
-            mu = (mu + noise).clamp(-1.0, 1.0)
+            noise = torch.randn_like(mu) if noise is None else noise
+            mu = (mu + (noise * std).clamp(-0.3, 0.3)).clamp(-1.0, 1.0)
         return mu
 
     def q(self, z: torch.Tensor, a: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

@@ -49,6 +49,7 @@ class EvalConfig:
     video: bool = False  # an mp4 of the first episode next to the checkpoint
     video_format: str | None = None  # mp4 | gif; null = the run's video_format
     plan: bool = True  # false = the policy alone, no planning (MoDem / TD-MPC runs)
+    num_envs: int | None = None  # episodes in this many environment workers; null = the run's
 
 
 @dataclass

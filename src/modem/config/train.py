@@ -162,6 +162,10 @@ class TrainConfig:
     horizon: int = 5
     lr: float = 3e-4
     precision: str = "fp32"  # fp32 | bf16 (convs + MLP hidden layers; ~2x on AMX/BF16 CPUs)
+    # torch.compile the update's losses and the planner's inner loop, with CUDA graphs on a GPU
+    # (docs/training.md); same results as eager to float rounding; on a 2-core CPU 1-2 minutes
+    # of compiling, then 5-27% less time per update, 15-40% per plan (docs/performance.md)
+    compile: bool = False
     # planner
     samples: int = 512
     elites: int = 64
@@ -171,6 +175,11 @@ class TrainConfig:
     eval_every: int = 1000  # interaction steps
     eval_episodes: int = 30
     eval_parallel: int = 10  # evaluation episodes run side by side (batched planning)
+    # worker processes stepping environments side by side, one batched planning call per
+    # step, in seeding, interaction and evaluation (its eval_parallel envs spread over them);
+    # 1 = one env in this process (the paper's loop). With N, episodes i..i+N-1 are collected
+    # with the same agent weights (docs/training.md, "Parallel environments")
+    num_envs: int = 1
     video: bool = False  # a video of the first episode of each evaluation (image runs)
     video_format: str = "mp4"  # mp4 (H.264, plays in browsers) | gif
     checkpoint_every: int = 5000  # interaction steps (rounded to episode ends)
@@ -275,6 +284,11 @@ def check(cfg: TrainConfig) -> None:
     allowed("oversample_schedule", SCHEDULES)
     allowed("device", DEVICES)
     allowed("precision", ("fp32", "bf16"))
+    if cfg.compile and cfg.algo not in ("modem", "tdmpc", "tdmpc-demos"):
+        raise ModemUserError(
+            f"compile=true compiles the TD-MPC agent's update and planner, which algo={cfg.algo} "
+            "does not run; leave compile=false (or use algo=modem, tdmpc or tdmpc-demos)"
+        )
     allowed("video_format", ("mp4", "gif"))
     if cfg.reward is not None:
         allowed("reward", ("sparse", "dense"))
@@ -285,8 +299,9 @@ def check(cfg: TrainConfig) -> None:
                 "unset (or use it with algo=tdmpc, dapg, bc, bc-frozen)"
             )
     positive = ("steps", "batch_size", "horizon", "samples", "elites", "eval_every",
-                "eval_episodes", "eval_parallel", "checkpoint_every", "mlp_dim", "enc_dim",
-                "num_channels", "frame_stack", "action_repeat", "image_size")  # fmt: skip
+                "eval_episodes", "eval_parallel", "num_envs", "checkpoint_every", "mlp_dim",
+                "enc_dim", "num_channels", "frame_stack", "action_repeat",
+                "image_size")  # fmt: skip
     for key in positive:
         if getattr(cfg, key) < 1:
             raise ModemUserError(f"{key}={getattr(cfg, key)} is not allowed; it must be >= 1")
@@ -332,6 +347,15 @@ def check(cfg: TrainConfig) -> None:
         )
     if cfg.algo == "ferm":
         check_ferm(cfg.ferm)
+    if cfg.num_envs > 1 and cfg.algo in ("dapg", "ferm"):
+        how = {"dapg": "it collects its rollouts in workers of its own: use dapg.workers=N",
+               "ferm": "FERM (SAC) steps one env between its updates"}[cfg.algo]  # fmt: skip
+        raise ModemUserError(f"num_envs={cfg.num_envs} is not supported by algo={cfg.algo}: {how}")
+    if cfg.num_envs > 1 and cfg.handover_gate:
+        raise ModemUserError(
+            f"handover_gate=true needs num_envs=1 (its evidence is per episode acted by one "
+            f"controller, recorded one env at a time); num_envs={cfg.num_envs}"
+        )
     check_anchor(cfg)
     if cfg.algo in ("modem", "tdmpc-demos", "bc", "bc-frozen", "ferm") and cfg.demos == 0:
         raise ModemUserError(
