@@ -109,13 +109,14 @@ def bench_size(
                         rng.standard_normal(T).astype(np.float32))  # fmt: skip
     frozen = frozen if images else None
     encoder = FrozenImageEncoder(ResNet(*FROZEN_ARCHS[frozen]), 2) if frozen else None
+    # compile= only when on: older commits (timed by speed_vs_commit.py) lack the key
     agents = [
         TDMPCAgent(action_dim=A, image_channels=6 if images else None, image_size=size or None,
                    state_dim=state_dim, device=device, frozen=encoder,
                    config=AgentConfig(precision=precision,
                                       **({"compile": True} if compile else {})))
         for compile in compiles
-    ]  # fmt: skip  (compile only when on: older commits, timed by speed_vs_commit, lack it)
+    ]  # fmt: skip
 
     def sample(horizon=None):
         return sample_mixed(buf, None, batch, 0.0, rng, device, horizon)[0]
