@@ -85,6 +85,7 @@ def compare(config: AgentConfig, *, images=False, frozen=False, n_demo=0, envs=1
     return agent
 
 
+@pytest.mark.slow  # ~76 s with a cold inductor cache (a fresh CI machine): -m slow
 def test_compiled_update_and_plan_equal_eager_smallest_graphs():
     agent = compare(AgentConfig(sizes=SIZES, planner=SMALLEST))
     assert dict(agent.paths.modes) == dict.fromkeys(
