@@ -139,3 +139,29 @@ class FakeCore(SimCore):
 @pytest.fixture
 def fake_core_cls():
     return FakeCore
+
+
+@pytest.fixture(scope="session")
+def point_state_demos(tmp_path_factory) -> str:
+    """Two state-only demos of ModemTestPointReach from a go-to-the-origin controller, as an
+    .hdf5 path (collected once per test session)."""
+    from modem.demos.format import save_demos
+    from modem.demos.sources import collect_with_policy
+
+    def to_origin(env):
+        return -np.clip(env.core.state(), -2, 2) / 2
+
+    demos = collect_with_policy(
+        "gym:ModemTestPointReach-v0", to_origin, source="scripted", n=2, image_size=None
+    )
+    return str(save_demos(demos, tmp_path_factory.mktemp("demos") / "point.hdf5"))
+
+
+@pytest.fixture
+def keep_torch_threads():
+    """For runs with threads=1 (torch.set_num_threads): later tests get their count back."""
+    import torch
+
+    threads = torch.get_num_threads()
+    yield
+    torch.set_num_threads(threads)

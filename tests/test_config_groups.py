@@ -8,9 +8,7 @@ import csv
 from dataclasses import asdict, replace
 from pathlib import Path
 
-import numpy as np
 import pytest
-import torch
 import yaml
 
 from modem.cli import main
@@ -44,10 +42,8 @@ DAPG_RUN = dict(
 
 
 @pytest.fixture(autouse=True)
-def keep_torch_threads():
-    threads = torch.get_num_threads()
-    yield
-    torch.set_num_threads(threads)
+def _threads(keep_torch_threads):
+    """The runs here use threads=1 (conftest.keep_torch_threads restores the count)."""
 
 
 def old_layout(values: dict) -> dict:
@@ -107,15 +103,8 @@ class Killed(BaseException):
 
 
 @pytest.fixture(scope="module")
-def point_demos(tmp_path_factory) -> str:
-    from modem.demos.format import save_demos
-    from modem.demos.sources import collect_with_policy
-
-    def to_origin(env):
-        return -np.clip(env.core.state(), -2, 2) / 2
-
-    demos = collect_with_policy(TASK, to_origin, source="scripted", n=2, image_size=None)
-    return str(save_demos(demos, tmp_path_factory.mktemp("demos") / "point.hdf5"))
+def point_demos(point_state_demos) -> str:
+    return point_state_demos  # conftest: two state-only PointReach demos
 
 
 def rewrite_as_old(run: Path) -> None:
