@@ -311,3 +311,16 @@ def test_slots_spread_over_workers_answer_in_slot_order():
         np.testing.assert_array_equal(out[4][0]["state"], local.step(np.ones(2))[0]["state"])
     finally:
         pool.close()
+
+
+def test_workers_split_the_software_renderer_threads(monkeypatch):
+    """Each of N workers gets cores // N llvmpipe threads (at least 1), unless you set them."""
+    from modem.envs.workers import worker_environ
+
+    monkeypatch.delenv("LP_NUM_THREADS", raising=False)
+    monkeypatch.setattr(os, "cpu_count", lambda: 16)
+    assert worker_environ(1) == {"LP_NUM_THREADS": "16"}
+    assert worker_environ(4) == {"LP_NUM_THREADS": "4"}
+    assert worker_environ(32) == {"LP_NUM_THREADS": "1"}
+    monkeypatch.setenv("LP_NUM_THREADS", "3")
+    assert worker_environ(4) == {}

@@ -97,11 +97,14 @@ def _worker_main(
     gym_spec: bytes | None,
     parent_pid: int,
     deathsig: bool,
+    environ: Mapping[str, str] | None = None,
 ) -> None:
     """Build one env per slot, then answer lists of ``(slot, "reset", seed)`` /
     ``(slot, "step", action)`` commands with the list of their results, until ``close`` or
-    the end of the pipe. Answers are ``("ok", results)`` or ``("error", (type name, text))``."""
+    the end of the pipe. Answers are ``("ok", results)`` or ``("error", (type name, text))``.
+    ``environ``: variables set before anything renders (:func:`worker_environ`)."""
     _die_with_parent(parent_pid, deathsig)
+    os.environ.update(environ or {})
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's to handle
     try:
         _register_gym_spec(gym_spec)
@@ -178,6 +181,17 @@ def _exit_reason(proc) -> str:
     return f"exit code {code}"
 
 
+def worker_environ(processes: int) -> dict[str, str]:
+    """What a worker sets before it renders: the software renderer's threads (Mesa llvmpipe,
+    behind headless EGL and OSMesa on a machine without a GPU, ``LP_NUM_THREADS``; it starts
+    one per core by default) split between the workers, so that N workers rendering side by
+    side do not each claim every core. Unchanged when you set ``LP_NUM_THREADS`` yourself; a
+    GPU's EGL ignores it."""
+    if "LP_NUM_THREADS" in os.environ:
+        return {}
+    return {"LP_NUM_THREADS": str(max(1, (os.cpu_count() or 1) // processes))}
+
+
 class EnvWorkers:
     """``envs`` environments ``make_env(**env_kwargs)`` (default one per worker) in
     ``processes`` spawned worker processes; slot k lives in worker k mod ``processes``."""
@@ -240,7 +254,7 @@ class EnvWorkers:
         proc = self._ctx.Process(
             target=_worker_main,
             args=(child_conn, self.env_kwargs, slots, self._gym_spec, os.getpid(),
-                  self._deathsig),
+                  self._deathsig, worker_environ(len(self._procs))),
             name=f"modem-env-{w}",
             daemon=self._daemon,
         )  # fmt: skip
