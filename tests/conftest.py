@@ -89,6 +89,21 @@ class DivergingPointReach(PointReach):
 gym.register("ModemTestDivergingReach-v0", entry_point=DivergingPointReach, max_episode_steps=40)
 
 
+class TerminatingPointReach(PointReach):
+    """PointReach that ends the episode (``terminated=True``) when the point is within 1 of
+    the origin, with the reward -distance."""
+
+    def step(self, action):
+        obs, _, _, truncated, info = super().step(action)
+        dist = float(np.linalg.norm(self.pos))
+        return obs, -dist, dist < 1.0, truncated, info
+
+
+gym.register(
+    "ModemTestTerminatingReach-v0", entry_point=TerminatingPointReach, max_episode_steps=40
+)
+
+
 class FakeCore(SimCore):
     """A core whose success, reward and instability are scripted per simulator step.
 

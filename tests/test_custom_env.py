@@ -48,6 +48,41 @@ def test_success_from_info_is_sticky():
     assert successes[-1] and not successes[0]
 
 
+def test_a_terminated_episode_is_absorbing_until_its_full_length():
+    """terminated=True from a user env: the simulator is not stepped again, and the steps left
+    give the terminal observation (the last frame repeated), reward 0, terminated=True, until
+    the truncation at episode_length; success and the simulator step count stay as they were."""
+    env = make_env("gym:ModemTestTerminatingReach-v0", obs="rgb+state", image_size=16,
+                   action_repeat=1, episode_length=40)  # fmt: skip
+    obs, _ = env.reset(seed=3)
+    inner = env.core._env.unwrapped
+    steps = []
+    for _ in range(40):
+        direction = -np.clip(obs["state"], -2, 2) / 2
+        obs, reward, terminated, truncated, info = env.step(direction.astype(np.float32))
+        steps.append((obs, reward, terminated, truncated, info))
+        if truncated:
+            break
+    assert len(steps) == 40 and steps[-1][3]
+    end = next(i for i, s in enumerate(steps) if s[2])  # the real termination
+    assert 0 < end < 39 and not steps[end][4]["absorbing"] and steps[end][1] < 0
+    terminal, frame = steps[end][0], steps[end][0]["rgb"][-3:]
+    last_action = inner.last_action.copy()
+    for obs, reward, terminated, truncated, info in steps[end + 1 :]:
+        assert terminated and info["absorbing"] and reward == 0.0
+        assert info["env_steps"] == end + 1 and info["success"] == steps[end][4]["success"]
+        np.testing.assert_array_equal(obs["state"], terminal["state"])
+        np.testing.assert_array_equal(obs["rgb"][-3:], frame)
+    np.testing.assert_array_equal(steps[-1][0]["rgb"], np.concatenate([frame] * 2))
+    np.testing.assert_array_equal(inner.last_action, last_action)  # never stepped again
+    assert not any(s[3] for s in steps[:-1])
+    with pytest.raises(RuntimeError, match="reset"):
+        env.step(np.zeros(2, np.float32))
+    obs, _ = env.reset(seed=4)  # a new episode simulates again
+    _, reward, terminated, *_ = env.step(np.zeros(2, np.float32))
+    assert not terminated and reward < 0
+
+
 def test_sparse_reward_option():
     env = make_env(TASK, obs="state", reward="sparse")
     env.reset()

@@ -324,3 +324,24 @@ def test_workers_split_the_software_renderer_threads(monkeypatch):
     assert worker_environ(32) == {"LP_NUM_THREADS": "1"}
     monkeypatch.setenv("LP_NUM_THREADS", "3")
     assert worker_environ(4) == {}
+
+
+@pytest.mark.parametrize("num_envs", [1, 2])
+def test_a_user_env_that_terminates_trains_in_full_length_episodes(tmp_path, num_envs):
+    """An env that ends its episodes early (terminated=True) trains, in one process and in
+    workers: its episodes are stored at full length (the absorbing terminal state)."""
+    cfg = TrainConfig(**{**TDMPC, "task": "gym:ModemTestTerminatingReach-v0", "steps": 80,
+                         "eval_every": 80, "checkpoint_every": 80},
+                      num_envs=num_envs, run_dir=str(tmp_path / "r"))  # fmt: skip
+    run = train(cfg, log=lambda _: None)
+    replay = load_checkpoint(run / "checkpoint.pt")["replay"]
+    assert int(replay["num_episodes"]) == 4  # 80 steps of 20-step episodes
+    states = replay["states"].numpy().reshape(4, 21, -1)
+    rewards = replay["rewards"].numpy().reshape(4, 20)  # -distance; 0 only when absorbing
+    absorbing = [r == 0 for r in rewards]
+    assert any(a[-1] for a in absorbing), "no episode reached the origin and terminated"
+    for s, a in zip(states, absorbing, strict=True):
+        if a.any():  # from the termination on: zeros, and the terminal state repeated
+            first = int(np.argmax(a))
+            assert a[first:].all() and (s[first + 1 :] == s[first]).all()
+    assert steps_and_phases(run / "eval.csv")[-1] == (80, "interact")

@@ -99,11 +99,11 @@ def rollout(
     success = False
     while True:
         action = np.asarray(policy(env), dtype=np.float32)
-        obs, reward, terminated, truncated, info = env.step(action)
+        obs, reward, _, truncated, info = env.step(action)
         if recorder:
             recorder.add(action, obs, reward, info)
         success = info["success"]
-        if terminated or truncated:
+        if truncated:  # a terminated user env is absorbing until then: full-length episodes
             break
     return (recorder.finish(seed=seed) if recorder else None), bool(success)
 

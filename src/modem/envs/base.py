@@ -151,9 +151,15 @@ class ModemEnv(gym.Env):
     step: sparse tasks give ``success_now - 1`` (0 when solved, -1 otherwise, as the reference
     code); dense tasks give the sum of the suite's rewards over the repeated simulator steps.
     ``info["success"]`` is true once the task succeeded at any interaction step of the episode;
-    ``info["success_now"]`` is the instantaneous signal. Episodes never terminate early (except a
-    user env that says so); they are truncated after ``episode_length`` interaction steps, or
-    early with ``info["unstable"] = True`` when the simulator diverges.
+    ``info["success_now"]`` is the instantaneous signal. Episodes last ``episode_length``
+    interaction steps (``truncated`` then), or end early with ``info["unstable"] = True`` when
+    the simulator diverges. The suites never terminate; a user env (``gym:``) that returns
+    ``terminated=True`` enters the absorbing terminal state for the steps left: the simulator is
+    not stepped again, every later step returns the terminal observation (frames: the last one
+    repeated), reward 0 (a terminal state's value, whatever ``reward``) and ``terminated=True``,
+    until the truncation. So every episode has the same length, as the replay needs; a step
+    after termination still counts as an interaction step (``info["absorbing"]`` is True on
+    those).
     """
 
     metadata: ClassVar[dict[str, Any]] = {"render_modes": ["rgb_array"]}
@@ -179,6 +185,7 @@ class ModemEnv(gym.Env):
         self._t = 0
         self._success = False
         self._done = True
+        self._terminated = False  # a user env ended the episode: absorbing until truncation
         self._next_seed: int | None = spec.seed
 
     # -- gymnasium API ----------------------------------------------------------------------
@@ -194,13 +201,17 @@ class ModemEnv(gym.Env):
         self._t = 0
         self._success = False
         self._done = False
+        self._terminated = False
+        self._env_steps = 0
         if self.task_spec.has_rgb:
             frame = self._frame()
             self._frames.clear()
             for _ in range(self.task_spec.frame_stack):
                 self._frames.append(frame)
-        info = {"success": False, "success_now": False, "env_steps": 0, "unstable": False}
-        return self._observation(), info
+        info = {"success": False, "success_now": False, "env_steps": 0, "unstable": False,
+                "absorbing": False}  # fmt: skip
+        self._last_obs = self._observation()
+        return self._last_obs, info
 
     def step(
         self, action: np.ndarray
@@ -216,6 +227,8 @@ class ModemEnv(gym.Env):
         if not np.all(np.isfinite(action)):
             raise ModemUserError(f"action contains NaN or inf: {action}")
         action = np.clip(action, -1.0, 1.0)
+        if self._terminated:  # the absorbing terminal state: nothing is simulated
+            return self._absorbing_step()
 
         dense_reward = 0.0
         sub = SubStep(reward=0.0, success=False)
@@ -236,18 +249,40 @@ class ModemEnv(gym.Env):
             reward = float(success_now) - 1.0
         else:
             reward = float(dense_reward)
-        terminated = bool(sub.terminated)
+        terminated = bool(sub.terminated) and not unstable
         truncated = unstable or self._t >= self.task_spec.episode_length
-        self._done = terminated or truncated
+        self._done = truncated
+        self._terminated = terminated
+        self._env_steps = self._t * self.task_spec.action_repeat
         if self.task_spec.has_rgb and not unstable:
             self._frames.append(self._frame())
         info = {
             "success": self._success,
             "success_now": success_now,
-            "env_steps": self._t * self.task_spec.action_repeat,
+            "env_steps": self._env_steps,
             "unstable": unstable,
+            "absorbing": False,
         }
-        return self._observation(), reward, terminated, truncated, info
+        self._last_obs = self._observation()
+        return self._last_obs, reward, terminated, truncated, info
+
+    def _absorbing_step(self) -> tuple[dict[str, np.ndarray], float, bool, bool, dict[str, Any]]:
+        """One step in the absorbing terminal state (see the class docstring)."""
+        self._t += 1
+        truncated = self._t >= self.task_spec.episode_length
+        self._done = truncated
+        if self.task_spec.has_rgb:
+            self._frames.append(self._frames[-1])
+            self._last_obs = {**self._last_obs, "rgb": np.concatenate(self._frames, axis=0)}
+        obs = {k: v.copy() for k, v in self._last_obs.items()}
+        info = {
+            "success": self._success,
+            "success_now": False,
+            "env_steps": self._env_steps,  # the simulator's steps: none since termination
+            "unstable": False,
+            "absorbing": True,
+        }
+        return obs, 0.0, True, truncated, info
 
     def render(self) -> np.ndarray:
         """The current frame as uint8 (H, W, 3)."""

@@ -15,7 +15,8 @@ The contract (docs/environments.md):
 - Reward: the env's own reward, summed over repeated steps (``reward=sparse`` in make_env's
   ``reward`` argument gives success - 1 instead).
 - Episode length: ``episode_length`` if given, else ``spec.max_episode_steps // action_repeat``.
-  ``terminated=True`` from the env ends the episode early; its own truncation is ignored.
+  Its own truncation is ignored; ``terminated=True`` ends the simulation, and the episode
+  stays in the absorbing terminal state until its length (:class:`~modem.envs.base.ModemEnv`).
 """
 
 from __future__ import annotations
