@@ -68,7 +68,7 @@ def test_a_terminated_episode_is_absorbing_until_its_full_length():
     assert 0 < end < 39 and not steps[end][4]["absorbing"] and steps[end][1] < 0
     terminal, frame = steps[end][0], steps[end][0]["rgb"][-3:]
     last_action = inner.last_action.copy()
-    for obs, reward, terminated, truncated, info in steps[end + 1 :]:
+    for obs, reward, terminated, _truncated, info in steps[end + 1 :]:
         assert terminated and info["absorbing"] and reward == 0.0
         assert info["env_steps"] == end + 1 and info["success"] == steps[end][4]["success"]
         np.testing.assert_array_equal(obs["state"], terminal["state"])
