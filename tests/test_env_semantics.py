@@ -41,8 +41,13 @@ def test_spaces_and_dtypes(fake_core_cls, obs):
         assert "rgb" not in o and o["state"].shape == (5,)  # full state
     assert env.action_space.dtype == np.float32
     assert np.all(env.action_space.low == -1) and np.all(env.action_space.high == 1)
-    assert info == {"success": False, "success_now": False, "env_steps": 0, "unstable": False,
-                    "absorbing": False}
+    assert info == {
+        "success": False,
+        "success_now": False,
+        "env_steps": 0,
+        "unstable": False,
+        "absorbing": False,
+    }
 
 
 def test_episode_length_counts_interaction_steps_and_never_terminates(fake_core_cls):
