@@ -38,6 +38,11 @@ SPEED_ARGS = ["--baseline", "HEAD", "--sizes", "0", "--rounds", "1", "--repeats"
         ("speed_vs_commit.py", SPEED_ARGS, "| state | update |"),
         ("phase3_drift_probe.py", [*TINY_TRAIN, "updates=10"], "| encoder frozen, policy trains |"),
         ("num_envs.py", NUM_ENVS_ARGS, "| seeding | 40 |"),
+        (
+            "reset_share.py",
+            ["mw-reach", "--size", "16", "--resets", "1", "--steps", "2"],
+            "| mw-reach |",
+        ),
     ],
 )
 def test_benchmark_runs_at_tiny_size(script, args, table, tmp_path):
@@ -51,6 +56,7 @@ def test_benchmark_runs_at_tiny_size(script, args, table, tmp_path):
         "speed_vs_commit.py": [],
         "phase3_drift_probe.py": [],
         "num_envs.py": [],
+        "reset_share.py": [],
     }[script]
     env = {**os.environ, "MODEM_CACHE": str(tmp_path / "cache")}
     if script == "num_envs.py":
@@ -59,7 +65,7 @@ def test_benchmark_runs_at_tiny_size(script, args, table, tmp_path):
                           env=env, capture_output=True, text=True, timeout=300)  # fmt: skip
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert table in proc.stdout
-    if script in ("speed_vs_commit.py", "phase3_drift_probe.py"):  # print their table only
+    if script in ("speed_vs_commit.py", "phase3_drift_probe.py", "reset_share.py"):  # a table
         return
     if script in ("train_loop.py", "num_envs.py"):
         out = tmp_path / "runs" / "benchmarks" / script.replace(".py", ".json")
