@@ -23,6 +23,7 @@ NUM_ENVS_ARGS = ["task=gym:conftest:ModemTestPointReach-v0", "obs=rgb+state", "i
                  "num_channels=4", "algo=tdmpc", "demos=0", "steps=80", "seed_steps=40",
                  "pretrain_updates=5", "samples=16", "elites=4", "iterations=1", "mlp_dim=32",
                  "enc_dim=16", "latent_dim=8"]  # fmt: skip
+RESET_ARGS = ["mw-reach", "--size", "16", "--resets", "1", "--steps", "2"]
 SPEED_ARGS = ["--baseline", "HEAD", "--sizes", "0", "--rounds", "1", "--repeats", "1",
               "--batch", "16"]  # fmt: skip
 
@@ -38,11 +39,8 @@ SPEED_ARGS = ["--baseline", "HEAD", "--sizes", "0", "--rounds", "1", "--repeats"
         ("speed_vs_commit.py", SPEED_ARGS, "| state | update |"),
         ("phase3_drift_probe.py", [*TINY_TRAIN, "updates=10"], "| encoder frozen, policy trains |"),
         ("num_envs.py", NUM_ENVS_ARGS, "| seeding | 40 |"),
-        (
-            "reset_share.py",
-            ["mw-reach", "--size", "16", "--resets", "1", "--steps", "2"],
-            "| mw-reach |",
-        ),
+        ("reset_share.py", RESET_ARGS, "| mw-reach |"),
+        ("plan_profile.py", ["--sizes", "0", "--repeats", "1", "--threads", "1"], "| state |"),
     ],
 )
 def test_benchmark_runs_at_tiny_size(script, args, table, tmp_path):
@@ -57,6 +55,7 @@ def test_benchmark_runs_at_tiny_size(script, args, table, tmp_path):
         "phase3_drift_probe.py": [],
         "num_envs.py": [],
         "reset_share.py": [],
+        "plan_profile.py": [],
     }[script]
     env = {**os.environ, "MODEM_CACHE": str(tmp_path / "cache")}
     if script == "num_envs.py":
@@ -65,7 +64,12 @@ def test_benchmark_runs_at_tiny_size(script, args, table, tmp_path):
                           env=env, capture_output=True, text=True, timeout=300)  # fmt: skip
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert table in proc.stdout
-    if script in ("speed_vs_commit.py", "phase3_drift_probe.py", "reset_share.py"):  # a table
+    if script in (
+        "speed_vs_commit.py",
+        "phase3_drift_probe.py",
+        "reset_share.py",
+        "plan_profile.py",
+    ):  # they print a table only
         return
     if script in ("train_loop.py", "num_envs.py"):
         out = tmp_path / "runs" / "benchmarks" / script.replace(".py", ".json")
