@@ -134,6 +134,7 @@ def test_cli_config_errors_exit_2(capsys):
 def test_quick_preset_keeps_explicit_overrides():
     cfg = apply_preset(TrainConfig(preset="quick", steps=123), {"steps", "preset"})
     assert cfg.steps == 123 and cfg.obs == "state" and cfg.samples == 128
+    assert cfg.task == "mw-coffee-push" and cfg.remedies == "anchored"  # the README main job
 
 
 def test_existing_run_dir_is_not_overwritten(tmp_path):

@@ -198,16 +198,16 @@ class TrainConfig:
 
 
 # The reduced-compute preset: state input, smaller planner and networks, short seeding, so a
-# 2-core CPU finishes a run in minutes; its task (unless you name one) is Meta-World drawer-close,
-# where 5 scripted demos give a BC policy of about 50% success that MoDem lifts to ~100% within
-# a few thousand steps (docs/training.md). It uses remedies=anchored (for algo=modem), which
-# keeps the BC policy's level at this budget where the paper's MoDem falls to 0 on the harder
-# tasks (docs/results.md section 5); remedies=none gives the paper's algorithm. Every other
-# value stays the paper's.
+# 2-core CPU finishes a run in minutes; its task (unless you name one) is Meta-World coffee-push,
+# where 5 scripted demos give a BC policy of about 35% success that the anchored MoDem lifts
+# to 0.75 in 6000 steps (3 seeds) while the paper's MoDem falls to 0 (docs/training.md). It
+# uses remedies=anchored (for algo=modem), which keeps the BC policy's level at this budget
+# (docs/results.md section 5); remedies=none gives the paper's algorithm. Every other value
+# stays the paper's.
 PRESETS: dict[str, dict[str, Any]] = {
     "paper": {},
     "quick": dict(
-        task="mw-drawer-close", obs="state", steps=6000, seed_steps=1000, pretrain_updates=500,
+        task="mw-coffee-push", obs="state", steps=6000, seed_steps=1000, pretrain_updates=500,
         samples=128, elites=16, iterations=2, batch_size=128, mlp_dim=256, enc_dim=128,
         eval_every=1000, eval_episodes=20, demo_fraction_steps=5000, horizon_warmup=2000,
         checkpoint_every=1000, remedies="anchored",
