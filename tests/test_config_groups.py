@@ -26,6 +26,7 @@ from modem.entry import resume_run, train
 from modem.errors import ModemUserError
 from modem.report import write_report
 from modem.runner import Runner
+from tiny import Killed
 
 TASK = "gym:ModemTestPointReach-v0"  # registered by conftest
 MODEM_RUN = dict(
@@ -96,10 +97,6 @@ def test_group_settings_on_the_command_line():
         resolve(["algo=dapg", "obs=state", "dapg.gamma=1.5"])
     with pytest.raises(ModemUserError, match=r"unknown setting 'ferm\.nope'"):
         resolve(["algo=ferm", "ferm.nope=1"])
-
-
-class Killed(BaseException):
-    pass
 
 
 @pytest.fixture(scope="module")

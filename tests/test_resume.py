@@ -17,6 +17,7 @@ import pytest
 from modem.config.train import TrainConfig
 from modem.entry import resume_run, train
 from modem.runner import Runner
+from tiny import Killed
 
 TASK = "gym:ModemTestPointReach-v0"  # registered by conftest: 20 interaction steps an episode
 # eval every 40 steps, checkpoint every 80: some evaluations are not followed by a checkpoint
@@ -27,10 +28,6 @@ RUN = dict(
     eval_parallel=1, checkpoint_every=80, tensorboard=False, horizon_warmup=40,
     demo_fraction_steps=100, threads=1,
 )  # fmt: skip
-
-
-class Killed(BaseException):
-    """Stands in for SIGKILL: not an Exception, so no handler in the code under test runs."""
 
 
 @pytest.fixture(scope="module")

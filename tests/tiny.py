@@ -8,3 +8,8 @@ TINY_RUN = dict(
     latent_dim=8, eval_every=100, eval_episodes=1, checkpoint_every=100, tensorboard=False,
     horizon_warmup=100, demo_fraction_steps=200, threads=1,
 )  # fmt: skip
+
+
+class Killed(BaseException):
+    """Stands in for SIGKILL in the resume tests: not an Exception, so no handler in the code
+    under test runs."""

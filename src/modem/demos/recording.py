@@ -86,6 +86,12 @@ class EpisodeRecorder:
         )
 
 
+def recording_env(task: str, image_size: int | None, **env_kwargs: Any) -> ModemEnv:
+    """The env demos are recorded in: frames + state at ``image_size``, or state only (None)."""
+    obs_mode = "rgb+state" if image_size else "state"
+    return make_env(task, obs=obs_mode, image_size=image_size or 224, **env_kwargs)
+
+
 def rollout(
     env: ModemEnv, policy: Policy, seed: int, record: bool
 ) -> tuple[DemoEpisode | None, bool]:
@@ -222,8 +228,7 @@ def replay_recorded(
             f"{task}: {len(chosen)} of {len(recorded)} {source} episodes succeed on replay; "
             f"{n} were asked for."
         )
-    obs_mode = "rgb+state" if image_size else "state"
-    env = make_env(task, obs=obs_mode, image_size=image_size or 224, **env_kwargs)
+    env = recording_env(task, image_size, **env_kwargs)
     episodes = []
     for i in chosen[:n]:
         episodes.append(replay(recorded[i], env))

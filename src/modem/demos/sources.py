@@ -25,6 +25,7 @@ from modem.demos.recording import (
     ProgressFn,
     RecordedEpisode,
     demo_set_from_env,
+    recording_env,
     replay_recorded,
     rollout,
 )
@@ -108,8 +109,7 @@ def collect_with_policy(
             f"{task}: the {source} source succeeded in {len(chosen)} of {tried} episodes; "
             f"{n} successful ones were asked for. Raise max_attempts or lower n."
         )
-    obs_mode = "rgb+state" if image_size else "state"
-    env = make_env(task, obs=obs_mode, image_size=image_size or 224, **env_kwargs)
+    env = recording_env(task, image_size, **env_kwargs)
     episodes = []
     for s in chosen:
         episode, ok = rollout(env, policy, s, record=True)
