@@ -13,13 +13,15 @@ policy's after phase 1, and the planner's after phase 2: ``eval_episodes`` episo
 per num_envs and the ratios 2 : 1, the CPU time per interaction step of all the run's
 processes (this one and its workers: what the steps cost whatever else runs on the machine),
 and writes runs/benchmarks/num_envs.json. Worker start-up (once per run) is not in the
-timings.
+timings. Then the peak resident memory of this process and of each worker (a simulator, a
+renderer and the env's observation buffers; workers import neither torch nor the agent).
 """
 
 from __future__ import annotations
 
 import json
 import os
+import resource
 import sys
 import tempfile
 import time
@@ -42,6 +44,14 @@ def cpu_seconds(pids: list[int]) -> float:
         fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
         total += (int(fields[11]) + int(fields[12])) / tick
     return total
+
+
+def peak_rss_mb(pid: int) -> float:
+    """Peak resident memory (VmHWM) of a process, MB (Linux /proc)."""
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("VmHWM:"):
+            return int(line.split()[1]) / 1024
+    return float("nan")
 
 
 def measure(overrides: list[str], num_envs: int) -> dict[str, float]:
@@ -101,12 +111,18 @@ def measure(overrides: list[str], num_envs: int) -> dict[str, float]:
                 seconds["phase 3"] -= seconds.pop("phase 3 evaluations", 0.0)
                 cpu["phase 3"] -= cpu.pop("phase 3 evaluations", 0.0)
                 steps["phase 3"] = trainer.progress.step - before
+            if trainer.workers is not None:  # each worker: a simulator and a renderer
+                worker_rss = [peak_rss_mb(pid) for pid in trainer.workers.pids]
+                extra = {"worker peak RSS MB": max(worker_rss)}
+            else:
+                extra = {}
         finally:
             trainer.close()
     return (
         {f"{k} s": v for k, v in seconds.items()}
         | {f"{k} cpu": v for k, v in cpu.items()}
         | {f"{k} steps": v for k, v in steps.items()}
+        | extra
     )
 
 
@@ -132,6 +148,11 @@ def main() -> None:
                        "cpu_ms_per_step": cpu}  # fmt: skip
         print(f"| {part} | {n_steps} | {rate[1]:.1f} | {rate[2]:.1f} | {rate[2] / rate[1]:.2f} "
               f"| {cpu[1]:.0f} | {cpu[2]:.0f} |")  # fmt: skip
+    this_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    print(
+        f"peak RSS: this process {this_mb:.0f} MB (both runs); each environment worker "
+        f"{results[2]['worker peak RSS MB']:.0f} MB at most (num_envs=2)"
+    )
     out = Path("runs/benchmarks/num_envs.json")
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps({"settings": overrides, "cores": cores, "load_average": load,
