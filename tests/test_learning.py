@@ -16,7 +16,9 @@ pytestmark = pytest.mark.usefixtures("demo_cache")  # conftest: demo cache per s
 
 
 def test_modem_rises_above_its_bc_policy_on_drawer_close(tmp_path):
-    overrides = dict(steps=3000, tensorboard=False, run_dir=str(tmp_path / "run"), remedies="none")
+    # evaluations after phases 1 and 2 and at the end only (eval_every=3000), to save time
+    overrides = dict(steps=3000, eval_every=3000, tensorboard=False, run_dir=str(tmp_path / "run"),
+                     remedies="none")  # fmt: skip
     cfg = TrainConfig(preset="quick", task="mw-drawer-close", **overrides)
     run = train(cfg, frozenset({"preset", "task", *overrides}))
     with (run / "eval.csv").open() as f:
