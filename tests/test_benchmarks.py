@@ -40,7 +40,7 @@ SPEED_ARGS = ["--baseline", "HEAD", "--sizes", "0", "--rounds", "1", "--repeats"
         ("phase3_drift_probe.py", [*TINY_TRAIN, "updates=10"], "| encoder frozen, policy trains |"),
         ("num_envs.py", NUM_ENVS_ARGS, "| seeding | 40 |"),
         ("reset_share.py", RESET_ARGS, "| mw-reach |"),
-        ("plan_profile.py", ["--sizes", "0", "--repeats", "1", "--threads", "1"], "| state |"),
+        ("profile_agent.py", ["--sizes", "0", "--repeats", "1", "--threads", "1"], "| state |"),
     ],
 )
 def test_benchmark_runs_at_tiny_size(script, args, table, tmp_path):
@@ -55,7 +55,7 @@ def test_benchmark_runs_at_tiny_size(script, args, table, tmp_path):
         "phase3_drift_probe.py": [],
         "num_envs.py": [],
         "reset_share.py": [],
-        "plan_profile.py": [],
+        "profile_agent.py": [],
     }[script]
     env = {**os.environ, "MODEM_CACHE": str(tmp_path / "cache")}
     if script == "num_envs.py":
@@ -68,7 +68,7 @@ def test_benchmark_runs_at_tiny_size(script, args, table, tmp_path):
         "speed_vs_commit.py",
         "phase3_drift_probe.py",
         "reset_share.py",
-        "plan_profile.py",
+        "profile_agent.py",
     ):  # they print a table only
         return
     if script in ("train_loop.py", "num_envs.py"):

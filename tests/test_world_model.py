@@ -83,3 +83,23 @@ def test_bf16_model_stays_close_to_fp32():
     for x32, x16 in outputs:  # output layers run in float32: values keep float32 dtype
         assert x16.dtype == torch.float32
         assert (x32 - x16).norm() / x32.norm() < 0.02
+
+
+def test_in_place_relu_encoder_gives_the_values_and_gradients_of_an_out_of_place_one():
+    """The conv stack's ReLUs act in place (a speed choice): exactly the same numbers."""
+    torch.manual_seed(0)
+    model = WorldModel(action_dim=4, image_channels=6, image_size=64, state_dim=8)
+    plain = WorldModel(action_dim=4, image_channels=6, image_size=64, state_dim=8)
+    plain.load_state_dict(model.state_dict())
+    relus = [i for i, m in enumerate(plain.encoder.image) if isinstance(m, torch.nn.ReLU)]
+    assert relus and all(model.encoder.image[i].inplace for i in relus)
+    for i in relus:
+        plain.encoder.image[i] = torch.nn.ReLU()
+    rgb = torch.randint(0, 256, (8, 6, 64, 64), dtype=torch.uint8)
+    state = torch.randn(8, 8)
+    z, z_plain = model.encode(rgb, state), plain.encode(rgb, state)
+    assert torch.equal(z, z_plain)
+    z.square().sum().backward()
+    z_plain.square().sum().backward()
+    for p, q in zip(model.encoder.parameters(), plain.encoder.parameters(), strict=True):
+        assert torch.equal(p.grad, q.grad)

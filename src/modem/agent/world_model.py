@@ -120,7 +120,10 @@ class Encoder(nn.Module):
             layers: list[nn.Module] = []
             channels = image_channels
             for kernel, stride in conv_layout(image_size):
-                layers += [nn.Conv2d(channels, sizes.num_channels, kernel, stride), nn.ReLU()]
+                # in place: the same values, without a new activation tensor per layer (the
+                # convolution's backward needs its input, not its output)
+                layers += [nn.Conv2d(channels, sizes.num_channels, kernel, stride),
+                           nn.ReLU(inplace=True)]  # fmt: skip
                 channels = sizes.num_channels
             out = conv_output_size(image_size)
             layers += [nn.Flatten(), nn.Linear(sizes.num_channels * out * out, z)]

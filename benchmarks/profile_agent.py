@@ -1,18 +1,23 @@
-"""Where one planning call spends its time, and whether it is compute- or overhead-bound.
+"""Where one planning call or one update spends its time: compute- or overhead-bound?
 
-    python benchmarks/plan_profile.py                  # state and 224 px, paper sizes, fp32
-    python benchmarks/plan_profile.py --sizes 0 --threads 1
+    python benchmarks/profile_agent.py                  # planning, state and 224 px, fp32
+    python benchmarks/profile_agent.py --sizes 0 --threads 1
+    python benchmarks/profile_agent.py --part update --sizes 224 --batch 256
 
-For each input size: one planning call per action at the paper's planner (512 samples + 5%
-policy rollouts, 64 elites, horizon 5, 4 iterations: Meta-World's; the paper's networks) under
-``torch.profiler`` with FLOP counting: its wall time, the time and FLOPs of the matrix
+``--part plan`` (default), for each input size: one planning call per action at the paper's
+planner (512 samples + 5% policy rollouts, 64 elites, horizon 5, 4 iterations: Meta-World's;
+the paper's networks) under ``torch.profiler`` with FLOP counting: its wall time, the time and
+FLOPs of the matrix
 products (``aten::addmm`` / ``mm`` / ``linear``'s kernels, the bias copy inside addmm included)
 and of the convolutions, the ELU activations' time, the number of operator calls, and the
 products' achieved GFLOP/s beside this machine's throughput for a product of the same shape
 (512 x 512 @ 512 x 512, fp32, the same threads). A call whose products run near the machine's
 product throughput is compute-bound: fewer launches or fused MLPs cannot make it much faster;
 only fewer FLOPs (fewer samples, a shorter horizon, smaller networks), a cheaper activation or
-lower precision can. Timing is the median of ``--repeats`` profiled calls after a warm-up.
+lower precision can. ``--part update``: one world-model + policy update on a batch of
+``--batch`` sub-trajectories (H=5) from a buffer of random episodes, the same table (backward
+kernels counted with their forward kind). Timing is the median of ``--repeats`` profiled calls
+after a warm-up.
 """
 
 from __future__ import annotations
@@ -26,11 +31,21 @@ import torch
 from torch.profiler import ProfilerActivity, profile
 
 from modem.agent.agent import AgentConfig, TDMPCAgent
+from modem.agent.buffer import BufferSpec, EpisodeBuffer, sample_mixed
 from modem.agent.planner import PlannerConfig
 
 A = 4  # Meta-World's action size
 MATMUL = ("aten::addmm", "aten::mm", "aten::bmm", "aten::matmul", "aten::linear")
-CONV = ("aten::convolution", "aten::conv2d", "aten::_convolution", "aten::mkldnn_convolution")
+CONV = (
+    "aten::convolution",
+    "aten::conv2d",
+    "aten::_convolution",
+    "aten::mkldnn_convolution",
+    "aten::convolution_backward",
+    "aten::mkldnn_convolution_backward",
+)
+ELU = ("aten::elu", "aten::elu_backward")
+T = 100  # steps per episode of the random buffer (--part update)
 
 
 def product_throughput(threads: int, repeats: int = 20) -> float:
@@ -45,21 +60,36 @@ def product_throughput(threads: int, repeats: int = 20) -> float:
     return 2 * 512**3 / statistics.median(times) / 1e9
 
 
-def profile_plan(size: int, repeats: int) -> dict[str, float]:
+def work(part: str, size: int, batch: int):
+    """The call to profile: one planning call, or one update on a fresh batch."""
     images = size > 0
     state_dim = 8 if images else 39
     agent = TDMPCAgent(action_dim=A, image_channels=6 if images else None,
                        image_size=size or None, state_dim=state_dim, device=torch.device("cpu"),
                        config=AgentConfig())  # fmt: skip
+    if part == "update":
+        rng = np.random.default_rng(0)
+        spec = BufferSpec(capacity=10 * T, episode_length=T, action_dim=A, state_dim=state_dim,
+                          image_size=size or None, horizon=5)  # fmt: skip
+        buf = EpisodeBuffer(spec)
+        for _ in range(10):
+            frames = None
+            if images:
+                frames = rng.integers(0, 256, (T + 1, 3, size, size), dtype=np.uint8)
+            buf.add_episode(frames, rng.standard_normal((T + 1, state_dim), dtype=np.float32),
+                            rng.uniform(-1, 1, (T, A)).astype(np.float32),
+                            rng.standard_normal(T).astype(np.float32))  # fmt: skip
+        cpu = torch.device("cpu")
+        return lambda: agent.update(sample_mixed(buf, None, batch, 0.0, rng, cpu)[0])
     obs = {"state": np.zeros(state_dim, np.float32)}
     if images:
         obs["rgb"] = np.zeros((6, size, size), np.uint8)
-
     agent.planner.cfg = PlannerConfig(iterations=4)  # Meta-World's (the default is 6)
+    return lambda: agent.act(obs, step=30_000, first=False, eval_mode=False)
 
-    def plan():
-        agent.act(obs, step=30_000, first=False, eval_mode=False)
 
+def profile_part(part: str, size: int, batch: int, repeats: int) -> dict[str, float]:
+    plan = work(part, size, batch)
     plan()  # warm-up
     rows = []
     for _ in range(repeats):
@@ -79,7 +109,7 @@ def profile_plan(size: int, repeats: int) -> dict[str, float]:
             elif e.name in CONV:
                 conv_us += e.self_cpu_time_total
                 conv_flops += e.flops or 0
-            elif e.name == "aten::elu":
+            elif e.name in ELU:
                 elu_us += e.self_cpu_time_total
         rows.append((wall, mm_us / 1e6, conv_us / 1e6, elu_us / 1e6, mm_flops, conv_flops, calls))
     wall, mm_s, conv_s, elu_s, mm_flops, conv_flops, calls = (
@@ -92,20 +122,23 @@ def profile_plan(size: int, repeats: int) -> dict[str, float]:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--part", choices=("plan", "update"), default="plan")
     parser.add_argument("--sizes", type=int, nargs="+", default=[0, 224])
+    parser.add_argument("--batch", type=int, default=256, help="--part update: batch size")
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--threads", type=int, default=torch.get_num_threads())
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     peak = product_throughput(args.threads)
     print(f"{args.threads} threads; a 512 x 512 @ 512 x 512 fp32 product: {peak:.0f} GFLOP/s")
+    print(f"--part {args.part}" + (f", batch {args.batch}" if args.part == "update" else ""))
     print(
-        "| input | plan ms | products ms (GFLOP) | products GFLOP/s | share of the product "
-        "throughput | ELU ms | convolutions ms (GFLOP) | other ms | operator calls |"
+        f"| input | {args.part} ms | products ms (GFLOP) | products GFLOP/s | share of the "
+        "product throughput | ELU ms | convolutions ms (GFLOP) | other ms | operator calls |"
     )
     print("|---|---|---|---|---|---|---|---|---|")
     for size in args.sizes:
-        r = profile_plan(size, args.repeats)
+        r = profile_part(args.part, size, args.batch, args.repeats)
         other = r["wall_ms"] - r["mm_ms"] - r["conv_ms"] - r["elu_ms"]
         print(f"| {f'{size} px' if size else 'state'} | {r['wall_ms']:.0f} "
               f"| {r['mm_ms']:.0f} ({r['mm_gflop']:.2f}) | {r['mm_gflops']:.0f} "
