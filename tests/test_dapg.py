@@ -5,7 +5,6 @@ checkpoint / resume, ``modem eval``."""
 
 from __future__ import annotations
 
-import csv
 from pathlib import Path
 
 import numpy as np
@@ -31,17 +30,13 @@ from modem.entry import evaluate_checkpoint, resume_run, train
 from modem.errors import ModemUserError
 from modem.runlog import load_checkpoint
 from modem.runner import make_train_env
+from tiny import rows
 
 TASK = "gym:ModemTestPointReach-v0"  # registered by conftest; 20 interaction steps an episode
 TINY = dict(
     task=TASK, algo="dapg", obs="state", demos=0, steps=400, eval_every=200, eval_episodes=2,
     checkpoint_every=100, tensorboard=False, threads=1,
 ) | {"dapg.trajectories": 5, "dapg.workers": 1}  # fmt: skip
-
-
-def rows(path: Path) -> list[dict[str, str]]:
-    with path.open() as f:
-        return list(csv.DictReader(f))
 
 
 def tiny_policy(seed: int = 0) -> GaussianMLP:

@@ -4,7 +4,6 @@ checkpoint round trip, resume after a crash equal to an uninterrupted run, ``mod
 
 from __future__ import annotations
 
-import csv
 import math
 from pathlib import Path
 
@@ -30,6 +29,7 @@ from modem.cli import main
 from modem.config.train import TrainConfig, check, from_dict
 from modem.entry import evaluate_checkpoint, resume_run, train
 from modem.errors import ModemUserError
+from tiny import rows
 
 TASK = "gym:ModemTestPointReach-v0"  # registered by conftest: 20 steps, dense reward -distance
 TINY = dict(
@@ -38,11 +38,6 @@ TINY = dict(
     tensorboard=False, threads=1,
 ) | {"ferm.pretrain_updates": 5, "ferm.batch_size": 8, "ferm.hidden": 16,
      "ferm.feature_dim": 8}  # fmt: skip
-
-
-def rows(path: Path) -> list[dict[str, str]]:
-    with path.open() as f:
-        return list(csv.DictReader(f))
 
 
 @pytest.fixture(scope="module")

@@ -7,7 +7,6 @@ dropped and logged; a SIGKILLed run leaves no worker behind and resumes; bad val
 
 from __future__ import annotations
 
-import csv
 import os
 import signal
 import subprocess
@@ -26,6 +25,7 @@ from modem.envs.workers import EnvWorkers
 from modem.errors import ModemUserError
 from modem.runlog import load_checkpoint
 from modem.runner import EVAL_SEED_BASE, Runner, start_workers, train_env_kwargs
+from tiny import rows, train_until_evaluated
 
 TASK = "gym:ModemTestPointReach-v0"  # conftest: 20 interaction steps an episode, numpy-rendered
 RUN = dict(
@@ -46,11 +46,6 @@ def _threads(keep_torch_threads):
 @pytest.fixture(scope="module")
 def point_demos(point_state_demos) -> str:
     return point_state_demos  # conftest: two state-only PointReach demos
-
-
-def rows(path: Path) -> list[dict[str, str]]:
-    with path.open() as f:
-        return list(csv.DictReader(f))
 
 
 def steps_and_phases(path: Path) -> list[tuple[int, str]]:
@@ -237,15 +232,7 @@ def test_a_sigkilled_run_leaves_no_workers_and_resumes(tmp_path):
     args = [f"{k}={v}" for k, v in settings.items()]
     tests = str(Path(__file__).parent)  # gym:conftest:<id> imports conftest, as a user's module
     env = {**os.environ, "PYTHONPATH": os.pathsep.join([tests, os.environ.get("PYTHONPATH", "")])}
-    cmd = [sys.executable, "-m", "modem.cli", "train", *args, f"run_dir={run}"]
-    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
-    deadline = time.time() + 120
-    while time.time() < deadline and proc.poll() is None:
-        evals = run / "eval.csv"
-        if evals.exists() and any(int(r["step"]) >= 40 for r in rows(evals)):
-            break
-        time.sleep(0.1)
-    assert proc.poll() is None, proc.stderr.read().decode()[-2000:]
+    proc = train_until_evaluated(run, args, env, step=40, timeout=120)
     workers = children(proc.pid)  # the two env workers and multiprocessing's resource tracker
     assert len(workers) >= 2 and all(alive(p) for p in workers)
     proc.send_signal(signal.SIGKILL)

@@ -6,7 +6,6 @@ encoder=frozen:<path>)."""
 from __future__ import annotations
 
 import copy
-import csv
 import os
 import pickle
 from pathlib import Path
@@ -31,6 +30,7 @@ from modem.agent.world_model import ModelSizes
 from modem.config.train import TrainConfig, augment_images, check, derive
 from modem.entry import evaluate_checkpoint, resume_run, train
 from modem.errors import ModemUserError
+from tiny import rows
 
 TINY_ARCH = (False, (1, 1, 1, 1), 8)  # basic blocks, one per stage, width 8: 64-dim features
 
@@ -328,11 +328,6 @@ def test_an_update_runs_the_resnet_once(ibrl):
     finally:
         for hook in hooks:
             hook.remove()
-
-
-def rows(path: Path) -> list[dict[str, str]]:
-    with path.open() as f:
-        return list(csv.DictReader(f))
 
 
 FROZEN_TINY = dict(

@@ -3,14 +3,11 @@ non-finite losses, evaluation of a checkpoint, and resume after SIGKILL."""
 
 from __future__ import annotations
 
-import csv
 import os
 import signal
 import subprocess
 import sys
-import time
 from dataclasses import replace
-from pathlib import Path
 
 import pytest
 import torch
@@ -20,6 +17,7 @@ from modem.config.train import TrainConfig, apply_preset, check, phases
 from modem.entry import evaluate_checkpoint, train
 from modem.errors import ModemUserError
 from modem.trainer import Trainer
+from tiny import rows, train_until_evaluated
 
 TINY = dict(
     task="mw-reach", obs="state", steps=300, seed_steps=100, pretrain_updates=10, demos=2,
@@ -30,11 +28,6 @@ TINY = dict(
 
 
 pytestmark = pytest.mark.usefixtures("demo_cache")  # conftest: demo cache per session
-
-
-def rows(path: Path) -> list[dict[str, str]]:
-    with path.open() as f:
-        return list(csv.DictReader(f))
 
 
 @pytest.mark.parametrize("algo", ["modem", "tdmpc", "tdmpc-demos", "bc"])
@@ -168,15 +161,7 @@ def test_resume_after_sigkill(tmp_path, demo_cache):
     run = tmp_path / "run"
     args = [f"{k}={v}" for k, v in {**TINY, "steps": 800, "checkpoint_every": 100}.items()]
     env = {**os.environ, "MODEM_CACHE": str(demo_cache)}
-    cmd = [sys.executable, "-m", "modem.cli", "train", *args, f"run_dir={run}"]
-    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
-    deadline = time.time() + 240
-    while time.time() < deadline and proc.poll() is None:
-        evals = run / "eval.csv"
-        if evals.exists() and any(int(r["step"]) >= 300 for r in rows(evals)):
-            break
-        time.sleep(0.2)
-    assert proc.poll() is None, proc.stderr.read().decode()[-2000:]
+    proc = train_until_evaluated(run, args, env, step=300, timeout=240)
     proc.send_signal(signal.SIGKILL)
     proc.wait()
     out = subprocess.run(

@@ -1,6 +1,15 @@
 """A tiny MoDem run (state input, 300 steps, one thread) for the tests that need a real run
 directory; tests/test_trainer.py keeps its own (it predates this and runs at the default
-thread count)."""
+thread count). And what several test files use: reading a run's CSV logs, a stand-in for
+SIGKILL, and a `modem train` subprocess to kill."""
+
+from __future__ import annotations
+
+import csv
+import subprocess
+import sys
+import time
+from pathlib import Path
 
 TINY_RUN = dict(
     task="mw-reach", obs="state", steps=300, seed_steps=100, pretrain_updates=10, demos=2,
@@ -13,3 +22,26 @@ TINY_RUN = dict(
 class Killed(BaseException):
     """Stands in for SIGKILL in the resume tests: not an Exception, so no handler in the code
     under test runs."""
+
+
+def rows(path: Path) -> list[dict[str, str]]:
+    """The rows of a run's CSV log (train.csv, eval.csv)."""
+    with path.open() as f:
+        return list(csv.DictReader(f))
+
+
+def train_until_evaluated(
+    run: Path, settings: list[str], env: dict[str, str], step: int, timeout: float
+) -> subprocess.Popen:
+    """``modem train <settings> run_dir=<run>`` in a subprocess, returned (still running, so
+    the caller can kill it) once its eval.csv holds an evaluation at ``step`` or later."""
+    cmd = [sys.executable, "-m", "modem.cli", "train", *settings, f"run_dir={run}"]
+    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    deadline = time.time() + timeout
+    while time.time() < deadline and proc.poll() is None:
+        evals = run / "eval.csv"
+        if evals.exists() and any(int(r["step"]) >= step for r in rows(evals)):
+            break
+        time.sleep(0.1)
+    assert proc.poll() is None, proc.stderr.read().decode()[-2000:]
+    return proc
