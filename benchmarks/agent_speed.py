@@ -84,6 +84,22 @@ def unshared_update(agent: TDMPCAgent, batch) -> None:
         agent.update(batch)
 
 
+def random_buffer(size: int, state_dim: int, episodes: int, rng) -> EpisodeBuffer:
+    """A prioritised buffer of ``episodes`` random T-step episodes (frames at ``size`` px, or
+    none for 0), shaped like Meta-World's."""
+    spec = BufferSpec(capacity=episodes * T, episode_length=T, action_dim=A, state_dim=state_dim,
+                      image_size=size or None, horizon=5)  # fmt: skip
+    buf = EpisodeBuffer(spec)
+    for _ in range(episodes):
+        frames = None
+        if size:
+            frames = rng.integers(0, 256, (T + 1, 3, size, size), dtype=np.uint8)
+        buf.add_episode(frames, rng.standard_normal((T + 1, state_dim), dtype=np.float32),
+                        rng.uniform(-1, 1, (T, A)).astype(np.float32),
+                        rng.standard_normal(T).astype(np.float32))  # fmt: skip
+    return buf
+
+
 def bench_size(
     size: int,
     batch: int,
@@ -97,16 +113,7 @@ def bench_size(
     rng = np.random.default_rng(0)
     images = size > 0
     state_dim = 8 if images else 39
-    spec = BufferSpec(capacity=20 * T, episode_length=T, action_dim=A, state_dim=state_dim,
-                      image_size=size or None, horizon=5)  # fmt: skip
-    buf = EpisodeBuffer(spec)
-    for _ in range(20):
-        frames = None
-        if images:
-            frames = rng.integers(0, 256, (T + 1, 3, size, size), dtype=np.uint8)
-        buf.add_episode(frames, rng.standard_normal((T + 1, state_dim), dtype=np.float32),
-                        rng.uniform(-1, 1, (T, A)).astype(np.float32),
-                        rng.standard_normal(T).astype(np.float32))  # fmt: skip
+    buf = random_buffer(size, state_dim, 20, rng)
     frozen = frozen if images else None
     encoder = FrozenImageEncoder(ResNet(*FROZEN_ARCHS[frozen]), 2) if frozen else None
     # compile= only when on: older commits (timed by speed_vs_commit.py) lack the key

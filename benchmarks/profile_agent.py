@@ -30,11 +30,11 @@ import numpy as np
 import torch
 from torch.profiler import ProfilerActivity, profile
 
+from agent_speed import A, random_buffer
 from modem.agent.agent import AgentConfig, TDMPCAgent
-from modem.agent.buffer import BufferSpec, EpisodeBuffer, sample_mixed
+from modem.agent.buffer import sample_mixed
 from modem.agent.planner import PlannerConfig
 
-A = 4  # Meta-World's action size
 MATMUL = ("aten::addmm", "aten::mm", "aten::bmm", "aten::matmul", "aten::linear")
 CONV = (
     "aten::convolution",
@@ -45,7 +45,6 @@ CONV = (
     "aten::mkldnn_convolution_backward",
 )
 ELU = ("aten::elu", "aten::elu_backward")
-T = 100  # steps per episode of the random buffer (--part update)
 
 
 def product_throughput(threads: int, repeats: int = 20) -> float:
@@ -69,16 +68,7 @@ def work(part: str, size: int, batch: int):
                        config=AgentConfig())  # fmt: skip
     if part == "update":
         rng = np.random.default_rng(0)
-        spec = BufferSpec(capacity=10 * T, episode_length=T, action_dim=A, state_dim=state_dim,
-                          image_size=size or None, horizon=5)  # fmt: skip
-        buf = EpisodeBuffer(spec)
-        for _ in range(10):
-            frames = None
-            if images:
-                frames = rng.integers(0, 256, (T + 1, 3, size, size), dtype=np.uint8)
-            buf.add_episode(frames, rng.standard_normal((T + 1, state_dim), dtype=np.float32),
-                            rng.uniform(-1, 1, (T, A)).astype(np.float32),
-                            rng.standard_normal(T).astype(np.float32))  # fmt: skip
+        buf = random_buffer(size, state_dim, 10, rng)
         cpu = torch.device("cpu")
         return lambda: agent.update(sample_mixed(buf, None, batch, 0.0, rng, cpu)[0])
     obs = {"state": np.zeros(state_dim, np.float32)}
