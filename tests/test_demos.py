@@ -83,6 +83,16 @@ def test_round_trip(tmp_path):
         assert f["data/demo_0/obs/rgb"].compression == "gzip"
 
 
+def test_a_save_leaves_another_writers_temporary_file_alone(tmp_path):
+    """Two runs collecting one demo cache at once (a sweep, jobs=2): each writes its own
+    temporary file, so neither truncates the other's half-written one."""
+    other = tmp_path / "d.hdf5.1.tmp"  # pid 1's write in progress
+    other.write_bytes(b"half written")
+    path = save_demos(synthetic_set(), tmp_path / "d.hdf5")
+    assert other.read_bytes() == b"half written"
+    assert load_demos(path).task == "mw-assembly"
+
+
 def test_resize_on_load(tmp_path):
     path = save_demos(synthetic_set(size=32), tmp_path / "d.hdf5")
     back = load_demos(path, image_size=16)

@@ -13,6 +13,7 @@ from omegaconf import OmegaConf
 from modem.cli import main
 from modem.errors import ModemUserError
 from modem.report import (
+    archive_runs,
     bootstrap_ci,
     find_runs,
     iqm,
@@ -142,3 +143,42 @@ def test_a_remedies_bundle_is_named_once_in_labels(tmp_path):
     assert labels["paper"] == "modem remedies=none"
     assert labels["anch"] == "modem remedies=anchored"
     assert labels["anch10"] == "modem bc_weight=2.5 remedies=anchored"
+
+
+def test_archive_copies_finished_runs_results_only_and_keeps_the_layout(tmp_path, capsys):
+    from modem.runlog import mark_complete, read_complete
+
+    sweep = tmp_path / "runs" / "sw"
+    done = make_run(sweep, "seed=1", [(1000, 0.5)], bc=0.4)
+    (done / "train.csv").write_text("step,phase\n0,bc\n")
+    (done / "checkpoint.pt").write_bytes(b"weights")
+    mark_complete(done, 1000, {"success": 0.5})
+    unfinished = make_run(sweep, "seed=2", [(1000, 0.2)], bc=0.4, seed=2)
+    archived, left_out = archive_runs([sweep], tmp_path / "archive")
+    target = tmp_path / "archive" / "sw" / "seed=1"
+    assert archived == [target] and left_out == [unfinished.resolve()]
+    names = sorted(p.name for p in target.iterdir())
+    assert names == ["complete.json", "config.yaml", "eval.csv", "train.csv"]  # no checkpoint
+    assert read_complete(target) == {"complete": True, "step": 1000, "last_eval": {"success": 0.5}}
+    # the archive reports like the original
+    assert "| mw-drawer-close | modem | 1000 | success | 1 | 0.5" in write_report(
+        [str(tmp_path / "archive")], tmp_path / "out", [1000]
+    )
+    assert main(["report", str(sweep), f"out={tmp_path / 'o'}", f"archive={tmp_path / 'a2'}"]) == 0
+    out = capsys.readouterr().out
+    assert "archive: 1 finished runs' results" in out and "not archived (unfinished)" in out
+    (target / "complete.json").write_text("not json")  # a damaged record is not "finished"
+    assert read_complete(target) is None
+
+
+def test_train_refuses_to_overwrite_a_finished_run_without_its_checkpoint(tmp_path):
+    from modem.config.train import TrainConfig
+    from modem.entry import train
+    from modem.runlog import mark_complete
+
+    run = make_run(tmp_path, "done", [(1000, 0.5)])
+    mark_complete(run, 1000, {})
+    cfg = TrainConfig(task="mw-reach", obs="state", run_dir=str(run))
+    with pytest.raises(ModemUserError, match="holds a finished run"):
+        train(cfg, frozenset({"task", "obs", "run_dir"}))
+    assert (run / "eval.csv").is_file()

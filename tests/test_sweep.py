@@ -74,9 +74,25 @@ def test_a_local_sweep_runs_in_parallel_and_continues(tmp_path):
         assert cfg.threads == max(1, CORES // 2)  # cores split over 2 jobs
         assert cfg.run_dir == str(root / name)
         assert (root / name / "eval.csv").is_file() and (root / name / "checkpoint.pt").is_file()
+        assert (root / name / "complete.json").is_file()
     again = sweep_cli(args, tmp_path)  # the same sweep again: everything is already done
     assert again.returncode == 0, again.stderr[-3000:]
     assert (again.stdout + again.stderr).count("already complete") == 2
+    # archived (results only, no checkpoints), then copied back onto a machine without the
+    # sweep: the sweep skips its finished runs instead of training them again
+    archive = tmp_path / "archive"
+    report = subprocess.run(
+        [sys.executable, "-m", "modem.cli", "report", str(root), f"out={tmp_path / 'report'}",
+         f"archive={archive}"], capture_output=True, text=True, cwd=tmp_path)  # fmt: skip
+    assert report.returncode == 0, report.stderr[-3000:]
+    assert "archive: 2 finished runs" in report.stdout
+    assert not list(archive.rglob("checkpoint.pt"))
+    shutil.rmtree(root)
+    shutil.copytree(archive / "s", root)
+    restored = sweep_cli(args, tmp_path)
+    assert restored.returncode == 0, restored.stderr[-3000:]
+    assert (restored.stdout + restored.stderr).count("no checkpoint); skipped") == 2
+    assert not list(root.rglob("checkpoint.pt"))  # nothing was trained again
 
 
 def tiny(*changes: str) -> list[str]:

@@ -32,8 +32,9 @@ commands:
   sweep k=a,b [k=v ..] [jobs=N] [name=NAME] [launcher=local|sequential|submitit-local|slurm]
                            one train run per combination (Hydra multirun) in runs/sweeps/NAME;
                            the same command again continues the sweep
-  report RUN_DIR... [out=runs/report] [steps=[10000,50000,100000]]
-                           tables (per task, per suite IQM, 95% bootstrap CIs) and curves
+  report RUN_DIR... [out=runs/report] [steps=[10000,50000,100000]] [archive=DIR]
+                           tables (per task, per suite IQM, 95% bootstrap CIs) and curves;
+                           archive=DIR: also copy finished runs' logs (no checkpoints) there
   envs                     list tasks by suite (* = a task of the paper)
   envs show TASK [k=v ..]  save a frame and print the observation/action spec
                            keys: obs image_size frame_stack action_repeat seed camera
@@ -231,7 +232,7 @@ def cmd_sweep(args: list[str]) -> int:
 
 def cmd_report(args: list[str]) -> int:
     from modem.config import compose
-    from modem.report import write_report
+    from modem.report import archive_runs, write_report
 
     # a path may hold "=" (sweep run dirs are named key=value,...): existing paths are paths
     paths = [a for a in args if "=" not in a or Path(a).exists()]
@@ -241,6 +242,11 @@ def cmd_report(args: list[str]) -> int:
     out = Path(cfg.out)
     print(write_report(paths, out, list(cfg.steps) if cfg.steps else None))
     print(f"report: {out / 'report.md'}")
+    if cfg.archive:
+        archived, unfinished = archive_runs(paths, Path(cfg.archive))
+        print(f"archive: {len(archived)} finished runs' results into {cfg.archive}")
+        for run_dir in unfinished:
+            print(f"  not archived (unfinished): {run_dir}")
     return 0
 
 

@@ -40,7 +40,7 @@ def make_runner(cfg: TrainConfig, run_dir: Path, log=_write, *, resume: bool = F
 def train(cfg: TrainConfig, user_keys: frozenset[str] = frozenset(), log=_write) -> Path:
     """Run (or, with ``cfg.resume``, continue) a training run; returns its run directory."""
     from modem.config.train import apply_preset, check
-    from modem.runlog import default_run_dir
+    from modem.runlog import COMPLETE_FILE, default_run_dir, read_complete
 
     if cfg.resume:
         return resume_run(Path(cfg.resume), log=log)
@@ -51,6 +51,11 @@ def train(cfg: TrainConfig, user_keys: frozenset[str] = frozenset(), log=_write)
         raise ModemUserError(
             f"{run_dir} already holds a run; continue it with resume={run_dir} "
             "or choose another run_dir"
+        )
+    if read_complete(run_dir) is not None:
+        raise ModemUserError(
+            f"{run_dir} holds a finished run (its {COMPLETE_FILE}; the checkpoint was removed "
+            "or never copied): its logs are kept; choose another run_dir"
         )
     stale = [p for p in (run_dir / "train.csv", run_dir / "eval.csv") if p.exists()]
     if stale:  # an attempt killed before its first checkpoint: it starts again from nothing

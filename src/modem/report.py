@@ -322,6 +322,29 @@ def markdown(rows: list[dict], columns: list[str]) -> str:
     return "\n".join(lines)
 
 
+def archive_runs(paths: list[str | Path], dest: Path) -> tuple[list[Path], list[Path]]:
+    """Copy every finished run's result files (modem.runlog.RESULT_FILES, no checkpoint) found
+    at or under ``paths`` into ``dest``, each given folder as ``dest/<its name>/...`` with the
+    layout below it kept, so that ``modem report dest/...`` gives the same tables and copying a
+    sweep's folder back under runs/sweeps lets the sweep skip its finished runs. Returns the
+    archived destinations and the unfinished runs left out."""
+    from modem.runlog import archive_run, read_complete
+
+    archived, unfinished = [], []
+    for given in map(Path, paths):
+        root = given.resolve()
+        runs = sorted({c.parent for c in root.rglob("config.yaml")} | (
+            {root} if (root / "config.yaml").is_file() else set()))  # fmt: skip
+        for run_dir in runs:
+            if read_complete(run_dir) is None:
+                unfinished.append(run_dir)
+                continue
+            target = dest / root.name / run_dir.relative_to(root)
+            archive_run(run_dir, target)
+            archived.append(target)
+    return archived, unfinished
+
+
 def write_report(paths: list[str], out: Path, steps: list[int] | None = None) -> str:
     """Tables (markdown + CSV) and curves for the runs under ``paths``; returns the markdown."""
     runs = find_runs(paths)

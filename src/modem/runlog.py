@@ -8,12 +8,19 @@
     <run_dir>/tb/              TensorBoard events (when tensorboard is installed and on)
     <run_dir>/checkpoint.pt    the latest checkpoint (torch.save, loaded with weights_only=True)
     <run_dir>/replay_frames.npy  replay frames on disk (image runs), flushed at checkpoints
+    <run_dir>/complete.json    written when the run is finished: its last step and evaluation
+
+A finished run's results are its text files (``RESULT_FILES``): ``archive_run`` copies them
+out, e.g. into a repository, and a run directory holding them and no checkpoint still counts
+as finished (``modem train`` refuses to overwrite it; a sweep skips it).
 """
 
 from __future__ import annotations
 
 import csv
+import json
 import os
+import shutil
 import time
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -155,3 +162,42 @@ def read_config(run_dir: Path) -> TrainConfig:
     if not path.is_file():
         raise ModemUserError(f"{run_dir} is not a run directory (no config.yaml)")
     return from_dict(OmegaConf.to_container(OmegaConf.load(path), resolve=True))
+
+
+COMPLETE_FILE = "complete.json"
+# what a finished run's results are: enough for `modem report`, without the checkpoint
+RESULT_FILES = ("config.yaml", "eval.csv", "train.csv", COMPLETE_FILE)
+
+
+def mark_complete(run_dir: Path, step: int, last_eval: dict[str, Any]) -> None:
+    """Record that the run in ``run_dir`` is finished (written last, atomically)."""
+    record = {"complete": True, "step": int(step), "last_eval": last_eval}
+    tmp = run_dir / (COMPLETE_FILE + ".tmp")
+    tmp.write_text(json.dumps(record, indent=1, default=str) + "\n")
+    tmp.replace(run_dir / COMPLETE_FILE)
+
+
+def read_complete(run_dir: Path) -> dict[str, Any] | None:
+    """The completion record of a finished run, or None (unfinished, or not a run)."""
+    path = run_dir / COMPLETE_FILE
+    if not path.is_file():
+        return None
+    try:
+        record = json.loads(path.read_text())
+    except (OSError, ValueError):
+        return None
+    return record if isinstance(record, dict) and record.get("complete") is True else None
+
+
+def archive_run(run_dir: Path, dest: Path) -> list[Path]:
+    """Copy a finished run's result files (``RESULT_FILES``) into ``dest``; returns them.
+    Raises ModemUserError for a run that is not finished (its results would be partial)."""
+    if read_complete(run_dir) is None:
+        raise ModemUserError(f"{run_dir} is not a finished run (no {COMPLETE_FILE})")
+    dest.mkdir(parents=True, exist_ok=True)
+    copied = []
+    for name in RESULT_FILES:
+        if (run_dir / name).is_file():
+            shutil.copy2(run_dir / name, dest / name)
+            copied.append(dest / name)
+    return copied

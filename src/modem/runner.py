@@ -25,7 +25,7 @@ from modem.config.train import TrainConfig, env_reward, to_dict
 from modem.envs import ModemEnv, make_env
 from modem.envs.workers import EnvGroup, EnvWorkers, LocalEnvs
 from modem.errors import ModemUserError
-from modem.runlog import RunLog, save_checkpoint
+from modem.runlog import RunLog, mark_complete, save_checkpoint
 
 EVAL_SEED_BASE = 10**9
 EVAL_ATTEMPTS = 3  # tries of a group of evaluation episodes whose environment workers fail
@@ -377,6 +377,7 @@ class Runner(ABC):
         if not self.last_eval:  # resumed right after its last evaluation: read it back
             rows = self.runlog.eval.rows()
             self.last_eval = {k: _number(v) for k, v in rows[-1].items()} if rows else {}
+        mark_complete(self.run_dir, self.progress.step, self.last_eval)
         return self.last_eval
 
     def discard_unsaved_logs(self, drop_train=None) -> None:

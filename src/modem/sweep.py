@@ -116,6 +116,7 @@ def _job(cfg) -> None:
 
     from modem.config.train import from_dict
     from modem.entry import train
+    from modem.runlog import read_complete
 
     hydra_cfg = HydraConfig.get()
     run_dir = Path(hydra_cfg.runtime.output_dir)
@@ -126,6 +127,9 @@ def _job(cfg) -> None:
     values["run_dir"] = str(run_dir)
     if (run_dir / "checkpoint.pt").exists():
         values["resume"] = str(run_dir)
+    elif read_complete(run_dir) is not None:  # e.g. restored from an archive (report archive=)
+        print(f"{run_dir} is finished (its results, no checkpoint); skipped", flush=True)
+        return
     if values.get("threads") is None:
         values["threads"] = _default_threads(hydra_cfg.launcher.get("cpus_per_task"))
         user_keys.add("threads")

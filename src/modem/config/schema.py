@@ -102,6 +102,10 @@ class ReportConfig:
     paths: list[str] = field(default_factory=list)  # run directories or folders holding them
     out: str = "runs/report"  # folder for report.md, tasks.csv, suites.csv and curves/
     steps: list[int] | None = None  # interaction steps for the tables; null = 5 evenly spaced
+    # also copy each finished run's results (config.yaml, eval.csv, train.csv, complete.json;
+    # no checkpoint) into this folder, as <folder>/<name of each path given>/...: small enough
+    # to commit, reported the same, and a sweep copied back skips its finished runs
+    archive: str | None = None
 
 
 def schemas() -> dict[str, type]:

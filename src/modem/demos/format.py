@@ -25,6 +25,7 @@ robot-learning tools already parse (``data/demo_<i>/obs/<key>``, ``actions``, ``
 from __future__ import annotations
 
 import json
+import os
 import re
 import time
 from pathlib import Path
@@ -51,7 +52,9 @@ def save_demos(demos: DemoSet, path: str | Path) -> Path:
         raise ModemUserError("refusing to save an empty demo set")
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
+    # one temporary name per process: two runs that collect the same cache at once (a sweep
+    # with jobs=2) must not write into one file; the later rename wins, both are complete
+    tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")
     with h5py.File(tmp, "w") as f:
         f.attrs.update(
             format=FORMAT,
