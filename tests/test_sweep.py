@@ -75,9 +75,11 @@ def test_a_local_sweep_runs_in_parallel_and_continues(tmp_path):
         assert cfg.run_dir == str(root / name)
         assert (root / name / "eval.csv").is_file() and (root / name / "checkpoint.pt").is_file()
         assert (root / name / "complete.json").is_file()
+    (root / "algo=tdmpc" / "complete.json").unlink()  # as a run finished by an older version
     again = sweep_cli(args, tmp_path)  # the same sweep again: everything is already done
     assert again.returncode == 0, again.stderr[-3000:]
     assert (again.stdout + again.stderr).count("already complete") == 2
+    assert (root / "algo=tdmpc" / "complete.json").is_file()  # recorded by its resume
     # archived (results only, no checkpoints), then copied back onto a machine without the
     # sweep: the sweep skips its finished runs instead of training them again
     archive = tmp_path / "archive"

@@ -74,6 +74,8 @@ def train(cfg: TrainConfig, user_keys: frozenset[str] = frozenset(), log=_write)
 def resume_run(run_dir: Path, log=_write) -> Path:
     """Continue a run from its last checkpoint (any kill, SIGKILL included). What was logged
     after that checkpoint is dropped and redone, so the logs end as an uninterrupted run's."""
+    from modem.runlog import mark_complete, read_complete
+
     cfg = read_config(run_dir)
     state = load_checkpoint(run_dir / "checkpoint.pt")
     runner = make_runner(cfg, run_dir, log, resume=True)
@@ -82,6 +84,9 @@ def resume_run(run_dir: Path, log=_write) -> Path:
         step = runner.progress.step
         if runner.complete:
             log(f"{run_dir} is already complete (step {step}); nothing to resume")
+            if read_complete(run_dir) is None:  # finished before runs recorded complete.json
+                rows = runner.runlog.eval.rows()
+                mark_complete(run_dir, step, dict(rows[-1]) if rows else {})
             return run_dir
         logged = [int(float(r["step"])) for r in runner.runlog.train.rows()]
         reached = max(logged, default=step)
