@@ -117,6 +117,30 @@ def test_policy_only_evaluation_after_phase_1_repeats_the_bc_evaluation(run, pha
     assert result["return"] == pytest.approx(float(bc_row["return"]), rel=1e-5)
 
 
+def test_evaluation_with_action_noise_adds_it_to_every_action(run, capsys, monkeypatch):
+    import modem.runner
+
+    changes = []
+    real = modem.runner.policy_noise
+
+    def spy(actions, std):
+        noisy = real(actions, std)
+        changes.append(np.abs(noisy - actions))
+        return noisy
+
+    monkeypatch.setattr(modem.runner, "policy_noise", spy)
+    assert not evaluate_checkpoint(run, episodes=1, plan=False, log=lambda _: None)["noise"]
+    assert not changes  # noise=0: the actions as the policy gives them
+    noisy = evaluate_checkpoint(run, episodes=1, plan=False, noise=0.3, log=lambda _: None)
+    assert noisy["noise"] == 0.3 and len(changes) > 1  # one call per step of the episode
+    moved = np.concatenate(changes)
+    assert moved.max() <= 0.3 + 1e-6 and moved.mean() > 0.05  # clipped at 0.3, not zero
+    assert main(["eval", f"checkpoint={run}", "episodes=1", "plan=false", "noise=0.05"]) == 0
+    assert "action noise 0.05" in capsys.readouterr().out
+    assert main(["eval", f"checkpoint={run}", "noise=2"]) == 2
+    assert "noise=2.0 is not allowed" in capsys.readouterr().err
+
+
 def test_cli_eval_policy_only_and_diagnose(run, capsys):
     assert main(["eval", f"checkpoint={run}", "episodes=1", "plan=false"]) == 0
     assert "policy only" in capsys.readouterr().out

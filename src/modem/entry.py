@@ -118,13 +118,16 @@ def evaluate_checkpoint(
     plan: bool = True,
     video_format: str | None = None,
     num_envs: int | None = None,
+    noise: float = 0.0,
 ) -> dict:
     """Load a run's checkpoint and evaluate it for ``episodes`` episodes: planning, or with
     ``plan=False`` the policy alone (DAPG and FERM have no planner: the same either way).
     ``video``: the first episode as ``eval-<step>.mp4`` (or ``video_format``, default the
     run's) next to the checkpoint. ``num_envs`` (default the run's): > 1 runs the episodes
     in that many environment workers (the run's ``eval_parallel`` side by side, spread over
-    them), which gives the episodes of an evaluation in this process."""
+    them), which gives the episodes of an evaluation in this process. ``noise`` > 0: every
+    action plus clipped Gaussian noise of that std (as seeding adds 0.05 to the BC policy's),
+    to measure what noisy training episodes achieve."""
     from modem.agent.build import build_agent
     from modem.baselines import runner_class
     from modem.config.train import derive
@@ -138,6 +141,8 @@ def evaluate_checkpoint(
     video_format = video_format or cfg.video_format
     if video_format not in ("mp4", "gif"):
         raise ModemUserError(f"video_format={video_format!r} is not allowed; use mp4 or gif")
+    if not 0 <= noise <= 1:
+        raise ModemUserError(f"noise={noise} is not allowed; use a std in [0, 1] (0 = none)")
     num_envs = cfg.num_envs if num_envs is None else num_envs
     if num_envs < 1:
         raise ModemUserError(f"num_envs={num_envs} is not allowed; it must be >= 1")
@@ -167,7 +172,7 @@ def evaluate_checkpoint(
             plan = plan and not d.phases.bc_only  # BC runs have only their policy
         step = int(state["progress"]["step"])
         successes, returns, frames = eval_episodes(
-            agent, envs, cfg, step, episodes, video, plan=plan, log=log, width=width
+            agent, envs, cfg, step, episodes, video, plan=plan, log=log, width=width, noise=noise
         )
     finally:
         if workers is not None:
@@ -184,6 +189,9 @@ def evaluate_checkpoint(
         f"{ckpt}: success {result['success']:.2f} [{result['success_ci_low']:.2f}, "
         f"{result['success_ci_high']:.2f}], return {result['return']:.1f} "
         f"[{result['return_ci_low']:.1f}, {result['return_ci_high']:.1f}] over {episodes} "
-        "episodes" + ("" if plan else ", policy only")
+        "episodes"
+        + ("" if plan else ", policy only")
+        + (f", action noise {noise}" if noise else "")
     )
+    result["noise"] = noise
     return result

@@ -57,6 +57,17 @@ def _number(text: str) -> float | str:
 
 
 # -- setup -------------------------------------------------------------------------------------
+NOISE_CLIP = 0.3  # exploration noise of policy actions is clipped at this, as in WorldModel.pi
+
+
+def policy_noise(actions: np.ndarray, std: float) -> np.ndarray:
+    """``actions`` (N, A) plus Gaussian noise of ``std`` clipped at ``NOISE_CLIP``, then
+    clipped to [-1, 1]: what ``WorldModel.pi(z, std)`` adds, for the policy actions of
+    ``act_batch`` (torch's global generator, saved in checkpoints, as there)."""
+    noise = (torch.randn(actions.shape) * std).clamp(-NOISE_CLIP, NOISE_CLIP)
+    return np.clip(actions + noise.numpy(), -1.0, 1.0).astype(np.float32)
+
+
 def pick_device(name: str) -> torch.device:
     if name == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
@@ -143,13 +154,15 @@ def eval_episodes(
     plan: bool = True,
     log=_write,
     width: int | None = None,
+    noise: float = 0.0,
 ) -> tuple[list[float], list[float], list[np.ndarray]]:
     """Evaluation episodes on fixed seeds (episode j: ``EVAL_SEED_BASE + 1000 seed + j``),
     ``width`` (default ``len(envs)``) at a time side by side with batched planning without
     noise (``plan``) or the policy; ``envs`` are envs of this process or environment workers
     (``num_envs`` > 1), which give the same episodes. A group of episodes whose worker failed
-    is run again on a new worker. Returns successes, returns, and the frames of the first
-    episode when ``video``."""
+    is run again on a new worker. ``noise`` > 0 adds clipped Gaussian noise of that std to
+    every action (``policy_noise``), to see what noisy training episodes act like. Returns
+    successes, returns, and the frames of the first episode when ``video``."""
     group = envs if isinstance(envs, EnvWorkers) else LocalEnvs(envs)
     width = len(group) if width is None else min(width, len(group))
     successes: list[float] = []
@@ -159,7 +172,9 @@ def eval_episodes(
         last = min(first_episode + width, episodes)
         seeds = [EVAL_SEED_BASE + cfg.seed * 1000 + j for j in range(first_episode, last)]
         for _ in range(EVAL_ATTEMPTS):
-            result = _eval_group(agent, group, seeds, step, plan, video and first_episode == 0)
+            result = _eval_group(
+                agent, group, seeds, step, plan, video and first_episode == 0, noise
+            )
             failed = dict(group.failed)
             for k, why in group.restart_failed():
                 log(f"evaluation at step {step}: environment worker {k} replaced ({why})")
@@ -182,7 +197,13 @@ def eval_episodes(
 
 
 def _eval_group(
-    agent: EvalAgent, group: EnvGroup, seeds: list[int], step: int, plan: bool, video: bool
+    agent: EvalAgent,
+    group: EnvGroup,
+    seeds: list[int],
+    step: int,
+    plan: bool,
+    video: bool,
+    noise: float = 0.0,
 ) -> tuple[list[bool], list[float], list[np.ndarray]] | None:
     """One group of evaluation episodes side by side (env k reset with ``seeds[k]``); None when
     a worker failed on the way."""
@@ -194,6 +215,8 @@ def _eval_group(
     frames: list[np.ndarray] = []
     for t in range(group.task_spec.episode_length):
         actions = agent.act_batch(obs, step=step, first=t == 0, eval_mode=True, plan=plan)
+        if noise > 0:
+            actions = policy_noise(actions, noise)
         # an episode that ended early (simulator instability): its last obs stands in
         results = group.step({k: actions[k] for k in range(n) if not done[k]})
         for k, result in results.items():

@@ -29,18 +29,9 @@ from modem.agent.pretrained import frozen_encoder_path
 from modem.config.train import TrainConfig, augment_images, derive, to_dict
 from modem.demos.training import add_demos, load_training_demos
 from modem.runlog import load_checkpoint
-from modem.runner import Progress, Runner, _write
+from modem.runner import Progress, Runner, _write, policy_noise
 
 SEED_POLICY_STD = 0.05  # phase 2: std of the BC policy's exploration noise (REFERENCE.md)
-SEED_NOISE_CLIP = 0.3  # ... clipped at this, as WorldModel.pi(z, std) clips it
-
-
-def policy_noise(actions: np.ndarray, std: float) -> np.ndarray:
-    """``actions`` (N, A) plus Gaussian noise of ``std`` clipped at ``SEED_NOISE_CLIP``, then
-    clipped to [-1, 1]: what ``WorldModel.pi(z, std)`` adds, for the policy actions of
-    ``act_batch`` (torch's global generator, saved in checkpoints, as there)."""
-    noise = (torch.randn(actions.shape) * std).clamp(-SEED_NOISE_CLIP, SEED_NOISE_CLIP)
-    return np.clip(actions + noise.numpy(), -1.0, 1.0).astype(np.float32)
 
 
 # -- the run ---------------------------------------------------------------------------------

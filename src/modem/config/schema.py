@@ -50,6 +50,9 @@ class EvalConfig:
     video_format: str | None = None  # mp4 | gif; null = the run's video_format
     plan: bool = True  # false = the policy alone, no planning (MoDem / TD-MPC runs)
     num_envs: int | None = None  # episodes in this many environment workers; null = the run's
+    # every action plus clipped Gaussian noise of this std (0 = none): what a training episode
+    # with exploration noise achieves (seeding adds 0.05 to the BC policy's actions)
+    noise: float = 0.0
 
 
 @dataclass
