@@ -322,6 +322,27 @@ def test_with_bc_centre_std_zero_the_bc_policy_itself_acts_before_the_handover()
     assert 0 < np.abs(noisy - expected.numpy()).max() < 0.6  # plus exploration noise
 
 
+@pytest.mark.parametrize("bc_noise, expected_std", [(None, 0.1), (0.05, 0.05), (0.0, 0.0)])
+def test_bc_noise_sets_the_bc_controllers_training_noise(bc_noise, expected_std):
+    """None: the planner's min_std schedule (0.1 at its start); a number: that std; evaluation
+    stays noise-free."""
+    anchor = AnchorConfig(mix_start=100, mix_steps=100, bc_centre_std=0.0, bc_noise=bc_noise)
+    agent = make_agent(anchor, min_std_start=0.1, min_std_end=0.1)
+    bc = agent.snapshot_bc()
+    rng = np.random.default_rng(0)
+    obs = [{"state": rng.normal(size=3).astype(np.float32) * 0.1} for _ in range(2000)]
+    with torch.no_grad():
+        clean = bc.pi(bc.encode(None, torch.from_numpy(np.stack([o["state"] for o in obs]))))
+    noisy = agent.act_batch(obs, step=50, first=True, eval_mode=False)
+    assert np.std(noisy - clean.numpy()) == pytest.approx(expected_std, abs=0.005)
+    assert np.array_equal(agent.act_batch(obs, step=50, first=True, eval_mode=True), clean.numpy())
+
+
+def test_bad_bc_noise_is_refused():
+    with pytest.raises(ModemUserError, match=r"bc_noise=2\.0 is not allowed"):
+        check(TrainConfig(bc_noise=2.0))
+
+
 def test_remedies_anchored_sets_the_bundle_under_your_own_settings():
     from modem.config.train import apply_preset
 

@@ -48,6 +48,8 @@ class AnchorConfig:
       BC policy's action, std ``bc_centre_std``, picked by min-Q; 0 = the BC action itself).
       ``mix_steps=0`` = off. ``mix_unit=episode``: one draw per episode (drawn at its first
       step), so an episode is acted by one of the two from start to end, not alternately.
+      In training the BC controller's action gets Gaussian noise of std ``bc_noise``, or of
+      the planner's ``min_std`` schedule when None (MoDem-V2).
     - ``handover_gate`` (ours, :mod:`modem.agent.handover`; needs ``mix_unit=episode``): while
       the planner's recent training episodes return less than the BC policy's, evaluation acts
       with the BC policy and training gives the planner at most half of the episodes.
@@ -60,6 +62,7 @@ class AnchorConfig:
     mix_steps: int = 0
     mix_unit: str = "step"  # step (MoDem-V2: a new draw every decision) | episode
     bc_centre_std: float = 0.1
+    bc_noise: float | None = None  # the BC controller's training noise; None = min_std
     handover_gate: bool = False  # ours: hold the handover while the planner trails BC (handover.py)
 
     @property
@@ -290,19 +293,21 @@ class TDMPCAgent:
         BC policy's action (the first is that action itself), std ``bc_centre_std``, scored by
         min-Q of the learned model (MoDem-V2 scores them with the BC actor-critic's own Q on
         the frozen latents; we have one Q), one elite drawn by score; exploration noise
-        ``min_std`` in training. ``bc_centre_std=0``: the BC policy's action itself (plus that
-        noise in training), as MoDem-V2 acts while seeding. Actions (N, A)."""
+        ``min_std`` (or ``bc_noise``) in training. ``bc_centre_std=0``: the BC policy's action
+        itself (plus that noise in training), as MoDem-V2 acts while seeding. Actions (N, A)."""
         pc = self.cfg.planner
+        anchor = self.cfg.anchor
         n, a_dim = bc_action.shape
         gen = self._generator_on(z.device)
-        if self.cfg.anchor.bc_centre_std == 0:
+        explore = pc.min_std_at(step) if anchor.bc_noise is None else anchor.bc_noise
+        if anchor.bc_centre_std == 0:
             if eval_mode:
                 return bc_action
             noise = torch.randn(n, a_dim, device=z.device, generator=gen)
-            return (bc_action + pc.min_std_at(step) * noise).clamp(-1, 1)
+            return (bc_action + explore * noise).clamp(-1, 1)
         noise = torch.randn(n, pc.samples, a_dim, device=z.device, generator=gen)
         noise[:, 0] = 0.0
-        cand = (bc_action[:, None] + self.cfg.anchor.bc_centre_std * noise).clamp(-1, 1)
+        cand = (bc_action[:, None] + anchor.bc_centre_std * noise).clamp(-1, 1)
         zs = z.repeat_interleave(pc.samples, dim=0)
         value = torch.min(*self.model.q(zs, cand.reshape(-1, a_dim))).view(n, pc.samples)
         _, elite_idx, score = elite_scores(value.nan_to_num(0.0), pc.elites, pc.temperature)
@@ -311,7 +316,7 @@ class TDMPCAgent:
         action = cand[rows, elite_idx[rows, choice]]
         if not eval_mode:
             noise = torch.randn(n, a_dim, device=z.device, generator=gen)
-            action = action + pc.min_std_at(step) * noise
+            action = action + explore * noise
         return action.clamp(-1, 1)
 
     def _generator_on(self, device: torch.device) -> torch.Generator | None:

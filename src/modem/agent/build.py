@@ -92,6 +92,7 @@ def build_agent(
             mix_steps=cfg.mix_steps,
             mix_unit=cfg.mix_unit,
             bc_centre_std=cfg.bc_centre_std,
+            bc_noise=cfg.bc_noise,
             handover_gate=cfg.handover_gate,
         ),
     )

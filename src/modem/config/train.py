@@ -141,6 +141,10 @@ class TrainConfig:
     # episode: no switching between the two controllers inside an episode)
     bc_centre_std: float = 0.1  # std of the BC-centred planner's candidates; 0 = act with the
     # frozen BC policy itself before the handover (exploration noise min_std in training)
+    # std of the exploration noise on the BC controller's actions in training episodes; null =
+    # the planner's min_std schedule (0.1 -> 0.05, as MoDem-V2 acts); ours: 0.05 = the seeding
+    # noise (REFERENCE.md), which adroit-door's BC policy survives and 0.1 is not (results.md)
+    bc_noise: float | None = None
     # ours (modem/agent/handover.py): while the planner's last 10 training episodes return less
     # than the BC policy's last 10, evaluation acts with the BC policy and training gives the
     # planner at most half of the episodes; needs mix_steps > 0 and mix_unit=episode
@@ -376,6 +380,11 @@ def check_anchor(cfg: TrainConfig) -> None:
     for key in ("bc_weight", "bc_encoder", "mix_steps", "bc_centre_std"):
         if getattr(cfg, key) < 0:
             raise ModemUserError(f"{key}={getattr(cfg, key)} is not allowed; it must be >= 0")
+    if cfg.bc_noise is not None and not 0 <= cfg.bc_noise <= 1:
+        raise ModemUserError(
+            f"bc_noise={cfg.bc_noise} is not allowed; use a std in [0, 1], or null for the "
+            "planner's min_std schedule"
+        )
     if cfg.q_pairs < 1:
         raise ModemUserError(f"q_pairs={cfg.q_pairs} is not allowed; it must be >= 1")
     if cfg.q_pairs == 1 and cfg.value_std_w != 0:
