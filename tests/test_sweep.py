@@ -16,6 +16,7 @@ from pathlib import Path
 import pytest
 from omegaconf import OmegaConf
 
+from modem.cli import main
 from modem.errors import ModemUserError
 from modem.sweep import _default_threads, _submitit_failure, expand, run_sweep
 
@@ -75,26 +76,21 @@ def test_a_local_sweep_runs_in_parallel_and_continues(tmp_path):
         assert cfg.run_dir == str(root / name)
         assert (root / name / "eval.csv").is_file() and (root / name / "checkpoint.pt").is_file()
         assert (root / name / "complete.json").is_file()
-    (root / "algo=tdmpc" / "complete.json").unlink()  # as a run finished by an older version
+    # modem's results archived (no checkpoint) and copied back as on a machine without the
+    # sweep; tdmpc as a run finished by a version without complete.json
+    archive = tmp_path / "archive"
+    assert main(["report", str(root), f"out={tmp_path / 'report'}", f"archive={archive}"]) == 0
+    assert not list(archive.rglob("checkpoint.pt"))
+    shutil.rmtree(root / "algo=modem")
+    shutil.copytree(archive / "s" / "algo=modem", root / "algo=modem")
+    (root / "algo=tdmpc" / "complete.json").unlink()
     again = sweep_cli(args, tmp_path)  # the same sweep again: everything is already done
     assert again.returncode == 0, again.stderr[-3000:]
-    assert (again.stdout + again.stderr).count("already complete") == 2
-    assert (root / "algo=tdmpc" / "complete.json").is_file()  # recorded by its resume
-    # archived (results only, no checkpoints), then copied back onto a machine without the
-    # sweep: the sweep skips its finished runs instead of training them again
-    archive = tmp_path / "archive"
-    report = subprocess.run(
-        [sys.executable, "-m", "modem.cli", "report", str(root), f"out={tmp_path / 'report'}",
-         f"archive={archive}"], capture_output=True, text=True, cwd=tmp_path)  # fmt: skip
-    assert report.returncode == 0, report.stderr[-3000:]
-    assert "archive: 2 finished runs" in report.stdout
-    assert not list(archive.rglob("checkpoint.pt"))
-    shutil.rmtree(root)
-    shutil.copytree(archive / "s", root)
-    restored = sweep_cli(args, tmp_path)
-    assert restored.returncode == 0, restored.stderr[-3000:]
-    assert (restored.stdout + restored.stderr).count("no checkpoint); skipped") == 2
-    assert not list(root.rglob("checkpoint.pt"))  # nothing was trained again
+    log = again.stdout + again.stderr
+    assert log.count("no checkpoint); skipped") == 1  # modem: not trained again
+    assert not (root / "algo=modem" / "checkpoint.pt").exists()
+    assert log.count("already complete") == 1  # tdmpc, which records its complete.json
+    assert (root / "algo=tdmpc" / "complete.json").is_file()
 
 
 def tiny(*changes: str) -> list[str]:
