@@ -167,6 +167,10 @@ def test_archive_copies_finished_runs_results_only_and_keeps_the_layout(tmp_path
     assert main(["report", str(sweep), f"out={tmp_path / 'o'}", f"archive={tmp_path / 'a2'}"]) == 0
     out = capsys.readouterr().out
     assert "archive: 1 finished runs' results" in out and "not archived (unfinished)" in out
+    # archiving into a folder under the runs again does not archive the archive
+    archive_runs([tmp_path / "runs"], tmp_path / "runs" / "archive")
+    again, _ = archive_runs([tmp_path / "runs"], tmp_path / "runs" / "archive")
+    assert again == [tmp_path / "runs" / "archive" / "runs" / "sw" / "seed=1"]
     (target / "complete.json").write_text("not json")  # a damaged record is not "finished"
     assert read_complete(target) is None
 

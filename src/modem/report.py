@@ -331,11 +331,14 @@ def archive_runs(paths: list[str | Path], dest: Path) -> tuple[list[Path], list[
     from modem.runlog import archive_run, read_complete
 
     archived, unfinished = [], []
+    dest_abs = dest.resolve()
     for given in map(Path, paths):
         root = given.resolve()
         runs = sorted({c.parent for c in root.rglob("config.yaml")} | (
             {root} if (root / "config.yaml").is_file() else set()))  # fmt: skip
         for run_dir in runs:
+            if run_dir == dest_abs or dest_abs in run_dir.parents:  # an earlier archive's copy
+                continue
             if read_complete(run_dir) is None:
                 unfinished.append(run_dir)
                 continue
