@@ -154,6 +154,8 @@ def test_archive_copies_finished_runs_results_only_and_keeps_the_layout(tmp_path
     (done / "checkpoint.pt").write_bytes(b"weights")
     mark_complete(done, 1000, {"success": 0.5})
     unfinished = make_run(sweep, "seed=2", [(1000, 0.2)], bc=0.4, seed=2)
+    (done / ".hydra").mkdir()  # Hydra's own config.yaml in a sweep run: not a run
+    (done / ".hydra" / "config.yaml").write_text("task: x\n")
     archived, left_out = archive_runs([sweep], tmp_path / "archive")
     target = tmp_path / "archive" / "sw" / "seed=1"
     assert archived == [target] and left_out == [unfinished.resolve()]

@@ -16,6 +16,7 @@ from modem.errors import ModemUserError
 from modem.runlog import load_checkpoint, read_config, save_config
 from modem.runner import (
     Runner,
+    _number,
     _write,
     eval_episodes,
     eval_width,
@@ -86,7 +87,8 @@ def resume_run(run_dir: Path, log=_write) -> Path:
             log(f"{run_dir} is already complete (step {step}); nothing to resume")
             if read_complete(run_dir) is None:  # finished before runs recorded complete.json
                 rows = runner.runlog.eval.rows()
-                mark_complete(run_dir, step, dict(rows[-1]) if rows else {})
+                last = {k: _number(v) for k, v in rows[-1].items()} if rows else {}
+                mark_complete(run_dir, step, last)
             return run_dir
         logged = [int(float(r["step"])) for r in runner.runlog.train.rows()]
         reached = max(logged, default=step)

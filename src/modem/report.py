@@ -334,8 +334,9 @@ def archive_runs(paths: list[str | Path], dest: Path) -> tuple[list[Path], list[
     dest_abs = dest.resolve()
     for given in map(Path, paths):
         root = given.resolve()
-        runs = sorted({c.parent for c in root.rglob("config.yaml")} | (
-            {root} if (root / "config.yaml").is_file() else set()))  # fmt: skip
+        # a run directory holds config.yaml and eval.csv (Hydra's .hydra/ has a config.yaml)
+        runs = sorted(c.parent for c in [root / "eval.csv", *root.rglob("eval.csv")]
+                      if c.is_file() and (c.parent / "config.yaml").is_file())  # fmt: skip
         for run_dir in runs:
             if run_dir == dest_abs or dest_abs in run_dir.parents:  # an earlier archive's copy
                 continue
