@@ -18,7 +18,7 @@ from omegaconf import OmegaConf
 
 from modem.cli import main
 from modem.errors import ModemUserError
-from modem.sweep import _default_threads, _submitit_failure, expand, run_sweep
+from modem.sweep import _default_threads, _submitit_failure, check_same_run, expand, run_sweep
 
 TINY = [
     "task=mw-reach", "obs=state", "steps=200", "seed_steps=100", "pretrain_updates=5", "demos=2",
@@ -91,6 +91,26 @@ def test_a_local_sweep_runs_in_parallel_and_continues(tmp_path):
     assert not (root / "algo=modem" / "checkpoint.pt").exists()
     assert log.count("already complete") == 1  # tdmpc, which records its complete.json
     assert (root / "algo=tdmpc" / "complete.json").is_file()
+    # the same name with another fixed setting maps to the same folders: refused, not continued
+    other = tiny("steps=300", "algo=modem,tdmpc", "jobs=2", "name=s", f"root={root.parent}")
+    refused = sweep_cli(other, tmp_path)
+    assert refused.returncode != 0
+    assert "2 of 2 sweep runs failed" in refused.stderr, refused.stderr[-3000:]
+    lines = re.findall(r"^  algo=\w+: ModemUserError: .* holds a run with steps=200, but this "
+                       r"sweep sets steps=300", refused.stderr, re.MULTILINE)  # fmt: skip
+    assert len(lines) == 2, refused.stderr[-3000:]
+
+
+def test_a_run_folder_of_other_settings_is_refused(tmp_path):
+    saved = {"task": "mw-reach", "seed": 1, "bc_noise": None, "data_dir": "/elsewhere"}
+    OmegaConf.save(OmegaConf.create(saved), tmp_path / "config.yaml")
+    same = {"task": "mw-reach", "seed": 1, "bc_noise": None, "data_dir": "/here", "threads": 2}
+    check_same_run(tmp_path, same, {"task", "seed", "data_dir", "threads"})  # paths may differ
+    check_same_run(tmp_path / "none", same, {"task"})  # no run there yet
+    with pytest.raises(ModemUserError, match=r"task=mw-reach, but this sweep sets task=mw-push"):
+        check_same_run(tmp_path, {**same, "task": "mw-push"}, {"task", "seed"})
+    with pytest.raises(ModemUserError, match=r"bc_noise=null, .* \(bc_noise=null,0.05\)"):
+        check_same_run(tmp_path, {**same, "bc_noise": 0.05}, {"bc_noise"})
 
 
 def tiny(*changes: str) -> list[str]:

@@ -9,7 +9,9 @@ Every combination is one training run in ``runs/sweeps/<name>/<key=value,...>/``
 swept settings only (Hydra's ``override_dirname``; the fixed ones are in each ``config.yaml``),
 so the layout is the same on every machine.
 Running the same sweep again continues it: finished runs are kept, interrupted ones resume
-from their last checkpoint, missing ones start. All combinations are checked before any work.
+from their last checkpoint, missing ones start. A run folder that holds a run of other
+settings (a second sweep of the same name with another fixed ``task=``) is refused, not
+continued. All combinations are checked before any work.
 Local parallel runs split the CPU threads between them (``threads`` unless you set it).
 A run that fails does not stop the others; its error is written to ``sweep-error.txt`` in its
 directory and the sweep ends by naming every failed run in one line each (with the log that
@@ -41,6 +43,8 @@ SUBMITIT = ("submitit-local", "slurm")
 SUBMITIT_LOCAL_TIMEOUT_MIN = 7 * 24 * 60  # submitit's local executor kills a job after this
 SWEEP_OPTIONS = ("jobs", "name", "launcher", "root")
 NOT_IN_DIRNAME = ("threads", "device", "tensorboard", "wandb")
+# settings that may differ when a sweep is continued (on another machine, say)
+NOT_COMPARED = {"data_dir", "demo_dir", "run_dir", "resume"}
 FAILURE_FILE = "sweep-error.txt"  # in a run directory: why the run's last sweep job failed
 
 
@@ -96,6 +100,37 @@ def _default_threads(cpus_per_task: int | None) -> int:
     return max(1, _cores() // int(os.environ.get("MODEM_SWEEP_JOBS", "1")))
 
 
+def check_same_run(run_dir: Path, values: dict, user_keys: set[str]) -> None:
+    """Raise if ``run_dir`` holds a run started with other values of this job's settings.
+
+    Run folders are named by the swept settings only, so a second sweep with the same name
+    and another fixed setting (``task=b`` after ``task=a``) maps to the first one's folders,
+    and continuing would resume (or skip) that other run. Paths and resources may differ
+    (another machine's data_dir, threads)."""
+    from omegaconf import OmegaConf
+
+    path = run_dir / "config.yaml"
+    if not path.is_file():
+        return
+    saved = OmegaConf.to_container(OmegaConf.load(path), resolve=True)
+    for key in sorted(user_keys - set(NOT_IN_DIRNAME) - NOT_COMPARED):
+        if key in saved and key in values and saved[key] != values[key]:
+            old, new = _as_setting(saved[key]), _as_setting(values[key])
+            raise ModemUserError(
+                f"{run_dir} holds a run with {key}={old}, but this sweep sets {key}={new}: a "
+                "sweep names its run folders by its swept settings only, so this one would "
+                f"continue that run. Give this sweep another name=, or sweep both values in one "
+                f"command ({key}={old},{new})"
+            )
+
+
+def _as_setting(value) -> str:
+    """A config value as one writes it on the command line (null, true, 0.1)."""
+    return (
+        "null" if value is None else str(value).lower() if isinstance(value, bool) else str(value)
+    )
+
+
 def _job_log(launcher_target: str) -> Path | None:
     """The log file of this job where the launcher keeps one (submitit), else None."""
     if "submitit" not in launcher_target:
@@ -125,15 +160,18 @@ def _job(cfg) -> None:
     values = OmegaConf.to_container(cfg, resolve=True)
     user_keys = {o.partition("=")[0] for o in hydra_cfg.overrides.task}
     values["run_dir"] = str(run_dir)
-    if (run_dir / "checkpoint.pt").exists():
-        values["resume"] = str(run_dir)
-    elif read_complete(run_dir) is not None:  # e.g. restored from an archive (report archive=)
-        print(f"{run_dir} is finished (its results, no checkpoint); skipped", flush=True)
-        return
+    finished = read_complete(run_dir) is not None
     if values.get("threads") is None:
         values["threads"] = _default_threads(hydra_cfg.launcher.get("cpus_per_task"))
         user_keys.add("threads")
     try:
+        if (run_dir / "checkpoint.pt").exists() or finished:
+            check_same_run(run_dir, values, user_keys)
+        if (run_dir / "checkpoint.pt").exists():
+            values["resume"] = str(run_dir)
+        elif finished:  # e.g. restored from an archive (report archive=)
+            print(f"{run_dir} is finished (its results, no checkpoint); skipped", flush=True)
+            return
         train(from_dict(values), frozenset(user_keys | {"run_dir"}))
     except Exception as exc:  # recorded for run_sweep, which names every failed run
         trace = traceback.format_exc()
