@@ -90,15 +90,22 @@ def read_run(path: Path) -> Run | None:
                metric, steps, values, bc[-1] if bc else None)  # fmt: skip
 
 
+def run_dirs(path: Path) -> list[Path]:
+    """Every run directory at or under ``path`` (resolved, sorted): a folder that holds
+    config.yaml and eval.csv (Hydra's ``.hydra/`` also has a config.yaml; a run killed before
+    its first evaluation has no eval.csv)."""
+    root = path.resolve()
+    logs = [root / "eval.csv", *root.rglob("eval.csv")]
+    return sorted({c.parent for c in logs if c.is_file() and (c.parent / "config.yaml").is_file()})
+
+
 def find_runs(paths: list[str | Path]) -> list[Run]:
     """Every run directory at or under ``paths`` (sorted, each once)."""
     found: set[Path] = set()
     for p in map(Path, paths):
         if not p.exists():
             raise ModemUserError(f"{p} does not exist")
-        if (p / "config.yaml").is_file():
-            found.add(p.resolve())
-        found.update(c.parent.resolve() for c in p.rglob("config.yaml"))
+        found.update(run_dirs(p))
     runs = [r for r in (read_run(p) for p in sorted(found)) if r is not None]
     if not any(len(r.steps) or r.bc_value is not None for r in runs):
         raise ModemUserError(
@@ -334,10 +341,7 @@ def archive_runs(paths: list[str | Path], dest: Path) -> tuple[list[Path], list[
     dest_abs = dest.resolve()
     for given in map(Path, paths):
         root = given.resolve()
-        # a run directory holds config.yaml and eval.csv (Hydra's .hydra/ has a config.yaml)
-        runs = sorted(c.parent for c in [root / "eval.csv", *root.rglob("eval.csv")]
-                      if c.is_file() and (c.parent / "config.yaml").is_file())  # fmt: skip
-        for run_dir in runs:
+        for run_dir in run_dirs(root):
             if run_dir == dest_abs or dest_abs in run_dir.parents:  # an earlier archive's copy
                 continue
             if read_complete(run_dir) is None:
