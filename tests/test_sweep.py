@@ -69,7 +69,7 @@ def test_a_local_sweep_runs_in_parallel_and_continues(tmp_path):
     assert first.returncode == 0, first.stderr[-3000:]
     root = tmp_path / "sweeps" / "s"
     runs = sorted(p.name for p in root.iterdir() if (p / "config.yaml").is_file())
-    assert runs == ["algo=modem", "algo=tdmpc"]  # named by the swept setting only
+    assert runs == ["algo=modem,task=mw-reach", "algo=tdmpc,task=mw-reach"]  # swept, and task
     for name in runs:
         cfg = OmegaConf.load(root / name / "config.yaml")
         assert cfg.threads == max(1, CORES // 2)  # cores split over 2 jobs
@@ -81,23 +81,24 @@ def test_a_local_sweep_runs_in_parallel_and_continues(tmp_path):
     archive = tmp_path / "archive"
     assert main(["report", str(root), f"out={tmp_path / 'report'}", f"archive={archive}"]) == 0
     assert not list(archive.rglob("checkpoint.pt"))
-    shutil.rmtree(root / "algo=modem")
-    shutil.copytree(archive / "s" / "algo=modem", root / "algo=modem")
-    (root / "algo=tdmpc" / "complete.json").unlink()
+    modem, tdmpc = root / "algo=modem,task=mw-reach", root / "algo=tdmpc,task=mw-reach"
+    shutil.rmtree(modem)
+    shutil.copytree(archive / "s" / modem.name, modem)
+    (tdmpc / "complete.json").unlink()
     again = sweep_cli(args, tmp_path)  # the same sweep again: everything is already done
     assert again.returncode == 0, again.stderr[-3000:]
     log = again.stdout + again.stderr
     assert log.count("no checkpoint); skipped") == 1  # modem: not trained again
-    assert not (root / "algo=modem" / "checkpoint.pt").exists()
+    assert not (modem / "checkpoint.pt").exists()
     assert log.count("already complete") == 1  # tdmpc, which records its complete.json
-    assert (root / "algo=tdmpc" / "complete.json").is_file()
+    assert (tdmpc / "complete.json").is_file()
     # the same name with another fixed setting maps to the same folders: refused, not continued
     other = tiny("steps=300", "algo=modem,tdmpc", "jobs=2", "name=s", f"root={root.parent}")
     refused = sweep_cli(other, tmp_path)
     assert refused.returncode != 0
     assert "2 of 2 sweep runs failed" in refused.stderr, refused.stderr[-3000:]
-    lines = re.findall(r"^  algo=\w+: ModemUserError: .* holds a run with steps=200, but this "
-                       r"sweep sets steps=300", refused.stderr, re.MULTILINE)  # fmt: skip
+    pattern = r"^  algo=\w+,task=mw-reach: ModemUserError: .* holds a run with steps=200, but"
+    lines = re.findall(pattern + r" this sweep sets steps=300", refused.stderr, re.MULTILINE)
     assert len(lines) == 2, refused.stderr[-3000:]
 
 
@@ -136,7 +137,7 @@ def test_a_submitit_sweep_runs_and_continues(tmp_path):
     assert first.returncode == 0, first.stderr[-3000:]
     assert sorted(p.name for p in tmp_path.iterdir()) == ["demos", "sweeps"]  # nothing in cwd
     runs = sorted(p.name for p in root.iterdir() if (p / "config.yaml").is_file())
-    assert runs == ["algo=modem", "algo=tdmpc"]
+    assert runs == ["algo=modem,task=mw-reach", "algo=tdmpc,task=mw-reach"]
     for name in runs:
         cfg = OmegaConf.load(root / name / "config.yaml")
         assert cfg.threads == max(1, CORES // 2)  # two jobs at a time on this machine
@@ -165,12 +166,12 @@ def test_failed_runs_are_named_in_one_line_each_with_their_log(launcher, tmp_pat
     result = sweep_cli([*args, f"root={tmp_path}", f"launcher={launcher}"], tmp_path)
     assert result.returncode != 0
     assert "2 of 2 sweep runs failed" in result.stderr, result.stderr[-3000:]
-    lines = sorted(re.findall(r"^  (seed=\d: .*)$", result.stderr, re.MULTILINE))
+    lines = sorted(re.findall(r"^  (seed=\d,task=mw-nope: .*)$", result.stderr, re.MULTILINE))
     assert len(lines) == 2, result.stderr[-3000:]
     for seed, line in zip((1, 2), lines, strict=True):
-        assert line.startswith(f"seed={seed}: ModemUserError: unknown task 'mw-nope'")
+        assert line.startswith(f"seed={seed},task=mw-nope: ModemUserError: unknown task")
         log = Path(re.search(r"\((?:log|traceback in) (\S+)\)$", line).group(1))
-        run = tmp_path / "f" / f"seed={seed}"
+        run = tmp_path / "f" / f"seed={seed},task=mw-nope"
         expected = run / "sweep-error.txt" if launcher == "local" else tmp_path / "f" / ".submitit"
         assert log == expected or log.parent.parent == expected
         assert "Traceback (most recent call last)" in log.read_text()

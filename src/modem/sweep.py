@@ -6,11 +6,12 @@
     modem sweep ... launcher=submitit-local       # the SLURM code path (submitit) on this machine
 
 Every combination is one training run in ``runs/sweeps/<name>/<key=value,...>/``, named by the
-swept settings only (Hydra's ``override_dirname``; the fixed ones are in each ``config.yaml``),
-so the layout is the same on every machine.
+swept settings and by ``task`` and ``seed`` where given (Hydra's ``override_dirname``; the other
+fixed ones are in each ``config.yaml``), so the layout is the same on every machine and a grid
+run in parts has the layout of the whole.
 Running the same sweep again continues it: finished runs are kept, interrupted ones resume
 from their last checkpoint, missing ones start. A run folder that holds a run of other
-settings (a second sweep of the same name with another fixed ``task=``) is refused, not
+settings (a second sweep of the same name with another fixed ``steps=``) is refused, not
 continued. All combinations are checked before any work.
 Local parallel runs split the CPU threads between them (``threads`` unless you set it).
 A run that fails does not stop the others; its error is written to ``sweep-error.txt`` in its
@@ -43,6 +44,9 @@ SUBMITIT = ("submitit-local", "slurm")
 SUBMITIT_LOCAL_TIMEOUT_MIN = 7 * 24 * 60  # submitit's local executor kills a job after this
 SWEEP_OPTIONS = ("jobs", "name", "launcher", "root")
 NOT_IN_DIRNAME = ("threads", "device", "tensorboard", "wandb")
+# a run's identity in a report: in its folder's name whenever the sweep sets them, swept or
+# not, so that a grid run in parts (task=a seed=1,2 here, task=a seed=3 there) has one layout
+ALWAYS_IN_DIRNAME = ("task", "seed")
 # settings that may differ when a sweep is continued (on another machine, say)
 NOT_COMPARED = {"data_dir", "demo_dir", "run_dir", "resume"}
 FAILURE_FILE = "sweep-error.txt"  # in a run directory: why the run's last sweep job failed
@@ -103,10 +107,10 @@ def _default_threads(cpus_per_task: int | None) -> int:
 def check_same_run(run_dir: Path, values: dict, user_keys: set[str]) -> None:
     """Raise if ``run_dir`` holds a run started with other values of this job's settings.
 
-    Run folders are named by the swept settings only, so a second sweep with the same name
-    and another fixed setting (``task=b`` after ``task=a``) maps to the first one's folders,
-    and continuing would resume (or skip) that other run. Paths and resources may differ
-    (another machine's data_dir, threads)."""
+    Run folders are named by the swept settings (and task, seed), so a second sweep with the
+    same name and another fixed setting (``steps=30000`` after ``steps=20000``) maps to the
+    first one's folders, and continuing would resume (or skip) that other run. Paths and
+    resources may differ (another machine's data_dir, threads)."""
     from omegaconf import OmegaConf
 
     path = run_dir / "config.yaml"
@@ -118,9 +122,9 @@ def check_same_run(run_dir: Path, values: dict, user_keys: set[str]) -> None:
             old, new = _as_setting(saved[key]), _as_setting(values[key])
             raise ModemUserError(
                 f"{run_dir} holds a run with {key}={old}, but this sweep sets {key}={new}: a "
-                "sweep names its run folders by its swept settings only, so this one would "
-                f"continue that run. Give this sweep another name=, or sweep both values in one "
-                f"command ({key}={old},{new})"
+                "sweep names its run folders by its swept settings (and task, seed), so this "
+                "one would continue that run. Give this sweep another name=, or sweep both "
+                f"values in one command ({key}={old},{new})"
             )
 
 
@@ -258,10 +262,11 @@ def run_sweep(args: list[str]) -> Path:
     from modem.config.schema import register_configs
 
     register_configs()
-    swept = [k for k in {c.partition("=")[0] for c in settings} if _is_swept(k, combinations)]
-    fixed = [c.partition("=")[0] for c in settings if c.partition("=")[0] not in swept]
-    exclude = ",".join([*NOT_IN_DIRNAME, *fixed])  # run folders are named by the swept keys
-    subdir = "${hydra.job.override_dirname}" if swept else "run"
+    given = {c.partition("=")[0] for c in settings}
+    named = {k for k in given if _is_swept(k, combinations) or k in ALWAYS_IN_DIRNAME}
+    fixed = [k for k in given if k not in named]
+    exclude = ",".join([*NOT_IN_DIRNAME, *fixed])  # run folders are named by the keys `named`
+    subdir = "${hydra.job.override_dirname}" if named else "run"
     # absolute: a SLURM job need not start in this folder; submitit's folder defaults to
     # ${hydra.sweep.dir}/.submitit/%j, so its job folders and logs are inside the sweep
     argv = [
