@@ -16,11 +16,35 @@ from modem.envs.base import SimCore, SimulatorUnstable, SubStep
 OUTPUT_DIR = Path(os.environ.get("MODEM_TEST_OUTPUT", "test-output"))
 
 
+def pytest_configure(config):
+    """Under pytest-xdist (``-n N``), each worker process gets its share of the cores as torch
+    threads, so that N workers do not run N x cores threads on the machine."""
+    workers = int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "0"))
+    if workers > 1:
+        import torch
+
+        cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+        torch.set_num_threads(max(1, (cores or 1) // workers))
+
+
+# test files that take minutes: collected first, so that under pytest-xdist (-n 2, one file per
+# worker) they start at once beside the rest instead of last on a worker that is already busy
+LONG_FILES = ("test_learning.py",)
+
+
+def pytest_collection_modifyitems(config, items):
+    items.sort(key=lambda item: item.path.name not in LONG_FILES)  # stable: same order otherwise
+
+
 @pytest.fixture
 def demo_cache(tmp_path_factory, monkeypatch):
     """MODEM_CACHE in the session's temporary folder: demos are collected once per test session
-    and never into the user's cache."""
-    cache = tmp_path_factory.getbasetemp() / "modem-cache"
+    (shared by pytest-xdist's workers: a cache file is written under a temporary name of its
+    process and renamed) and never into the user's cache."""
+    base = tmp_path_factory.getbasetemp()
+    if os.environ.get("PYTEST_XDIST_WORKER"):  # base is <session>/popen-gw<i>
+        base = base.parent
+    cache = base / "modem-cache"
     monkeypatch.setenv("MODEM_CACHE", str(cache))
     return cache
 
