@@ -145,6 +145,37 @@ def test_a_remedies_bundle_is_named_once_in_labels(tmp_path):
     assert labels["anch10"] == "modem bc_weight=2.5 remedies=anchored"
 
 
+def test_a_method_has_one_label_on_every_task(tmp_path):
+    """A setting that tells methods apart on one task names them on every task, so that the
+    suite table does not split one method in two where a task has only one of them."""
+    make_run(tmp_path, "a", [(1000, 0.5)], bc_weight=10.0)
+    make_run(tmp_path, "b", [(1000, 0.1)], bc_weight=0.0)
+    make_run(tmp_path, "c", [(1000, 0.7)], bc_weight=10.0, task="mw-coffee-push")
+    runs = find_runs([tmp_path])
+    labels = {r.path.name: lab for r, lab in zip(runs, method_labels(runs), strict=True)
+              if r.algo != "bc-policy"}  # fmt: skip
+    # b: the default (remedies=none's bc_weight=0), named by the bundle, which does not vary
+    assert labels == {"a": "modem bc_weight=10.0", "b": "modem", "c": "modem bc_weight=10.0"}
+    suites = {(r["method"], r["step"]): r for r in suite_table(runs, [1000])}
+    assert suites[("modem bc_weight=10.0", 1000)]["tasks"] == 2
+
+
+def test_the_same_run_found_twice_counts_once(tmp_path, capsys):
+    """A sweep and its archive given together: each run once, the one that got further kept."""
+    sweep, archive = tmp_path / "sweep", tmp_path / "archive"
+    make_run(sweep, "seed=1", [(1000, 0.5), (2000, 0.75)], bc=0.4)
+    make_run(sweep, "seed=2", [(1000, 0.3)], bc=0.2, seed=2)  # further in the archive
+    make_run(archive, "seed=1", [(1000, 0.5), (2000, 0.75)], bc=0.4)
+    make_run(archive, "seed=2", [(1000, 0.3), (2000, 0.5)], bc=0.2, seed=2)
+    make_run(archive, "other", [(1000, 0.9)], bc=0.2, seed=2, bc_weight=2.0)  # another method
+    runs = [r for r in find_runs([sweep, archive]) if r.algo != "bc-policy"]
+    assert sorted(r.path.relative_to(tmp_path).as_posix() for r in runs) == [
+        "archive/other", "archive/seed=1", "archive/seed=2"]  # fmt: skip
+    assert capsys.readouterr().out.count("counted once") == 2
+    rows = {(r["method"], r["step"]): r for r in task_table(runs, [2000])}
+    assert rows[("modem", 2000)]["n"] == 2 and rows[("modem", 2000)]["mean"] == 0.625
+
+
 def test_archive_copies_finished_runs_results_only_and_keeps_the_layout(tmp_path, capsys):
     from modem.runlog import mark_complete, read_complete
 

@@ -106,13 +106,40 @@ def find_runs(paths: list[str | Path]) -> list[Run]:
         if not p.exists():
             raise ModemUserError(f"{p} does not exist")
         found.update(run_dirs(p))
-    runs = [r for r in (read_run(p) for p in sorted(found)) if r is not None]
+    runs = drop_duplicates([r for r in (read_run(p) for p in sorted(found)) if r is not None])
     if not any(len(r.steps) or r.bc_value is not None for r in runs):
         raise ModemUserError(
             f"no run with evaluations under {', '.join(map(str, paths))} "
             "(a run directory holds config.yaml and eval.csv)"
         )
     return with_bc_policy(runs)
+
+
+def drop_duplicates(runs: list[Run], log=print) -> list[Run]:
+    """One run per (task, algo, seed, settings): the same run found twice (a sweep and its
+    archive given together, or one copied into the other) counts once, the copy that reached
+    the furthest evaluation kept (the first in path order at a tie); each one dropped is named."""
+
+    def identity(run: Run) -> tuple:
+        settings = sorted((k, str(v)) for k, v in run.config.items() if k not in NOT_A_METHOD)
+        return (run.task, run.algo, run.seed, *settings)
+
+    def reach(run: Run) -> int:
+        return int(run.steps[-1]) if len(run.steps) else -1
+
+    kept: dict[tuple, Run] = {}
+    for run in runs:
+        key = identity(run)
+        if key in kept and reach(run) > reach(kept[key]):
+            dropped, kept[key] = kept[key], run
+        elif key in kept:
+            dropped = run
+        else:
+            kept[key] = run
+            continue
+        log(f"report: {dropped.path} is the same run as {kept[key].path} (task, method, seed and "
+            "settings): counted once")  # fmt: skip
+    return [r for r in runs if kept[identity(r)] is r]
 
 
 # settings that change the BC policy: runs that share them (and the task and seed) share it
@@ -158,18 +185,19 @@ def _bundled(config: dict) -> set[str]:
 
 def method_labels(runs: list[Run]) -> list[str]:
     """``algo``, plus ``key=value`` for each setting (outside NOT_A_METHOD) that varies among
-    runs of that algo on one task (so ablations of one algo get distinct names); settings a
-    ``remedies=`` bundle explains are left to its name."""
+    runs of that algo on some task (so ablations of one algo get distinct names, and the same
+    ones on every task: a suite's table groups by them); settings a ``remedies=`` bundle
+    explains are left to its name."""
+    varying: dict[str, set[str]] = {}  # algo -> the settings that tell its methods apart
+    for algo, task in {(r.algo, r.task) for r in runs}:
+        peers = [r for r in runs if r.algo == algo and r.task == task]
+        keys = {k for r in peers for k in r.config} - set(NOT_A_METHOD)
+        differ = {k for k in keys if len({str(r.config.get(k)) for r in peers}) > 1}
+        varying.setdefault(algo, set()).update(differ)
     labels = []
     for run in runs:
-        peers = [r for r in runs if r.algo == run.algo and r.task == run.task]
-        keys = sorted({k for r in peers for k in r.config} - set(NOT_A_METHOD))
         bundled = _bundled(run.config)
-        extra = [
-            f"{k}={run.config.get(k)}"
-            for k in keys
-            if len({str(r.config.get(k)) for r in peers}) > 1 and k not in bundled
-        ]
+        extra = [f"{k}={run.config.get(k)}" for k in sorted(varying[run.algo]) if k not in bundled]
         labels.append(" ".join([run.algo, *extra]))
     return labels
 
