@@ -4,6 +4,8 @@ encoder variant, freezing during model pretraining, and their config checks."""
 
 from __future__ import annotations
 
+import math
+from collections import deque
 from dataclasses import replace
 
 import numpy as np
@@ -231,6 +233,20 @@ def test_update_with_frozen_encoder_and_policy_trains_only_the_rest():
         ({"value_std_w": -10.0}, "value_std_w=-10.0 needs an ensemble"),
         ({"handover_gate": True}, "handover_gate=true gates the per-episode handover"),
         ({"handover_gate": True, "mix_steps": 100}, "it needs mix_steps > 0 and mix_unit=episode"),
+        ({"handover_evidence": True, "mix_steps": 100}, "handover_evidence=true drives the"),
+        (
+            {
+                "handover_evidence": True,
+                "handover_gate": True,
+                "mix_steps": 100,
+                "mix_unit": "episode",
+            },
+            "two rules for the same handover",
+        ),
+        (
+            {"handover_evidence": True, "mix_steps": 100, "mix_unit": "episode", "num_envs": 2},
+            "handover_evidence=true needs num_envs=1",
+        ),
     ],
 )
 def test_remedy_config_errors(changes, message):
@@ -463,6 +479,74 @@ def test_a_closed_gate_makes_the_agent_evaluate_with_the_bc_policy():
         agent.record_episode(-5.0)
     agent.act_batch(obs_batch, step=1000, first=True, eval_mode=True)
     assert agent.last_decision["bc_centred"] == 0.0
+
+
+def test_the_evidence_handover_follows_the_better_controller():
+    from modem.agent.handover import EvidenceHandover
+
+    rule = EvidenceHandover(window=4, min_episodes=2, explore=0.2)
+    assert rule.p_better() is None  # no evidence: BC in evaluation, schedule or explore in training
+    assert rule.planner_probability(0.05, eval_mode=True) == 0.0
+    assert rule.planner_probability(0.05, eval_mode=False) == 0.2
+    assert rule.planner_probability(0.6, eval_mode=False) == 0.6
+    for r in (-50.0, -40.0):
+        rule.record(bc=True, episode_return=r)
+    for r in (-100.0, -90.0):
+        rule.record(bc=False, episode_return=r)
+    # planner -95 +- 5, BC -45 +- 5 (sample std 7.07 each): z = -50 / 7.07 = -7.07
+    assert rule.p_better() == pytest.approx(0.5 * math.erfc(50 / 7.0710678 / math.sqrt(2)))
+    assert rule.planner_probability(1.0, eval_mode=True) == 0.0  # the schedule plays no part
+    assert rule.planner_probability(1.0, eval_mode=False) == 0.2  # the floor: BC stays measured
+    for r in (-10.0, -12.0, -8.0, -10.0):  # the planner's next 4 (its window) return more
+        rule.record(bc=False, episode_return=r)
+    assert list(rule.planner_returns) == [-10.0, -12.0, -8.0, -10.0]
+    assert rule.p_better() > 0.99
+    assert rule.planner_probability(0.0, eval_mode=True) == 1.0  # sooner than the clock
+    assert rule.planner_probability(0.0, eval_mode=False) == 0.8
+    rule.bc_returns = deque([-10.0, -10.0])
+    rule.planner_returns = deque([-10.0, -10.0])
+    assert rule.p_better() == 0.5 and rule.planner_probability(0.0, eval_mode=True) == 0.0
+    again = EvidenceHandover(window=4, min_episodes=2)
+    again.load_state_dict(rule.state_dict())
+    assert again.state_dict() == rule.state_dict() and again.p_better() == rule.p_better()
+    assert rule.log_values() == {"handover_p_better": 0.5}
+    with pytest.raises(ValueError, match="min_episodes=1"):
+        EvidenceHandover(min_episodes=1)
+
+
+def test_the_agent_acts_with_the_controller_the_evidence_favours():
+    agent = make_agent(AnchorConfig(mix_start=0, mix_steps=10_000, bc_centre_std=0.0,
+                                    mix_unit="episode", handover_evidence=True))  # fmt: skip
+    agent.snapshot_bc()
+    obs_batch = [{"state": np.zeros(3, np.float32)}] * 64
+    agent.act_batch(obs_batch, step=5000, first=True, eval_mode=True)  # schedule 0.5, no evidence
+    assert agent.last_decision["bc_centred"] == 1.0
+    for bc, ret in ((True, -90.0), (False, -20.0), (True, -80.0), (False, -25.0)) * 3:
+        agent._episode_bc = torch.tensor([bc])
+        agent.record_episode(ret)
+    agent.act_batch(obs_batch, step=1, first=True, eval_mode=True)  # schedule ~0: the planner
+    assert agent.last_decision["bc_centred"] == 0.0
+    agent.act_batch(obs_batch, step=1, first=True, eval_mode=False)  # training: 0.8 planner
+    assert 0.05 < agent.last_decision["bc_centred"] < 0.4
+
+
+def test_an_evidence_run_logs_its_probability_and_keeps_its_evidence(tmp_path, demo_cache):
+    import csv
+
+    from modem.config.train import apply_preset
+    from modem.entry import train
+    from modem.runlog import load_checkpoint
+
+    keys = {"remedies", "handover_evidence"}
+    cfg = TrainConfig(**TINY, remedies="anchored", handover_evidence=True,
+                      run_dir=str(tmp_path / "r"))  # fmt: skip
+    run = train(apply_preset(cfg, keys), frozenset(keys))
+    with (run / "train.csv").open() as f:
+        rows = [r for r in csv.DictReader(f) if r["phase"] == "interact"]
+    p_better = [float(r["handover_p_better"]) for r in rows]  # nan: no evidence yet
+    assert p_better and all(math.isnan(p) or 0.0 <= p <= 1.0 for p in p_better)
+    evidence = load_checkpoint(run / "checkpoint.pt")["handover_gate"]
+    assert len(evidence["bc"]) + len(evidence["planner"]) == len(rows)  # one return per episode
 
 
 def test_a_gated_run_logs_the_gate_and_keeps_its_evidence_in_the_checkpoint(tmp_path, demo_cache):

@@ -300,12 +300,12 @@ class Trainer(Runner):
                     return action
 
                 ret, success = self.run_episode(act)
-                self.agent.record_episode(ret)  # the handover gate's evidence (handover_gate)
+                self.agent.record_episode(ret)  # evidence for handover_gate / handover_evidence
                 logs = self.updates(self.progress.step - start_step, start_step)
                 if bc_shares:  # the share of this episode's actions that were the BC policy's
                     logs["bc_action_share"] = float(np.mean(bc_shares))
-                if self.agent.gate is not None:
-                    logs["handover_gate_closed"] = float(self.agent.gate.closed)
+                if self.agent.gate is not None:  # handover_gate / handover_evidence
+                    logs.update(self.agent.gate.log_values())
                 bar.update(self.progress.step - bar.n)
                 self.log_episode(ret, success, "interact", logs)
                 if self.eval_due():

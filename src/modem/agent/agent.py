@@ -14,7 +14,7 @@ import torch
 
 from modem.agent.augment import random_shift, shift_pad
 from modem.agent.compiled import HotPaths, eager_notes, hot_paths
-from modem.agent.handover import HandoverGate
+from modem.agent.handover import EvidenceHandover, HandoverGate
 from modem.agent.losses import (
     Batch,
     LossWeights,
@@ -53,6 +53,10 @@ class AnchorConfig:
     - ``handover_gate`` (ours, :mod:`modem.agent.handover`; needs ``mix_unit=episode``): while
       the planner's recent training episodes return less than the BC policy's, evaluation acts
       with the BC policy and training gives the planner at most half of the episodes.
+    - ``handover_evidence`` (ours, :class:`modem.agent.handover.EvidenceHandover`; needs
+      ``mix_unit=episode``): P(planner) is the probability that the planner's recent training
+      episodes return more than the BC policy's (kept in [0.2, 0.8] in training; evaluation
+      acts with the more likely better one), instead of the schedule.
     """
 
     bc_weight: float = 0.0
@@ -64,6 +68,7 @@ class AnchorConfig:
     bc_centre_std: float = 0.1
     bc_noise: float | None = None  # the BC controller's training noise; None = min_std
     handover_gate: bool = False  # ours: hold the handover while the planner trails BC (handover.py)
+    handover_evidence: bool = False  # ours: P(planner) from the evidence, not the clock (same)
 
     @property
     def needs_bc_model(self) -> bool:
@@ -151,7 +156,14 @@ class TDMPCAgent:
         self.bc_model: WorldModel | None = None
         self.last_decision: dict[str, float] = {}  # share of BC actions in the last act call
         self._episode_bc: torch.Tensor | None = None  # mix_unit=episode: this episode's draw
-        self.gate = HandoverGate() if config.anchor.handover_gate else None
+        # the rule that adjusts (gate) or replaces (evidence) the handover schedule, or None
+        self.gate: HandoverGate | EvidenceHandover | None = (
+            HandoverGate()
+            if config.anchor.handover_gate
+            else EvidenceHandover()
+            if config.anchor.handover_evidence
+            else None
+        )
 
     def snapshot_bc(self) -> WorldModel:
         """Keep a frozen copy of the current model as the BC policy (called after phase 1)."""
@@ -169,7 +181,7 @@ class TDMPCAgent:
         return target
 
     def record_episode(self, episode_return: float) -> None:
-        """After a training episode (one environment): its return, for the handover gate."""
+        """After a training episode (one environment): its return, for the handover's rule."""
         if self.gate is not None and self._episode_bc is not None and len(self._episode_bc) == 1:
             self.gate.record(bc=bool(self._episode_bc[0]), episode_return=episode_return)
 

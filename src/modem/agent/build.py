@@ -94,6 +94,7 @@ def build_agent(
             bc_centre_std=cfg.bc_centre_std,
             bc_noise=cfg.bc_noise,
             handover_gate=cfg.handover_gate,
+            handover_evidence=cfg.handover_evidence,
         ),
     )
     agent = TDMPCAgent(

@@ -1,4 +1,5 @@
-"""A performance gate on the handover from the BC policy to the learned planner (ours).
+"""A performance gate on the handover from the BC policy to the learned planner, and a
+handover driven by the same evidence (both ours).
 
 MoDem-V2's ``mix_schedule`` hands over on a fixed clock: P(planner) rises 0 -> 1 over
 ``mix_steps`` whatever the planner is worth by then. At small budgets the planner is often
@@ -15,16 +16,17 @@ published rule: say so where it is used.
 
 from __future__ import annotations
 
+import math
 from collections import deque
 from dataclasses import dataclass, field
 from typing import Any
 
 
 @dataclass
-class HandoverGate:
-    window: int = 10  # episodes per controller in the comparison
-    min_episodes: int = 5  # below this for either controller, the gate stays open
-    floor: float = 0.5  # training: the planner's share while the gate is closed
+class ControllerReturns:
+    """The returns of the last ``window`` training episodes acted by each controller."""
+
+    window: int = 10
     bc_returns: deque = field(default_factory=deque)
     planner_returns: deque = field(default_factory=deque)
 
@@ -34,6 +36,20 @@ class HandoverGate:
         returns.append(float(episode_return))
         while len(returns) > self.window:
             returns.popleft()
+
+    def state_dict(self) -> dict[str, Any]:
+        return {"bc": list(self.bc_returns), "planner": list(self.planner_returns)}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        self.bc_returns = deque(float(r) for r in state["bc"])
+        self.planner_returns = deque(float(r) for r in state["planner"])
+
+
+@dataclass
+class HandoverGate(ControllerReturns):
+    window: int = 10  # episodes per controller in the comparison
+    min_episodes: int = 5  # below this for either controller, the gate stays open
+    floor: float = 0.5  # training: the planner's share while the gate is closed
 
     @property
     def closed(self) -> bool:
@@ -50,9 +66,63 @@ class HandoverGate:
             return scheduled
         return 0.0 if eval_mode else min(scheduled, self.floor)
 
-    def state_dict(self) -> dict[str, Any]:
-        return {"bc": list(self.bc_returns), "planner": list(self.planner_returns)}
+    def log_values(self) -> dict[str, float]:
+        """What train.csv logs of the gate after each training episode."""
+        return {"handover_gate_closed": float(self.closed)}
 
-    def load_state_dict(self, state: dict[str, Any]) -> None:
-        self.bc_returns = deque(float(r) for r in state["bc"])
-        self.planner_returns = deque(float(r) for r in state["planner"])
+
+@dataclass
+class EvidenceHandover(ControllerReturns):
+    """The handover driven by the training episodes' evidence instead of a clock (ours).
+
+    Choosing between the frozen BC controller and the learned planner, episode by episode, is a
+    two-armed bandit whose arms change (the planner learns). With ``p`` the probability that the
+    planner's mean return is the higher one, under a normal approximation of the difference of
+    the two controllers' means over their last ``window`` training episodes (Welch's standard
+    error), training acts with the planner with probability ``p`` kept in [explore,
+    1 - explore] (probability matching, as Thompson sampling does, with a floor so that both
+    controllers keep being measured), and evaluation acts with the more likely better one.
+    Before each controller has ``min_episodes`` episodes: evaluation acts with the BC policy
+    and training gives the planner max(schedule, explore) of the episodes, to gather the
+    evidence. The schedule (``mix_steps``) then plays no part: where the planner is better
+    sooner than the clock says (coffee-push, results.md section 5) it takes over sooner, and
+    where it is worse (adroit-door) it does not take over. Not a published rule: say so where
+    it is used."""
+
+    window: int = 20  # episodes per controller in the comparison
+    min_episodes: int = 5  # below this for either controller: no evidence yet
+    explore: float = 0.2  # training: each controller's least share of the episodes
+
+    def __post_init__(self) -> None:
+        if self.min_episodes < 2 or not 0.0 <= self.explore <= 0.5:
+            raise ValueError(f"min_episodes={self.min_episodes} (>= 2), explore={self.explore}")
+
+    def p_better(self) -> float | None:
+        """P(the planner's mean return > the BC policy's), None without enough episodes."""
+        if min(len(self.bc_returns), len(self.planner_returns)) < self.min_episodes:
+            return None
+        (m_bc, v_bc), (m_pl, v_pl) = _mean_var(self.bc_returns), _mean_var(self.planner_returns)
+        se = math.sqrt(v_bc / len(self.bc_returns) + v_pl / len(self.planner_returns))
+        if se == 0.0:
+            return 0.5 if m_pl == m_bc else float(m_pl > m_bc)
+        return 0.5 * math.erfc(-(m_pl - m_bc) / (se * math.sqrt(2.0)))  # the normal CDF
+
+    def planner_probability(self, scheduled: float, *, eval_mode: bool) -> float:
+        """P(act with the learned planner); ``scheduled`` counts only before the evidence."""
+        p = self.p_better()
+        if p is None:
+            return 0.0 if eval_mode else max(scheduled, self.explore)
+        if eval_mode:
+            return 1.0 if p > 0.5 else 0.0
+        return min(max(p, self.explore), 1.0 - self.explore)
+
+    def log_values(self) -> dict[str, float]:
+        p = self.p_better()
+        return {"handover_p_better": float("nan") if p is None else p}
+
+
+def _mean_var(values: deque) -> tuple[float, float]:
+    """Mean and sample variance (n - 1) of at least two values."""
+    n = len(values)
+    mean = sum(values) / n
+    return mean, sum((v - mean) ** 2 for v in values) / (n - 1)

@@ -149,6 +149,12 @@ class TrainConfig:
     # than the BC policy's last 10, evaluation acts with the BC policy and training gives the
     # planner at most half of the episodes; needs mix_steps > 0 and mix_unit=episode
     handover_gate: bool = False
+    # ours (modem/agent/handover.py EvidenceHandover): the handover follows the evidence, not
+    # the clock: P(planner) in training = P(the planner's last 20 training episodes return more
+    # than the BC policy's last 20; Welch's normal approximation), kept in [0.2, 0.8]; evaluation
+    # acts with the more likely better one (BC until both have 5 episodes). mix_steps > 0 and
+    # mix_unit=episode turn the handover on; the schedule only counts before the evidence
+    handover_evidence: bool = False
     # MoDem-V2's ensemble: q_pairs pairs of Q heads (each bootstraps from its own target pair;
     # the policy maximises their mean of pair minima); the planner scores a sequence by
     # value_min_w * min + value_mean_w * mean + value_std_w * std over every head's return
@@ -355,11 +361,12 @@ def check(cfg: TrainConfig) -> None:
         how = {"dapg": "it collects its rollouts in workers of its own: use dapg.workers=N",
                "ferm": "FERM (SAC) steps one env between its updates"}[cfg.algo]  # fmt: skip
         raise ModemUserError(f"num_envs={cfg.num_envs} is not supported by algo={cfg.algo}: {how}")
-    if cfg.num_envs > 1 and cfg.handover_gate:
-        raise ModemUserError(
-            f"handover_gate=true needs num_envs=1 (its evidence is per episode acted by one "
-            f"controller, recorded one env at a time); num_envs={cfg.num_envs}"
-        )
+    for key in ("handover_gate", "handover_evidence"):
+        if cfg.num_envs > 1 and getattr(cfg, key):
+            raise ModemUserError(
+                f"{key}=true needs num_envs=1 (its evidence is per episode acted by one "
+                f"controller, recorded one env at a time); num_envs={cfg.num_envs}"
+            )
     check_anchor(cfg)
     if cfg.algo in ("modem", "tdmpc-demos", "bc", "bc-frozen", "ferm") and cfg.demos == 0:
         raise ModemUserError(
@@ -410,6 +417,15 @@ def check_anchor(cfg: TrainConfig) -> None:
         raise ModemUserError(
             "handover_gate=true gates the per-episode handover: it needs mix_steps > 0 and "
             f"mix_unit=episode; mix_steps={cfg.mix_steps}, mix_unit={cfg.mix_unit}" + hint
+        )
+    if cfg.handover_evidence and (cfg.mix_steps <= 0 or cfg.mix_unit != "episode"):
+        raise ModemUserError(
+            "handover_evidence=true drives the per-episode handover: it needs mix_steps > 0 and "
+            f"mix_unit=episode; mix_steps={cfg.mix_steps}, mix_unit={cfg.mix_unit}" + hint
+        )
+    if cfg.handover_gate and cfg.handover_evidence:
+        raise ModemUserError(
+            "handover_gate and handover_evidence are two rules for the same handover: set one"
         )
     needs_demo_batches = [k for k in ("bc_weight", "bc_encoder") if getattr(cfg, k) > 0]
     if needs_demo_batches and not p.oversample:
