@@ -545,6 +545,7 @@ def test_an_evidence_run_logs_its_probability_and_keeps_its_evidence(tmp_path, d
         rows = [r for r in csv.DictReader(f) if r["phase"] == "interact"]
     p_better = [float(r["handover_p_better"]) for r in rows]  # nan: no evidence yet
     assert p_better and all(math.isnan(p) or 0.0 <= p <= 1.0 for p in p_better)
+    assert {r["bc_episode"] for r in rows} <= {"0.0", "1.0"}  # which controller acted each
     evidence = load_checkpoint(run / "checkpoint.pt")["handover_gate"]
     assert len(evidence["bc"]) + len(evidence["planner"]) == len(rows)  # one return per episode
 

@@ -76,6 +76,23 @@ def test_benchmark_runs_at_tiny_size(script, args, table, tmp_path):
     assert json.loads(out.read_text())
 
 
+def test_controller_episodes_prints_a_table_per_run(tmp_path):
+    run = tmp_path / "sweep" / "seed=1"
+    run.mkdir(parents=True)
+    (run / "config.yaml").write_text("task: mw-reach\n")
+    (run / "eval.csv").write_text("step,phase,success\n0,bc,0.5\n")
+    (run / "train.csv").write_text("step,phase,episode_success,bc_episode\n"
+                                   "100,interact,1.0,1.0\n200,interact,0.0,0.0\n")  # fmt: skip
+    script = str(BENCH / "controller_episodes.py")
+    proc = subprocess.run([sys.executable, script, str(tmp_path / "sweep"), "--window", "1000"],
+                          capture_output=True, text=True, timeout=120)  # fmt: skip
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert "| 0-200 | 1.00 (1) | 0.00 (1) |" in proc.stdout
+    empty = subprocess.run([sys.executable, script, str(tmp_path / "none")],
+                           capture_output=True, text=True, timeout=120)  # fmt: skip
+    assert empty.returncode == 2 and "no run directory" in empty.stderr
+
+
 @pytest.mark.parametrize("reference", [None, "."], ids=["missing", "not-a-checkout"])
 def test_reference_speed_without_reference_exits_2(reference, tmp_path):
     args = [] if reference is None else ["--reference", str(tmp_path / reference)]

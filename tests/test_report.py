@@ -176,6 +176,28 @@ def test_the_same_run_found_twice_counts_once(tmp_path, capsys):
     assert rows[("modem", 2000)]["n"] == 2 and rows[("modem", 2000)]["mean"] == 0.625
 
 
+def test_controller_episodes_splits_training_episodes_by_who_acted(tmp_path):
+    from modem.report import controller_episodes
+
+    run = make_run(tmp_path, "r", [(1000, 0.5)])
+    rows = [  # step, success, bc_episode, bc_action_share (old runs: the share only)
+        ("100", "1.0", "", ""), ("200", "1.0", "1.0", "1.0"), ("300", "0.0", "1.0", "1.0"),
+        ("400", "1.0", "0.0", "1.0"),  # a planner episode in which IBRL kept every BC action
+        ("500", "1.0", "", "0.4"), ("600", "0.0", "", "1.0"),
+    ]  # fmt: skip
+    with (run / "train.csv").open("w", newline="") as f:
+        writer = csv.writer(f)
+        writer.writerow(["step", "phase", "episode_success", "bc_episode", "bc_action_share"])
+        writer.writerow(["100", "seed", "1.0", "", ""])  # seeding: not counted
+        writer.writerows([(s, "interact", ok, bc, share) for s, ok, bc, share in rows])
+    table = controller_episodes(run, 300)
+    assert [r["steps"] for r in table] == ["0-300", "300-600"]
+    assert (table[0]["bc_success"], table[0]["bc_episodes"]) == (0.5, 2)  # steps 200, 300
+    assert table[0]["planner_success"] is None and table[0]["planner_episodes"] == 0
+    assert (table[1]["bc_success"], table[1]["bc_episodes"]) == (0.0, 1)  # 600 (by its share)
+    assert (table[1]["planner_success"], table[1]["planner_episodes"]) == (1.0, 2)  # 400, 500
+
+
 def test_archive_copies_finished_runs_results_only_and_keeps_the_layout(tmp_path, capsys):
     from modem.runlog import mark_complete, read_complete
 

@@ -381,6 +381,45 @@ def archive_runs(paths: list[str | Path], dest: Path) -> tuple[list[Path], list[
     return archived, unfinished
 
 
+def controller_episodes(run_dir: Path, window: int) -> list[dict]:
+    """The phase-3 training episodes of a run whose handover draws one controller per episode
+    (``mix_unit=episode``), per ``window`` interaction steps: how often the episodes the BC
+    controller acted succeeded, and those the learned planner acted (training noise
+    included). An episode is the BC controller's where train.csv's ``bc_episode`` is 1; in
+    runs from before that column, where its ``bc_action_share`` is 1 (a planner episode in
+    which IBRL kept every BC action counts as BC there)."""
+    from modem.runlog import CsvLog
+
+    logged = CsvLog(run_dir / "train.csv").rows()
+    rows = [r for r in logged if r.get("phase") == "interact" and r.get("episode_success")]
+
+    def by_bc(row: dict) -> bool | None:
+        if row.get("bc_episode") not in (None, ""):
+            return float(row["bc_episode"]) == 1.0
+        if row.get("bc_action_share") not in (None, ""):
+            return float(row["bc_action_share"]) >= 0.999
+        return None
+
+    table: dict[int, dict[bool, list[float]]] = {}
+    for row in rows:
+        bc = by_bc(row)
+        if bc is None:
+            continue
+        start = (int(float(row["step"])) - 1) // window * window
+        table.setdefault(start, {True: [], False: []})[bc].append(float(row["episode_success"]))
+    last = max((int(float(r["step"])) for r in rows), default=0)
+    out = []
+    for start in sorted(table):
+        bc, planner = table[start][True], table[start][False]
+        out.append({
+            "steps": f"{start}-{min(start + window, last)}",
+            "bc_success": float(np.mean(bc)) if bc else None, "bc_episodes": len(bc),
+            "planner_success": float(np.mean(planner)) if planner else None,
+            "planner_episodes": len(planner),
+        })  # fmt: skip
+    return out
+
+
 def write_report(paths: list[str], out: Path, steps: list[int] | None = None) -> str:
     """Tables (markdown + CSV) and curves for the runs under ``paths``; returns the markdown."""
     runs = find_runs(paths)

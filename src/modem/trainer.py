@@ -304,6 +304,8 @@ class Trainer(Runner):
                 logs = self.updates(self.progress.step - start_step, start_step)
                 if bc_shares:  # the share of this episode's actions that were the BC policy's
                     logs["bc_action_share"] = float(np.mean(bc_shares))
+                if self.agent.bc_acted_episode is not None:  # mix_unit=episode: which acted
+                    logs["bc_episode"] = float(self.agent.bc_acted_episode)
                 if self.agent.gate is not None:  # handover_gate / handover_evidence
                     logs.update(self.agent.gate.log_values())
                 bar.update(self.progress.step - bar.n)

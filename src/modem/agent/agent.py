@@ -180,6 +180,14 @@ class TDMPCAgent:
         self.target = target
         return target
 
+    @property
+    def bc_acted_episode(self) -> bool | None:
+        """With ``mix_unit=episode`` and one environment: whether the BC controller acted the
+        current (or just finished) training episode; None otherwise."""
+        if self.cfg.anchor.mix_unit != "episode" or self._episode_bc is None:
+            return None
+        return bool(self._episode_bc[0]) if len(self._episode_bc) == 1 else None
+
     def record_episode(self, episode_return: float) -> None:
         """After a training episode (one environment): its return, for the handover's rule."""
         if self.gate is not None and self._episode_bc is not None and len(self._episode_bc) == 1:

@@ -1,0 +1,54 @@
+"""Which controller does better in a run's training episodes (issue 11, docs/results.md
+section 5): the BC controller or the learned planner, per window of interaction steps.
+
+    python benchmarks/controller_episodes.py RUN_DIR... [--window 4000]
+
+For runs whose handover draws one controller per episode (``remedies=anchored``:
+``mix_unit=episode``), reads each run's train.csv and prints, per window, the success rate
+and count of the phase-3 training episodes each controller acted (training noise included;
+``modem.report.controller_episodes``). Where the planner's rate passes the BC controller's
+long before the schedule hands over, the clock is slower than the evidence
+(``handover_evidence=true``); where it never does, the handover costs success.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from modem.report import controller_episodes, run_dirs
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("runs", nargs="+", type=Path, help="run directories or folders of them")
+    parser.add_argument("--window", type=int, default=4000, help="interaction steps per row")
+    args = parser.parse_args(argv)
+    if args.window < 1:
+        parser.error(f"--window {args.window}: use a number of steps >= 1")
+    found = [d for p in args.runs for d in run_dirs(p)]
+    if not found:
+        print(f"no run directory (config.yaml and eval.csv) under {args.runs}", file=sys.stderr)
+        return 2
+
+    def rate(value: float | None, n: int) -> str:
+        return "-" if value is None else f"{value:.2f} ({n})"
+
+    for run in found:
+        rows = controller_episodes(run, args.window)
+        print(f"\n{run}")
+        if not rows:
+            print("no phase-3 episode with its controller logged (mix_unit=episode runs only)")
+            continue
+        print("| steps | BC controller: success (episodes) | planner: success (episodes) |")
+        print("|---|---|---|")
+        for r in rows:
+            bc, planner = (rate(r["bc_success"], r["bc_episodes"]),
+                           rate(r["planner_success"], r["planner_episodes"]))  # fmt: skip
+            print(f"| {r['steps']} | {bc} | {planner} |")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
