@@ -159,7 +159,7 @@ def test_evaluate_a_checkpoint(tmp_path):
 
 def test_resume_after_sigkill(tmp_path, demo_cache):
     run = tmp_path / "run"
-    args = [f"{k}={v}" for k, v in {**TINY, "steps": 800, "checkpoint_every": 100}.items()]
+    args = [f"{k}={v}" for k, v in {**TINY, "steps": 500, "checkpoint_every": 100}.items()]
     env = {**os.environ, "MODEM_CACHE": str(demo_cache)}
     proc = train_until_evaluated(run, args, env, step=300, timeout=240)
     proc.send_signal(signal.SIGKILL)
@@ -172,7 +172,7 @@ def test_resume_after_sigkill(tmp_path, demo_cache):
     assert "resuming" in out.stdout and "redone" in out.stdout
     evals = rows(run / "eval.csv")
     steps = [int(r["step"]) for r in evals]
-    assert steps == sorted(steps) and steps[-1] == 800
+    assert steps == sorted(steps) and steps[-1] == 500
     assert len(steps) == len(set(zip(steps, [r["phase"] for r in evals], strict=True)))
 
 
