@@ -413,16 +413,12 @@ def check_anchor(cfg: TrainConfig) -> None:
             f"{', '.join(needs_bc)} need(s) the BC policy of phase 1 as the agent's start "
             f"(algo=modem with demos and bc_pretrain on); algo={cfg.algo}, demos={cfg.demos}" + hint
         )
-    if cfg.handover_gate and (cfg.mix_steps <= 0 or cfg.mix_unit != "episode"):
-        raise ModemUserError(
-            "handover_gate=true gates the per-episode handover: it needs mix_steps > 0 and "
-            f"mix_unit=episode; mix_steps={cfg.mix_steps}, mix_unit={cfg.mix_unit}" + hint
-        )
-    if cfg.handover_evidence and (cfg.mix_steps <= 0 or cfg.mix_unit != "episode"):
-        raise ModemUserError(
-            "handover_evidence=true drives the per-episode handover: it needs mix_steps > 0 and "
-            f"mix_unit=episode; mix_steps={cfg.mix_steps}, mix_unit={cfg.mix_unit}" + hint
-        )
+    for key, verb in (("handover_gate", "gates"), ("handover_evidence", "drives")):
+        if getattr(cfg, key) and (cfg.mix_steps <= 0 or cfg.mix_unit != "episode"):
+            raise ModemUserError(
+                f"{key}=true {verb} the per-episode handover: it needs mix_steps > 0 and "
+                f"mix_unit=episode; mix_steps={cfg.mix_steps}, mix_unit={cfg.mix_unit}" + hint
+            )
     if cfg.handover_gate and cfg.handover_evidence:
         raise ModemUserError(
             "handover_gate and handover_evidence are two rules for the same handover: set one"
