@@ -18,17 +18,25 @@ OUTPUT_DIR = Path(os.environ.get("MODEM_TEST_OUTPUT", "test-output"))
 
 def pytest_configure(config):
     """Under pytest-xdist (``-n N``), each worker process gets its share of the cores as torch
-    threads, so that N workers do not run N x cores threads on the machine."""
+    threads, so that N workers do not run N x cores threads on the machine. The processes the
+    tests start (runs, sweeps, env workers, benchmarks) get the same share through
+    OMP_NUM_THREADS: left at the core count, their OpenMP threads spun beside the other worker's
+    and the suite took 13 min instead of about 8 on 2 cores."""
     workers = int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "0"))
     if workers > 1:
         import torch
 
         cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
-        torch.set_num_threads(max(1, (cores or 1) // workers))
+        share = max(1, (cores or 1) // workers)
+        torch.set_num_threads(share)
+        os.environ["OMP_NUM_THREADS"] = str(share)
+        os.environ["MKL_NUM_THREADS"] = str(share)
 
 
 # test files that take minutes: collected first, so that under pytest-xdist (-n 2, one file per
-# worker) they start at once beside the rest instead of last on a worker that is already busy
+# worker) they start at once beside the rest instead of last on a worker that is already busy.
+# xdist's loadfile hands out files largest-first unless --no-loadscope-reorder (in pyproject's
+# addopts) keeps this order: without it, these few-test files were handed out last.
 LONG_FILES = ("test_learning.py",)
 
 
