@@ -247,6 +247,17 @@ def test_update_with_frozen_encoder_and_policy_trains_only_the_rest():
             {"handover_evidence": True, "mix_steps": 100, "mix_unit": "episode", "num_envs": 2},
             "handover_evidence=true needs num_envs=1",
         ),
+        ({"handover_bc_all": True}, "set handover_evidence=true too"),
+        (
+            {
+                "handover_bc_all": True,
+                "handover_evidence": True,
+                "mix_steps": 100,
+                "mix_unit": "episode",
+                "bc_centre_std": 0.1,
+            },
+            "right only for a BC controller that does not change: bc_centre_std=0",
+        ),
     ],
 )
 def test_remedy_config_errors(changes, message):
@@ -514,6 +525,29 @@ def test_the_evidence_handover_follows_the_better_controller():
         EvidenceHandover(min_episodes=1)
 
 
+def test_the_evidence_can_keep_every_bc_episode():
+    from modem.agent.handover import EvidenceHandover
+
+    windowed, every = EvidenceHandover(window=3), EvidenceHandover(window=3, keep_all_bc=True)
+    for rule in (windowed, every):
+        for r in (-10.0, -20.0, -30.0, -40.0, -50.0):
+            rule.record(bc=True, episode_return=r)
+            rule.record(bc=False, episode_return=r + 1.0)
+    assert list(windowed.bc_returns) == [-30.0, -40.0, -50.0]
+    assert list(every.bc_returns) == [-10.0, -20.0, -30.0, -40.0, -50.0]  # all the BC side
+    assert list(every.planner_returns) == [-29.0, -39.0, -49.0]  # the planner keeps its window
+    again = EvidenceHandover(window=3, keep_all_bc=True)
+    again.load_state_dict(every.state_dict())
+    assert list(again.bc_returns) == list(every.bc_returns)
+    agent = make_agent(AnchorConfig(mix_start=0, mix_steps=10_000, bc_centre_std=0.0,
+                                    mix_unit="episode", handover_evidence=True,
+                                    handover_bc_all=True))  # fmt: skip
+    assert agent.gate.keep_all_bc
+    cfg = replace(TrainConfig(), handover_bc_all=True, handover_evidence=True, mix_steps=100,
+                  mix_unit="episode", bc_centre_std=0.0)  # fmt: skip
+    check(cfg)  # accepted
+
+
 def test_the_agent_acts_with_the_controller_the_evidence_favours():
     agent = make_agent(AnchorConfig(mix_start=0, mix_steps=10_000, bc_centre_std=0.0,
                                     mix_unit="episode", handover_evidence=True))  # fmt: skip
@@ -537,8 +571,8 @@ def test_an_evidence_run_logs_its_probability_and_keeps_its_evidence(tmp_path, d
     from modem.entry import train
     from modem.runlog import load_checkpoint
 
-    keys = {"remedies", "handover_evidence"}
-    cfg = TrainConfig(**TINY, remedies="anchored", handover_evidence=True,
+    keys = {"remedies", "handover_evidence", "handover_bc_all"}
+    cfg = TrainConfig(**TINY, remedies="anchored", handover_evidence=True, handover_bc_all=True,
                       run_dir=str(tmp_path / "r"))  # fmt: skip
     run = train(apply_preset(cfg, keys), frozenset(keys))
     with (run / "train.csv").open() as f:

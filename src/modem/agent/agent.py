@@ -56,7 +56,9 @@ class AnchorConfig:
     - ``handover_evidence`` (ours, :class:`modem.agent.handover.EvidenceHandover`; needs
       ``mix_unit=episode``): P(planner) is the probability that the planner's recent training
       episodes return more than the BC policy's (kept in [0.2, 0.8] in training; evaluation
-      acts with the more likely better one), instead of the schedule.
+      acts with the more likely better one), instead of the schedule. ``handover_bc_all``: the
+      BC side of that comparison is every BC episode, not its last 20 (for a BC controller
+      that does not change, ``bc_centre_std=0``).
     """
 
     bc_weight: float = 0.0
@@ -69,6 +71,7 @@ class AnchorConfig:
     bc_noise: float | None = None  # the BC controller's training noise; None = min_std
     handover_gate: bool = False  # ours: hold the handover while the planner trails BC (handover.py)
     handover_evidence: bool = False  # ours: P(planner) from the evidence, not the clock (same)
+    handover_bc_all: bool = False  # ours: the evidence's BC side is every BC episode (same)
 
     @property
     def needs_bc_model(self) -> bool:
@@ -160,7 +163,7 @@ class TDMPCAgent:
         self.gate: HandoverGate | EvidenceHandover | None = (
             HandoverGate()
             if config.anchor.handover_gate
-            else EvidenceHandover()
+            else EvidenceHandover(keep_all_bc=config.anchor.handover_bc_all)
             if config.anchor.handover_evidence
             else None
         )

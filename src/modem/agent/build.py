@@ -95,6 +95,7 @@ def build_agent(
             bc_noise=cfg.bc_noise,
             handover_gate=cfg.handover_gate,
             handover_evidence=cfg.handover_evidence,
+            handover_bc_all=cfg.handover_bc_all,
         ),
     )
     agent = TDMPCAgent(

@@ -24,17 +24,20 @@ from typing import Any
 
 @dataclass
 class ControllerReturns:
-    """The returns of the last ``window`` training episodes acted by each controller."""
+    """The returns of the last ``window`` training episodes acted by each controller; with
+    ``keep_all_bc``, every episode of the BC controller (right where it does not change: the
+    frozen BC action with fixed noise, whose last ``window`` episodes would only add noise)."""
 
     window: int = 10
     bc_returns: deque = field(default_factory=deque)
     planner_returns: deque = field(default_factory=deque)
+    keep_all_bc: bool = False
 
     def record(self, *, bc: bool, episode_return: float) -> None:
         """One training episode's return, and whether the BC policy acted it."""
         returns = self.bc_returns if bc else self.planner_returns
         returns.append(float(episode_return))
-        while len(returns) > self.window:
+        while len(returns) > self.window and not (bc and self.keep_all_bc):
             returns.popleft()
 
     def state_dict(self) -> dict[str, Any]:

@@ -155,6 +155,11 @@ class TrainConfig:
     # acts with the more likely better one (BC until both have 5 episodes). mix_steps > 0 and
     # mix_unit=episode turn the handover on; the schedule only counts before the evidence
     handover_evidence: bool = False
+    # ours: with handover_evidence, the BC side of the comparison is every training episode of
+    # the BC controller, not its last 20. Right for a BC controller that does not change
+    # (bc_centre_std=0, the bundle's: the frozen BC action with fixed noise), where a window
+    # only follows noise (results.md section 5, coffee-push seed 2); needs bc_centre_std=0
+    handover_bc_all: bool = False
     # MoDem-V2's ensemble: q_pairs pairs of Q heads (each bootstraps from its own target pair;
     # the policy maximises their mean of pair minima); the planner scores a sequence by
     # value_min_w * min + value_mean_w * mean + value_std_w * std over every head's return
@@ -419,6 +424,18 @@ def check_anchor(cfg: TrainConfig) -> None:
                 f"{key}=true {verb} the per-episode handover: it needs mix_steps > 0 and "
                 f"mix_unit=episode; mix_steps={cfg.mix_steps}, mix_unit={cfg.mix_unit}" + hint
             )
+    if cfg.handover_bc_all and not cfg.handover_evidence:
+        raise ModemUserError(
+            "handover_bc_all=true changes the evidence of handover_evidence: set "
+            "handover_evidence=true too, or leave handover_bc_all out"
+        )
+    if cfg.handover_bc_all and cfg.bc_centre_std != 0:
+        raise ModemUserError(
+            f"handover_bc_all=true keeps every BC episode as evidence, which is right only "
+            f"for a BC controller that does not change: bc_centre_std=0 (the frozen BC action; "
+            f"with bc_centre_std > 0 it is picked by the learned Q); bc_centre_std="
+            f"{cfg.bc_centre_std}" + hint
+        )
     if cfg.handover_gate and cfg.handover_evidence:
         raise ModemUserError(
             "handover_gate and handover_evidence are two rules for the same handover: set one"
