@@ -254,7 +254,18 @@ def test_update_with_frozen_encoder_and_policy_trains_only_the_rest():
                 "handover_evidence": True,
                 "mix_steps": 100,
                 "mix_unit": "episode",
+                "bc_centre_std": 0.0,
+            },
+            "set bc_noise (a fixed std, e.g. 0.05)",
+        ),
+        (
+            {
+                "handover_bc_all": True,
+                "handover_evidence": True,
+                "mix_steps": 100,
+                "mix_unit": "episode",
                 "bc_centre_std": 0.1,
+                "bc_noise": 0.05,
             },
             "right only for a BC controller that does not change: bc_centre_std=0",
         ),
@@ -544,7 +555,7 @@ def test_the_evidence_can_keep_every_bc_episode():
                                     handover_bc_all=True))  # fmt: skip
     assert agent.gate.keep_all_bc
     cfg = replace(TrainConfig(), handover_bc_all=True, handover_evidence=True, mix_steps=100,
-                  mix_unit="episode", bc_centre_std=0.0)  # fmt: skip
+                  mix_unit="episode", bc_centre_std=0.0, bc_noise=0.05)  # fmt: skip
     check(cfg)  # accepted
 
 
@@ -571,9 +582,9 @@ def test_an_evidence_run_logs_its_probability_and_keeps_its_evidence(tmp_path, d
     from modem.entry import train
     from modem.runlog import load_checkpoint
 
-    keys = {"remedies", "handover_evidence", "handover_bc_all"}
+    keys = {"remedies", "handover_evidence", "handover_bc_all", "bc_noise"}
     cfg = TrainConfig(**TINY, remedies="anchored", handover_evidence=True, handover_bc_all=True,
-                      run_dir=str(tmp_path / "r"))  # fmt: skip
+                      bc_noise=0.05, run_dir=str(tmp_path / "r"))  # fmt: skip
     run = train(apply_preset(cfg, keys), frozenset(keys))
     with (run / "train.csv").open() as f:
         rows = [r for r in csv.DictReader(f) if r["phase"] == "interact"]

@@ -158,7 +158,8 @@ class TrainConfig:
     # ours: with handover_evidence, the BC side of the comparison is every training episode of
     # the BC controller, not its last 20. Right for a BC controller that does not change
     # (bc_centre_std=0, the bundle's: the frozen BC action with fixed noise), where a window
-    # only follows noise (results.md section 5, coffee-push seed 2); needs bc_centre_std=0
+    # only follows noise (results.md section 5, coffee-push seed 2); needs bc_centre_std=0 and
+    # a fixed bc_noise
     handover_bc_all: bool = False
     # MoDem-V2's ensemble: q_pairs pairs of Q heads (each bootstraps from its own target pair;
     # the policy maximises their mean of pair minima); the planner scores a sequence by
@@ -428,6 +429,12 @@ def check_anchor(cfg: TrainConfig) -> None:
         raise ModemUserError(
             "handover_bc_all=true changes the evidence of handover_evidence: set "
             "handover_evidence=true too, or leave handover_bc_all out"
+        )
+    if cfg.handover_bc_all and cfg.bc_noise is None:
+        raise ModemUserError(
+            "handover_bc_all=true keeps every BC episode as evidence, which is right only for "
+            "a BC controller that does not change: set bc_noise (a fixed std, e.g. 0.05); "
+            "bc_noise=null follows the planner's min_std schedule" + hint
         )
     if cfg.handover_bc_all and cfg.bc_centre_std != 0:
         raise ModemUserError(
