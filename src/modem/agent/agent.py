@@ -58,7 +58,7 @@ class AnchorConfig:
       episodes return more than the BC policy's (kept in [0.2, 0.8] in training; evaluation
       acts with the more likely better one), instead of the schedule. ``handover_bc_all``: the
       BC side of that comparison is every BC episode, not its last 20 (for a BC controller
-      that does not change, ``bc_centre_std=0``).
+      that does not change: ``bc_centre_std=0`` and a fixed ``bc_noise``).
     """
 
     bc_weight: float = 0.0
