@@ -6,7 +6,8 @@ section 5): the BC controller or the learned planner, per window of interaction 
 For runs whose handover draws one controller per episode (``remedies=anchored``:
 ``mix_unit=episode``), reads each run's train.csv and prints, per window, the success rate
 and count of the phase-3 training episodes each controller acted (training noise included;
-``modem.report.controller_episodes``). Where the planner's rate passes the BC controller's
+``modem.report.controller_episodes``), and, for ``handover_evidence=true`` runs, the rule's
+P(the planner is better) at the window's end. Where the planner's rate passes the BC controller's
 long before the schedule hands over, the clock is slower than the evidence
 (``handover_evidence=true``); where it never does, the handover costs success.
 """
@@ -41,12 +42,15 @@ def main(argv: list[str] | None = None) -> int:
         if not rows:
             print("no phase-3 episode with its controller logged (mix_unit=episode runs only)")
             continue
-        print("| steps | BC controller: success (episodes) | planner: success (episodes) |")
-        print("|---|---|---|")
+        evidence = any(r["p_end"] is not None for r in rows)
+        head = "| steps | BC controller: success (episodes) | planner: success (episodes) |"
+        print(head + (" p(planner better) at the end |" if evidence else ""))
+        print("|---|---|---|" + ("---|" if evidence else ""))
         for r in rows:
             bc, planner = (rate(r["bc_success"], r["bc_episodes"]),
                            rate(r["planner_success"], r["planner_episodes"]))  # fmt: skip
-            print(f"| {r['steps']} | {bc} | {planner} |")
+            p = "" if not evidence else " - |" if r["p_end"] is None else f" {r['p_end']:.2f} |"
+            print(f"| {r['steps']} | {bc} | {planner} |{p}")
     return 0
 
 

@@ -196,6 +196,23 @@ def test_controller_episodes_splits_training_episodes_by_who_acted(tmp_path):
     assert table[0]["planner_success"] is None and table[0]["planner_episodes"] == 0
     assert (table[1]["bc_success"], table[1]["bc_episodes"]) == (0.0, 1)  # 600 (by its share)
     assert (table[1]["planner_success"], table[1]["planner_episodes"]) == (1.0, 2)  # 400, 500
+    assert table[0]["p_end"] is None  # no handover_p_better logged: not an evidence run
+
+
+def test_controller_episodes_reports_the_evidence_rules_p_at_each_windows_end(tmp_path):
+    from modem.report import controller_episodes
+
+    run = make_run(tmp_path, "r", [(1000, 0.5)])
+    with (run / "train.csv").open("w", newline="") as f:
+        writer = csv.writer(f)
+        writer.writerow(["step", "phase", "episode_success", "bc_episode", "handover_p_better"])
+        writer.writerows([
+            ("100", "interact", "1.0", "1.0", ""), ("200", "interact", "0.0", "0.0", "0.3"),
+            ("250", "interact", "", "", "0.4"),  # an update row: p logged, no episode
+            ("400", "interact", "1.0", "0.0", ""), ("600", "interact", "1.0", "0.0", "0.9"),
+        ])  # fmt: skip
+    table = controller_episodes(run, 300)
+    assert [r["p_end"] for r in table] == [0.4, 0.9]  # the last p at or before 300, 600
 
 
 def test_archive_copies_finished_runs_results_only_and_keeps_the_layout(tmp_path, capsys):

@@ -387,7 +387,9 @@ def controller_episodes(run_dir: Path, window: int) -> list[dict]:
     controller acted succeeded, and those the learned planner acted (training noise
     included). An episode is the BC controller's where train.csv's ``bc_episode`` is 1; in
     runs from before that column, where its ``bc_action_share`` is 1 (a planner episode in
-    which IBRL kept every BC action counts as BC there)."""
+    which IBRL kept every BC action counts as BC there). ``p_end`` is the evidence rule's
+    last logged P(the planner is better) (train.csv's ``handover_p_better``) at or before the
+    window's end, None where the run logged none (``handover_evidence=false``)."""
     from modem.runlog import CsvLog
 
     logged = CsvLog(run_dir / "train.csv").rows()
@@ -408,11 +410,15 @@ def controller_episodes(run_dir: Path, window: int) -> list[dict]:
         start = (int(float(row["step"])) - 1) // window * window
         table.setdefault(start, {True: [], False: []})[bc].append(float(row["episode_success"]))
     last = max((int(float(r["step"])) for r in rows), default=0)
+    p_logged = [(int(float(r["step"])), float(r["handover_p_better"]))
+                for r in logged if r.get("handover_p_better") not in (None, "")]  # fmt: skip
     out = []
     for start in sorted(table):
         bc, planner = table[start][True], table[start][False]
+        end = min(start + window, last)
+        p_end = [p for step, p in p_logged if step <= end]
         out.append({
-            "steps": f"{start}-{min(start + window, last)}",
+            "steps": f"{start}-{end}", "p_end": p_end[-1] if p_end else None,
             "bc_success": float(np.mean(bc)) if bc else None, "bc_episodes": len(bc),
             "planner_success": float(np.mean(planner)) if planner else None,
             "planner_episodes": len(planner),
