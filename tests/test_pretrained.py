@@ -382,10 +382,30 @@ def test_cached_feature_bc_matches_bc_on_images(tmp_path, demo_cache):
     assert np.isfinite(logs["bc_loss"])
 
 
-def test_modem_on_a_frozen_encoder_runs_all_three_phases(tmp_path, demo_cache):
+POINT_REACH = "gym:ModemTestPointReach-v0"  # conftest: pixels + proprio, cheap to render
+
+
+def point_reach_demos(path, n: int):
+    """``n`` scripted PointReach demos heading for the origin, saved to ``path``."""
+    from modem.demos.format import save_demos
+    from modem.demos.sources import collect_with_policy
+
+    def toward_origin(env):
+        return np.clip(-env.core._obs / 2, -1, 1).astype(np.float32)
+
+    save_demos(collect_with_policy(POINT_REACH, toward_origin, source="scripted", n=n,
+                                   image_size=32), path)  # fmt: skip
+    return path
+
+
+def test_modem_on_a_frozen_encoder_runs_all_three_phases(tmp_path):
+    # on PointReach, not mw-reach: MuJoCo's CPU rendering took most of this test's time
+    demos = point_reach_demos(tmp_path / "demos.hdf5", n=2)
     ckpt = save_torchvision(tiny_resnet(), tmp_path / "rn.pt")
     small = {**FROZEN_TINY, "batch_size": 4, "horizon": 2}  # 224 px ResNet passes are costly
+    small["task"] = POINT_REACH
     cfg = TrainConfig(**small, algo="modem", encoder=f"frozen:{ckpt}",
+                      demo_dir=str(demos), demo_source="scripted",
                       run_dir=str(tmp_path / "run"))  # fmt: skip
     assert augment_images(cfg)  # the paper's ablation keeps augmentation switchable (on)
     run = train(cfg)
@@ -396,19 +416,9 @@ def test_modem_on_a_frozen_encoder_runs_all_three_phases(tmp_path, demo_cache):
 def test_bc_frozen_improves_on_its_untrained_head(tmp_path, demo_cache):
     """On PointReach (conftest; pixels + proprio) BC on the frozen features and proprio beats
     the same head untrained (bc_updates=0), from scripted demos heading for the origin."""
-    from modem.demos.format import save_demos
-    from modem.demos.sources import collect_with_policy
-
-    task = "gym:ModemTestPointReach-v0"
-
-    def toward_origin(env):
-        return np.clip(-env.core._obs / 2, -1, 1).astype(np.float32)
-
-    demos = tmp_path / "demos.hdf5"
-    save_demos(collect_with_policy(task, toward_origin, source="scripted", n=5, image_size=32),
-               demos)  # fmt: skip
+    demos = point_reach_demos(tmp_path / "demos.hdf5", n=5)
     ckpt = save_torchvision(tiny_resnet(), tmp_path / "rn.pt")
-    common = dict(task=task, obs="rgb+state", image_size=32, demos=5, demo_dir=str(demos),
+    common = dict(task=POINT_REACH, obs="rgb+state", image_size=32, demos=5, demo_dir=str(demos),
                   demo_source="scripted", algo="bc-frozen", encoder=f"frozen:{ckpt}",
                   batch_size=32, eval_episodes=10, tensorboard=False)  # fmt: skip
     returns = {}
