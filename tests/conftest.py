@@ -188,20 +188,37 @@ def fake_core_cls():
     return FakeCore
 
 
+def heading_for_the_origin(env) -> np.ndarray:
+    """The scripted PointReach controller: half the way to the origin, in [-1, 1] (the env
+    scales actions to [-2, 2])."""
+    return np.clip(-env.core.state() / 2, -1, 1).astype(np.float32)
+
+
 @pytest.fixture(scope="session")
-def point_state_demos(tmp_path_factory) -> str:
-    """Two state-only demos of ModemTestPointReach from a go-to-the-origin controller, as an
-    .hdf5 path (collected once per test session)."""
+def point_reach_demos():
+    """A function ``(path, n, image_size=None) -> path``: ``n`` scripted PointReach demos from
+    :func:`heading_for_the_origin`, state only or with ``image_size`` px frames, saved to the
+    .hdf5 ``path``. The one way the tests collect PointReach demos."""
     from modem.demos.format import save_demos
     from modem.demos.sources import collect_with_policy
 
-    def to_origin(env):
-        return -np.clip(env.core.state(), -2, 2) / 2
+    def collect(path: Path, n: int, image_size: int | None = None) -> Path:
+        demos = collect_with_policy(
+            "gym:ModemTestPointReach-v0",
+            heading_for_the_origin,
+            source="scripted",
+            n=n,
+            image_size=image_size,
+        )
+        return save_demos(demos, path)
 
-    demos = collect_with_policy(
-        "gym:ModemTestPointReach-v0", to_origin, source="scripted", n=2, image_size=None
-    )
-    return str(save_demos(demos, tmp_path_factory.mktemp("demos") / "point.hdf5"))
+    return collect
+
+
+@pytest.fixture(scope="session")
+def point_state_demos(point_reach_demos, tmp_path_factory) -> str:
+    """Two state-only PointReach demos as an .hdf5 path (collected once per test session)."""
+    return str(point_reach_demos(tmp_path_factory.mktemp("demos") / "point.hdf5", n=2))
 
 
 @pytest.fixture

@@ -251,21 +251,8 @@ def test_npg_improves_on_its_start(tmp_path):
         assert float(last[key]) >= 0
 
 
-def scripted_demos(path: Path, n: int) -> Path:
-    """PointReach demos from a policy heading for the origin."""
-    from modem.demos.format import save_demos
-    from modem.demos.sources import collect_with_policy
-
-    def toward_origin(env):
-        return np.clip(-env.core._obs / 2, -1, 1).astype(np.float32)
-
-    save_demos(collect_with_policy(TASK, toward_origin, source="scripted", n=n, image_size=None),
-               path)  # fmt: skip
-    return path
-
-
-def test_dapg_with_demos_starts_from_bc_and_anneals_the_demo_term(tmp_path):
-    demos = scripted_demos(tmp_path / "demos.hdf5", 5)
+def test_dapg_with_demos_starts_from_bc_and_anneals_the_demo_term(tmp_path, point_reach_demos):
+    demos = point_reach_demos(tmp_path / "demos.hdf5", 5)  # conftest: scripted, state only
     common = {**TINY, "steps": 300, "eval_every": 10_000, "eval_episodes": 5}
     # 100 steps of data: more BC epochs than the reference's 5 (human demos have 25 x 200)
     with_demos = train(from_dict({**common, "demos": 5, "demo_dir": str(demos),

@@ -41,16 +41,9 @@ TINY = dict(
 
 
 @pytest.fixture(scope="module")
-def point_demos(tmp_path_factory) -> str:
-    """Two demos of PointReach at 32 px from a go-to-the-origin controller."""
-    from modem.demos.format import save_demos
-    from modem.demos.sources import collect_with_policy
-
-    def to_origin(env):
-        return -np.clip(env.core.state(), -2, 2) / 2  # in [-1, 1]; the env scales it to [-2, 2]
-
-    demos = collect_with_policy(TASK, to_origin, source="scripted", n=2, image_size=32)
-    return str(save_demos(demos, tmp_path_factory.mktemp("demos") / "point.hdf5"))
+def point_demos(point_reach_demos, tmp_path_factory) -> str:
+    """Two scripted PointReach demos at 32 px (conftest)."""
+    return str(point_reach_demos(tmp_path_factory.mktemp("demos") / "point.hdf5", 2, 32))
 
 
 @pytest.fixture(autouse=True)

@@ -385,22 +385,9 @@ def test_cached_feature_bc_matches_bc_on_images(tmp_path, demo_cache):
 POINT_REACH = "gym:ModemTestPointReach-v0"  # conftest: pixels + proprio, cheap to render
 
 
-def point_reach_demos(path, n: int):
-    """``n`` scripted PointReach demos heading for the origin, saved to ``path``."""
-    from modem.demos.format import save_demos
-    from modem.demos.sources import collect_with_policy
-
-    def toward_origin(env):
-        return np.clip(-env.core._obs / 2, -1, 1).astype(np.float32)
-
-    save_demos(collect_with_policy(POINT_REACH, toward_origin, source="scripted", n=n,
-                                   image_size=32), path)  # fmt: skip
-    return path
-
-
-def test_modem_on_a_frozen_encoder_runs_all_three_phases(tmp_path):
+def test_modem_on_a_frozen_encoder_runs_all_three_phases(tmp_path, point_reach_demos):
     # on PointReach, not mw-reach: MuJoCo's CPU rendering took most of this test's time
-    demos = point_reach_demos(tmp_path / "demos.hdf5", n=2)
+    demos = point_reach_demos(tmp_path / "demos.hdf5", n=2, image_size=32)
     ckpt = save_torchvision(tiny_resnet(), tmp_path / "rn.pt")
     small = {**FROZEN_TINY, "batch_size": 4, "horizon": 2}  # 224 px ResNet passes are costly
     small["task"] = POINT_REACH
@@ -413,10 +400,10 @@ def test_modem_on_a_frozen_encoder_runs_all_three_phases(tmp_path):
     assert phases[0] == "bc" and "seed" in phases and int(rows(run / "eval.csv")[-1]["step"]) == 200
 
 
-def test_bc_frozen_improves_on_its_untrained_head(tmp_path, demo_cache):
+def test_bc_frozen_improves_on_its_untrained_head(tmp_path, demo_cache, point_reach_demos):
     """On PointReach (conftest; pixels + proprio) BC on the frozen features and proprio beats
     the same head untrained (bc_updates=0), from scripted demos heading for the origin."""
-    demos = point_reach_demos(tmp_path / "demos.hdf5", n=5)
+    demos = point_reach_demos(tmp_path / "demos.hdf5", n=5, image_size=32)
     ckpt = save_torchvision(tiny_resnet(), tmp_path / "rn.pt")
     common = dict(task=POINT_REACH, obs="rgb+state", image_size=32, demos=5, demo_dir=str(demos),
                   demo_source="scripted", algo="bc-frozen", encoder=f"frozen:{ckpt}",
