@@ -330,6 +330,7 @@ def test_an_update_runs_the_resnet_once(ibrl):
             hook.remove()
 
 
+POINT_REACH = "gym:ModemTestPointReach-v0"  # conftest: pixels + proprio, cheap to render
 FROZEN_TINY = dict(
     task="mw-reach", obs="rgb+state", image_size=32, steps=200, seed_steps=100,
     pretrain_updates=5, demos=2, bc_updates=30, batch_size=16, samples=16, elites=4,
@@ -338,9 +339,14 @@ FROZEN_TINY = dict(
 )  # fmt: skip
 
 
-def test_bc_frozen_runs_resumes_and_evaluates_without_the_original_file(tmp_path, demo_cache):
+def test_bc_frozen_runs_resumes_and_evaluates_without_the_original_file(
+    tmp_path, point_reach_demos
+):
+    # on PointReach (conftest), not mw-reach: MuJoCo's CPU rendering took most of this test
+    demos = point_reach_demos(tmp_path / "demos.hdf5", n=2, image_size=32)
     ckpt = save_r3m(tiny_resnet(), tmp_path / "r3m")
-    cfg = TrainConfig(**FROZEN_TINY, algo="bc-frozen", encoder=f"frozen:{ckpt}",
+    cfg = TrainConfig(**{**FROZEN_TINY, "task": POINT_REACH}, algo="bc-frozen",
+                      encoder=f"frozen:{ckpt}", demo_dir=str(demos), demo_source="scripted",
                       run_dir=str(tmp_path / "run"))  # fmt: skip
     assert not augment_images(cfg)  # fixed features, as R3M's BC
     run = train(cfg)
@@ -380,9 +386,6 @@ def test_cached_feature_bc_matches_bc_on_images(tmp_path, demo_cache):
     )
     logs = trainer._bc_on_frozen_features()
     assert np.isfinite(logs["bc_loss"])
-
-
-POINT_REACH = "gym:ModemTestPointReach-v0"  # conftest: pixels + proprio, cheap to render
 
 
 def test_modem_on_a_frozen_encoder_runs_all_three_phases(tmp_path, point_reach_demos):
