@@ -176,11 +176,16 @@ def test_resume_after_sigkill(tmp_path, demo_cache):
     assert len(steps) == len(set(zip(steps, [r["phase"] for r in evals], strict=True)))
 
 
-def test_image_run_with_disk_backed_frames_and_resume_of_a_finished_run(tmp_path):
+def test_image_run_with_disk_backed_frames_and_resume_of_a_finished_run(
+    tmp_path, point_reach_demos
+):
     from modem.entry import resume_run
 
-    cfg = TrainConfig(**{**TINY, "obs": "rgb+state", "steps": 200, "eval_episodes": 1},
-                      image_size=32, num_channels=4, video=True,
+    # on PointReach (conftest), not mw-reach: MuJoCo's CPU rendering took most of this test
+    demos = point_reach_demos(tmp_path / "demos.hdf5", n=2, image_size=32)
+    point_reach = {"task": "gym:ModemTestPointReach-v0", "obs": "rgb+state", "steps": 200}
+    cfg = TrainConfig(**{**TINY, **point_reach, "eval_episodes": 1}, demo_dir=str(demos),
+                      demo_source="scripted", image_size=32, num_channels=4, video=True,
                       run_dir=str(tmp_path / "r"))  # fmt: skip
     run = train(cfg)
     frames = run / "replay_frames.npy"
