@@ -396,6 +396,10 @@ def test_remedies_anchored_sets_the_bundle_under_your_own_settings():
         apply_preset(TrainConfig(remedies="best"), {"remedies"})
     with pytest.raises(ModemUserError, match="remedies=anchored is for algo=modem"):
         apply_preset(TrainConfig(remedies="anchored", algo="tdmpc"), {"remedies", "algo"})
+    evidence = apply_preset(TrainConfig(remedies="evidence", steps=6000, seed_steps=1000), set())
+    assert evidence == replace(cfg, remedies="evidence", handover_evidence=True,
+                               handover_bc_all=True, bc_noise=0.05)  # fmt: skip
+    check(evidence)
 
 
 # -- in the trainer --------------------------------------------------------------------------

@@ -138,11 +138,18 @@ def test_a_remedies_bundle_is_named_once_in_labels(tmp_path):
     make_run(tmp_path, "paper", [(1000, 0.0)], steps=6000, seed_steps=1000)
     make_run(tmp_path, "anch", [(1000, 0.4)], remedies="anchored", **bundle)
     make_run(tmp_path, "anch10", [(1000, 0.4)], remedies="anchored", **{**bundle, "bc_weight": 2.5})
+    evidence = {**bundle, **REMEDIES["evidence"]}
+    make_run(tmp_path, "evid", [(1000, 0.5)], remedies="evidence", **evidence)
+    # the evidence bundle's settings given one by one on top of anchored: the same method
+    make_run(tmp_path, "by-hand", [(1000, 0.6)], remedies="anchored", **evidence, seed=2)
     runs = find_runs([tmp_path])
     labels = {r.path.name: lab for r, lab in zip(runs, method_labels(runs), strict=True)}
     assert labels["paper"] == "modem remedies=none"
     assert labels["anch"] == "modem remedies=anchored"
     assert labels["anch10"] == "modem bc_weight=2.5 remedies=anchored"
+    assert labels["evid"] == labels["by-hand"] == "modem remedies=evidence"
+    rows = {(r["method"], r["step"]): r for r in task_table(runs, [1000])}
+    assert rows[("modem remedies=evidence", 1000)]["n"] == 2  # one method, two seeds
 
 
 def test_a_method_has_one_label_on_every_task(tmp_path):

@@ -165,6 +165,39 @@ def with_bc_policy(runs: list[Run]) -> list[Run]:
     return [r for r in runs if r.algo not in ("bc", "bc-frozen")] + list(policies.values()) + frozen
 
 
+def _bundle_values(name: str, config: dict) -> dict[str, object]:
+    """Every setting any ``remedies`` bundle sets (and mix_steps), as bundle ``name`` sets it
+    for a run of ``config``'s steps: the bundle's value, else the default."""
+    from dataclasses import fields
+
+    from modem.config.train import REMEDIES, TrainConfig
+
+    defaults = {f.name: f.default for f in fields(TrainConfig)}
+    keys = {k for bundle in REMEDIES.values() for k in bundle} | {"mix_steps"}
+    expected = {k: defaults[k] for k in keys} | REMEDIES[name]
+    if name != "none":
+        expected["mix_steps"] = max(1, int(config["steps"]) - int(config["seed_steps"]))
+    return expected
+
+
+def _as_bundle(config: dict) -> dict:
+    """``config`` with ``remedies`` set to the bundle whose every setting it has, if one has:
+    a run given a bundle's settings one by one is that bundle's method (e.g. remedies=anchored
+    with handover_evidence, handover_bc_all and bc_noise=0.05 is remedies=evidence)."""
+    from dataclasses import fields
+
+    from modem.config.train import REMEDIES, TrainConfig
+
+    if str(config.get("algo", "modem")) != "modem" or "steps" not in config:
+        return config
+    defaults = {f.name: f.default for f in fields(TrainConfig)}
+    for name in REMEDIES:
+        expected = _bundle_values(name, config)
+        if all(str(config.get(k, defaults[k])) == str(v) for k, v in expected.items()):
+            return {**config, "remedies": name}
+    return config
+
+
 def _bundled(config: dict) -> set[str]:
     """The settings of a run that its ``remedies`` bundle explains (they take the bundle's
     values, or the defaults for remedies=none): ``remedies=...`` names them in a label."""
@@ -176,11 +209,8 @@ def _bundled(config: dict) -> set[str]:
     if name not in REMEDIES:
         return set()
     defaults = {f.name: f.default for f in fields(TrainConfig)}
-    keys = {k for bundle in REMEDIES.values() for k in bundle} | {"mix_steps"}
-    expected = {k: defaults[k] for k in keys} | REMEDIES[name]
-    if name != "none":
-        expected["mix_steps"] = max(1, int(config["steps"]) - int(config["seed_steps"]))
-    return {k for k in keys if str(config.get(k, defaults[k])) == str(expected[k])}
+    expected = _bundle_values(name, config)
+    return {k for k, v in expected.items() if str(config.get(k, defaults[k])) == str(v)}
 
 
 def method_labels(runs: list[Run]) -> list[str]:
@@ -188,16 +218,17 @@ def method_labels(runs: list[Run]) -> list[str]:
     runs of that algo on some task (so ablations of one algo get distinct names, and the same
     ones on every task: a suite's table groups by them); settings a ``remedies=`` bundle
     explains are left to its name."""
+    configs = [_as_bundle(r.config) for r in runs]
     varying: dict[str, set[str]] = {}  # algo -> the settings that tell its methods apart
     for algo, task in {(r.algo, r.task) for r in runs}:
-        peers = [r for r in runs if r.algo == algo and r.task == task]
-        keys = {k for r in peers for k in r.config} - set(NOT_A_METHOD)
-        differ = {k for k in keys if len({str(r.config.get(k)) for r in peers}) > 1}
+        peers = [c for r, c in zip(runs, configs, strict=True) if (r.algo, r.task) == (algo, task)]
+        keys = {k for c in peers for k in c} - set(NOT_A_METHOD)
+        differ = {k for k in keys if len({str(c.get(k)) for c in peers}) > 1}
         varying.setdefault(algo, set()).update(differ)
     labels = []
-    for run in runs:
-        bundled = _bundled(run.config)
-        extra = [f"{k}={run.config.get(k)}" for k in sorted(varying[run.algo]) if k not in bundled]
+    for run, config in zip(runs, configs, strict=True):
+        bundled = _bundled(config)
+        extra = [f"{k}={config.get(k)}" for k in sorted(varying[run.algo]) if k not in bundled]
         labels.append(" ".join([run.algo, *extra]))
     return labels
 

@@ -91,8 +91,9 @@ class TrainConfig:
     preset: str = "paper"  # paper | quick (applied before your overrides)
     # none (the paper's MoDem) | anchored (the remedies of issue 11 that keep the demos' head
     # start: freeze_pretrain, plan_centre=policy, bc_weight=10, ibrl, and the handover to the
-    # planner, episode by episode, over the rest of the run; docs/training.md). Your own
-    # settings of those win.
+    # planner, episode by episode, over the rest of the run; docs/training.md) | evidence
+    # (anchored, with the handover following the evidence: handover_evidence,
+    # handover_bc_all, bc_noise=0.05). Your own settings of those win.
     remedies: str = "none"
     # observations
     obs: str = "rgb+state"  # rgb+state | rgb | state
@@ -242,13 +243,18 @@ class Phases:
 
 
 # remedies=anchored (issue 11): what keeps MoDem at or above its BC policy at small budgets
-# (docs/results.md section 5). mix_steps, unless set, is the rest of the run after seeding.
+# (docs/results.md section 5): a frozen BC policy beside the planner, a clock handover from
+# one to the other. remedies=evidence: the same, with the handover following the evidence
+# (EvidenceHandover over every BC episode, at a fixed noise of 0.05) instead of the clock.
+# mix_steps, unless set, is the rest of the run after seeding.
+_ANCHORED: dict[str, Any] = dict(
+    freeze_pretrain=True, plan_centre="policy", bc_weight=10.0, ibrl=True, bc_centre_std=0.0,
+    mix_unit="episode",
+)  # fmt: skip
 REMEDIES: dict[str, dict[str, Any]] = {
     "none": {},
-    "anchored": dict(
-        freeze_pretrain=True, plan_centre="policy", bc_weight=10.0, ibrl=True, bc_centre_std=0.0,
-        mix_unit="episode",
-    ),
+    "anchored": _ANCHORED,
+    "evidence": {**_ANCHORED, "handover_evidence": True, "bc_noise": 0.05, "handover_bc_all": True},
 }  # fmt: skip
 
 
@@ -270,7 +276,7 @@ def apply_preset(cfg: TrainConfig, overrides: set[str]) -> TrainConfig:
             f"algo={cfg.algo}"
         )
     values = {k: v for k, v in REMEDIES[cfg.remedies].items() if k not in overrides}
-    if cfg.remedies == "anchored" and "mix_steps" not in overrides:
+    if cfg.remedies != "none" and "mix_steps" not in overrides:
         values["mix_steps"] = max(1, cfg.steps - cfg.seed_steps)
     return replace(cfg, **values)
 
