@@ -16,6 +16,7 @@ from modem.report import (
     archive_runs,
     bootstrap_ci,
     find_runs,
+    head_start_table,
     iqm,
     method_labels,
     stratified_iqm_ci,
@@ -99,13 +100,35 @@ def test_write_report_and_cli(tmp_path, capsys):
     text = write_report([str(tmp_path / "runs")], tmp_path / "out")
     assert "| mw-drawer-close | modem | 2000 | success |" in text
     assert "| walker-run | tdmpc | 1000 | return |" in text  # dense task: return
-    for name in ("report.md", "tasks.csv", "suites.csv", "curves/mw-drawer-close.png"):
+    assert "Head start" in text and "| mw-drawer-close | modem | 1 | 0.4 |" in text
+    for name in ("report.md", "tasks.csv", "suites.csv", "head_start.csv",
+                 "curves/mw-drawer-close.png"):  # fmt: skip
         assert (tmp_path / "out" / name).is_file()
     assert main(["report", str(tmp_path / "runs"), f"out={tmp_path / 'o2'}", "steps=[1000]"]) == 0
     assert "report:" in capsys.readouterr().out
     with pytest.raises(ModemUserError, match="no run with evaluations"):
         find_runs([tmp_path / "out"])
     assert main(["report"]) == 2
+
+
+def test_the_head_start_table_measures_each_seed_against_its_own_bc_level(tmp_path):
+    make_run(tmp_path, "s1", [(1000, 0.4), (2000, 0.3), (3000, 0.9)], bc=0.4)
+    make_run(tmp_path, "s2", [(1000, 0.2), (2000, 0.1), (3000, 0.7)], bc=0.2, seed=2)
+    make_run(tmp_path, "s3", [(1000, 0.1), (2000, 0.6)], bc=0.3, seed=3)  # not at 3000 yet
+    make_run(tmp_path, "td", [(1000, 0.0)], algo="tdmpc")  # no BC level: not in the table
+    (row,) = head_start_table(find_runs([tmp_path]))
+    assert (row["task"], row["method"], row["n"]) == ("mw-drawer-close", "modem", 3)
+    assert row["bc"] == pytest.approx(0.3)
+    assert row["after_phase_2"] == pytest.approx((0.4 + 0.2 + 0.1) / 3)  # first evaluations
+    assert row["lowest_step"] == 1000  # 3000 is not reached by every seed
+    assert row["lowest_vs_bc"] == pytest.approx(0.7 / 3 - 0.3)
+    assert row["end_step"] == 2000 and row["end"] == pytest.approx(1.0 / 3)
+    assert row["end_ci_low"] <= row["end"] <= row["end_ci_high"]
+    assert row["above_bc"] is False  # the end's CI overlaps the BC's
+    make_run(tmp_path / "high", "h1", [(1000, 0.9)], bc=0.1)
+    make_run(tmp_path / "high", "h2", [(1000, 0.8)], bc=0.2, seed=2)
+    (high,) = head_start_table(find_runs([tmp_path / "high"]))
+    assert high["above_bc"] is True and high["lowest_vs_bc"] == pytest.approx(0.7)
 
 
 def test_baselines_and_old_runs_share_one_table(tmp_path):

@@ -298,6 +298,45 @@ def task_table(runs: list[Run], steps: list[int], seed: int = 0) -> list[dict]:
     return rows
 
 
+HEAD_START_COLUMNS = ["task", "method", "n", "bc", "bc_ci_low", "bc_ci_high", "after_phase_2",
+                      "lowest_vs_bc", "lowest_step", "end_step", "end", "end_ci_low",
+                      "end_ci_high", "above_bc"]  # fmt: skip
+
+
+def head_start_table(runs: list[Run], seed: int = 0) -> list[dict]:
+    """Per (task, method) of runs that evaluated their BC policy after phase 1 (MoDem's): did
+    it keep the demos' head start? Over the seeds of the group, each against its own BC level:
+    ``bc`` (mean BC level, with its 95% bootstrap CI), ``after_phase_2`` (mean of each run's
+    first evaluation after phase 1, the one at the end of seeding and model pretraining),
+    ``lowest_vs_bc`` (the lowest mean over seeds at any step that every seed reached, minus
+    ``bc``, and its ``lowest_step``), ``end`` (the mean at the last step every seed reached,
+    ``end_step``, with its CI) and ``above_bc``: the end's CI lies wholly above the BC's."""
+    rng = np.random.default_rng(seed)
+    groups: dict[tuple[str, str], list[Run]] = {}
+    for run, label in zip(runs, method_labels(runs), strict=True):
+        if not run.constant and run.bc_value is not None and len(run.steps):
+            groups.setdefault((run.task, label), []).append(run)
+    rows = []
+    for (task, label), members in sorted(groups.items()):
+        bc = np.array([r.bc_value for r in members], dtype=np.float64)
+        common = sorted(set.intersection(*(set(map(int, r.steps)) for r in members)))
+        if not common:
+            continue
+        means = {step: float(np.mean([value_at(r, step) for r in members])) for step in common}
+        lowest = min(common, key=lambda step: (means[step], step))
+        end = common[-1]
+        end_values = np.array([value_at(r, end) for r in members], dtype=np.float64)
+        bc_lo, bc_hi = bootstrap_ci(bc, rng)
+        end_lo, end_hi = bootstrap_ci(end_values, rng)
+        rows.append(dict(task=task, method=label, n=len(members), bc=float(bc.mean()),
+                         bc_ci_low=bc_lo, bc_ci_high=bc_hi,
+                         after_phase_2=float(np.mean([r.values[0] for r in members])),
+                         lowest_vs_bc=means[lowest] - float(bc.mean()), lowest_step=lowest,
+                         end_step=end, end=means[end], end_ci_low=end_lo, end_ci_high=end_hi,
+                         above_bc=bool(end_lo > bc_hi)))  # fmt: skip
+    return rows
+
+
 def suite_table(runs: list[Run], steps: list[int], seed: int = 0) -> list[dict]:
     """One row per (suite, method, step): IQM over tasks and seeds, stratified bootstrap CI;
     only tasks where the method has a value at that step count (``tasks`` says how many)."""
@@ -463,8 +502,10 @@ def write_report(paths: list[str], out: Path, steps: list[int] | None = None) ->
     steps = steps or default_steps(runs)
     tasks = task_table(runs, steps)
     suites = suite_table(runs, steps)
+    head_start = head_start_table(runs)
     out.mkdir(parents=True, exist_ok=True)
-    for name, rows in (("tasks.csv", tasks), ("suites.csv", suites)):
+    tables = {"tasks.csv": tasks, "suites.csv": suites, "head_start.csv": head_start}
+    for name, rows in tables.items():
         with (out / name).open("w", newline="") as f:
             writer = csv.DictWriter(f, fieldnames=list(rows[0]) if rows else ["empty"])
             writer.writeheader()
@@ -475,6 +516,10 @@ def write_report(paths: list[str], out: Path, steps: list[int] | None = None) ->
         markdown(tasks, ["task", "method", "step", "metric", "n", "mean", "ci_low", "ci_high"]),
         "IQM over tasks and seeds per suite, 95% stratified bootstrap CI",
         markdown(suites, ["suite", "method", "step", "tasks", "n", "iqm", "ci_low", "ci_high"]),
+        "Head start (runs that evaluated their BC policy): mean over seeds against the same "
+        "seeds' BC level; lowest = the lowest mean at a step every seed reached, minus BC; "
+        "above_bc = the 95% CIs at the end and of BC do not overlap",
+        markdown(head_start, HEAD_START_COLUMNS),
         "curves: " + ", ".join(str(p) for p in plots),
     ])  # fmt: skip
     (out / "report.md").write_text(text + "\n")
