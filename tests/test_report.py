@@ -165,8 +165,11 @@ def test_a_remedies_bundle_is_named_once_in_labels(tmp_path):
     make_run(tmp_path, "evid", [(1000, 0.5)], remedies="evidence", **evidence)
     # the evidence bundle's settings given one by one on top of anchored: the same method
     make_run(tmp_path, "by-hand", [(1000, 0.6)], remedies="anchored", **evidence, seed=2)
+    # and seed 1 of it again, by hand: the same run as "evid", counted once
+    make_run(tmp_path, "evid-again", [(1000, 0.5)], remedies="anchored", **evidence)
     runs = find_runs([tmp_path])
     labels = {r.path.name: lab for r, lab in zip(runs, method_labels(runs), strict=True)}
+    assert "evid-again" not in labels
     assert labels["paper"] == "modem remedies=none"
     assert labels["anch"] == "modem remedies=anchored"
     assert labels["anch10"] == "modem bc_weight=2.5 remedies=anchored"

@@ -121,7 +121,8 @@ def drop_duplicates(runs: list[Run], log=print) -> list[Run]:
     the furthest evaluation kept (the first in path order at a tie); each one dropped is named."""
 
     def identity(run: Run) -> tuple:
-        settings = sorted((k, str(v)) for k, v in run.config.items() if k not in NOT_A_METHOD)
+        config = _as_bundle(run.config)  # a bundle by name or setting by setting: one method
+        settings = sorted((k, str(v)) for k, v in config.items() if k not in NOT_A_METHOD)
         return (run.task, run.algo, run.seed, *settings)
 
     def reach(run: Run) -> int:
