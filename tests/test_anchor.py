@@ -440,8 +440,13 @@ def test_an_anchored_run_trains_logs_and_resumes(tmp_path, demo_cache):
     assert evals[0]["phase"] == "bc" and evals[1]["phase"] == "seed"
     assert evals[1]["return"] == evals[0]["return"]
     with (run / "train.csv").open() as f:
-        shares = [float(r["bc_action_share"]) for r in csv.DictReader(f) if r["bc_action_share"]]
+        rows = [r for r in csv.DictReader(f) if r["bc_action_share"]]
+    shares = [float(r["bc_action_share"]) for r in rows]
     assert shares and shares[0] > shares[-1]  # the handover: fewer BC actions as it goes
+    # IBRL's picks of the BC action over the acting controller's: a share of each episode
+    # that bc_action_share includes
+    for r in rows:
+        assert 0 <= float(r["ibrl_bc_share"]) <= float(r["bc_action_share"]) <= 1
     assert resume_run(run) == run  # complete: nothing to do, and the bc_model loads
     assert 0 <= evaluate_checkpoint(run, episodes=1)["success"] <= 1
 

@@ -292,11 +292,14 @@ class Trainer(Runner):
                 start_step = self.progress.step
 
                 bc_shares: list[float] = []
+                ibrl_shares: list[float] = []
 
-                def act(obs, t, start_step=start_step, bc_shares=bc_shares):
+                def act(obs, t, start_step=start_step, bc_shares=bc_shares, ibrl=ibrl_shares):
                     action = self.agent.act(obs, step=start_step + t, first=t == 0, eval_mode=False)
                     if "bc_action" in self.agent.last_decision:
                         bc_shares.append(self.agent.last_decision["bc_action"])
+                    if "ibrl_bc" in self.agent.last_decision:
+                        ibrl.append(self.agent.last_decision["ibrl_bc"])
                     return action
 
                 ret, success = self.run_episode(act)
@@ -304,6 +307,8 @@ class Trainer(Runner):
                 logs = self.updates(self.progress.step - start_step, start_step)
                 if bc_shares:  # the share of this episode's actions that were the BC policy's
                     logs["bc_action_share"] = float(np.mean(bc_shares))
+                if ibrl_shares:  # ... that IBRL took from the BC policy over the controller's
+                    logs["ibrl_bc_share"] = float(np.mean(ibrl_shares))
                 if self.agent.bc_acted_episode is not None:  # mix_unit=episode: which acted
                     logs["bc_episode"] = float(self.agent.bc_acted_episode)
                 if self.agent.gate is not None:  # handover_gate / handover_evidence
@@ -343,6 +348,7 @@ class Trainer(Runner):
         due, as ``num_envs=1`` does after each episode."""
         start_step = self.progress.step
         bc_shares: list[float] = []
+        ibrl_shares: list[float] = []
 
         def act(observations, t):
             actions = self.agent.act_batch(
@@ -350,6 +356,8 @@ class Trainer(Runner):
             )
             if "bc_action" in self.agent.last_decision:  # the batch's share, per step
                 bc_shares.append(self.agent.last_decision["bc_action"])
+            if "ibrl_bc" in self.agent.last_decision:
+                ibrl_shares.append(self.agent.last_decision["ibrl_bc"])
             return actions
 
         step = start_step
@@ -358,6 +366,8 @@ class Trainer(Runner):
             step = episode.end_step
             if bc_shares:
                 logs["bc_action_share"] = float(np.mean(bc_shares))
+            if ibrl_shares:
+                logs["ibrl_bc_share"] = float(np.mean(ibrl_shares))
             if episode.dropped is not None:
                 self.log_dropped(episode)
             self.log_episode(episode.ret, episode.success, "interact", logs, step=step)

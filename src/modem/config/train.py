@@ -160,7 +160,9 @@ class TrainConfig:
     # the BC controller, not its last 20. Right for a BC controller that does not change
     # (bc_centre_std=0, the bundle's: the frozen BC action with fixed noise), where a window
     # only follows noise (results.md section 5, coffee-push seed 2); needs bc_centre_std=0 and
-    # a fixed bc_noise
+    # a fixed bc_noise. With ibrl=true (the bundle's) it may still drift: IBRL keeps the
+    # noise-free BC action where the learned Q ranks it above the noisy one (train.csv's
+    # ibrl_bc_share); adroit-door seed 1's BC episodes went from 0.04 to 0.26 success
     handover_bc_all: bool = False
     # MoDem-V2's ensemble: q_pairs pairs of Q heads (each bootstraps from its own target pair;
     # the policy maximises their mean of pair minima); the planner scores a sequence by
