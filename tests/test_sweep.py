@@ -112,6 +112,16 @@ def test_a_run_folder_of_other_settings_is_refused(tmp_path):
         check_same_run(tmp_path, {**same, "task": "mw-push"}, {"task", "seed"})
     with pytest.raises(ModemUserError, match=r"bc_noise=null, .* \(bc_noise=null,0.05\)"):
         check_same_run(tmp_path, {**same, "bc_noise": 0.05}, {"bc_noise"})
+    # remedies=evidence given by name, on a run made with its settings one by one: the same run
+    from modem.config.train import REMEDIES
+
+    by_hand = {**REMEDIES["evidence"], "remedies": "anchored", "algo": "modem", "steps": 6000,
+               "seed_steps": 1000, "mix_steps": 5000}  # fmt: skip
+    (tmp_path / "hand").mkdir()
+    OmegaConf.save(OmegaConf.create(by_hand), tmp_path / "hand" / "config.yaml")
+    check_same_run(tmp_path / "hand", {"remedies": "evidence"}, {"remedies"})
+    with pytest.raises(ModemUserError, match="holds a run with remedies=anchored"):
+        check_same_run(tmp_path / "hand", {"remedies": "none"}, {"remedies"})
 
 
 def tiny(*changes: str) -> list[str]:

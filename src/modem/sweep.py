@@ -118,6 +118,8 @@ def check_same_run(run_dir: Path, values: dict, user_keys: set[str]) -> None:
         return
     saved = OmegaConf.to_container(OmegaConf.load(path), resolve=True)
     for key in sorted(user_keys - set(NOT_IN_DIRNAME) - NOT_COMPARED):
+        if key == "remedies" and values.get(key) == _saved_bundle(saved):
+            continue  # a bundle's settings given one by one then, by its name now: the same run
         if key in saved and key in values and saved[key] != values[key]:
             old, new = _as_setting(saved[key]), _as_setting(values[key])
             raise ModemUserError(
@@ -126,6 +128,16 @@ def check_same_run(run_dir: Path, values: dict, user_keys: set[str]) -> None:
                 "one would continue that run. Give this sweep another name=, or sweep both "
                 f"values in one command ({key}={old},{new})"
             )
+
+
+def _saved_bundle(saved: dict) -> str | None:
+    """The ``remedies`` bundle a saved run's settings equal (modem.report names runs by it)."""
+    from modem.report import _as_bundle
+
+    try:
+        return str(_as_bundle(saved).get("remedies"))
+    except (KeyError, TypeError, ValueError):  # a config too old or partial to tell
+        return None
 
 
 def _as_setting(value) -> str:
