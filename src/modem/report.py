@@ -166,9 +166,10 @@ def with_bc_policy(runs: list[Run]) -> list[Run]:
     return [r for r in runs if r.algo not in ("bc", "bc-frozen")] + list(policies.values()) + frozen
 
 
-def _bundle_values(name: str, config: dict) -> dict[str, object]:
-    """Every setting any ``remedies`` bundle sets (and mix_steps), as bundle ``name`` sets it
-    for a run of ``config``'s steps: the bundle's value, else the default."""
+def _explained_by(name: str, config: dict) -> tuple[set[str], set[str]]:
+    """(every setting any ``remedies`` bundle sets, plus mix_steps; those of them where
+    ``config`` has the value bundle ``name`` gives a run of its steps: the bundle's value,
+    else the default)."""
     from dataclasses import fields
 
     from modem.config.train import REMEDIES, TrainConfig
@@ -178,23 +179,20 @@ def _bundle_values(name: str, config: dict) -> dict[str, object]:
     expected = {k: defaults[k] for k in keys} | REMEDIES[name]
     if name != "none":
         expected["mix_steps"] = max(1, int(config["steps"]) - int(config["seed_steps"]))
-    return expected
+    return keys, {k for k in keys if str(config.get(k, defaults[k])) == str(expected[k])}
 
 
 def _as_bundle(config: dict) -> dict:
     """``config`` with ``remedies`` set to the bundle whose every setting it has, if one has:
     a run given a bundle's settings one by one is that bundle's method (e.g. remedies=anchored
     with handover_evidence, handover_bc_all and bc_noise=0.05 is remedies=evidence)."""
-    from dataclasses import fields
-
-    from modem.config.train import REMEDIES, TrainConfig
+    from modem.config.train import REMEDIES
 
     if str(config.get("algo", "modem")) != "modem" or "steps" not in config:
         return config
-    defaults = {f.name: f.default for f in fields(TrainConfig)}
     for name in REMEDIES:
-        expected = _bundle_values(name, config)
-        if all(str(config.get(k, defaults[k])) == str(v) for k, v in expected.items()):
+        keys, explained = _explained_by(name, config)
+        if explained == keys:
             return {**config, "remedies": name}
     return config
 
@@ -202,16 +200,10 @@ def _as_bundle(config: dict) -> dict:
 def _bundled(config: dict) -> set[str]:
     """The settings of a run that its ``remedies`` bundle explains (they take the bundle's
     values, or the defaults for remedies=none): ``remedies=...`` names them in a label."""
-    from dataclasses import fields
-
-    from modem.config.train import REMEDIES, TrainConfig
+    from modem.config.train import REMEDIES
 
     name = str(config.get("remedies", "none"))
-    if name not in REMEDIES:
-        return set()
-    defaults = {f.name: f.default for f in fields(TrainConfig)}
-    expected = _bundle_values(name, config)
-    return {k for k, v in expected.items() if str(config.get(k, defaults[k])) == str(v)}
+    return _explained_by(name, config)[1] if name in REMEDIES else set()
 
 
 def method_labels(runs: list[Run]) -> list[str]:
