@@ -248,6 +248,16 @@ def test_update_with_frozen_encoder_and_policy_trains_only_the_rest():
             "handover_evidence=true needs num_envs=1",
         ),
         ({"handover_bc_all": True}, "set handover_evidence=true too"),
+        ({"handover_training": "clock"}, "set handover_evidence=true too, or leave"),
+        (
+            {
+                "handover_evidence": True,
+                "mix_steps": 100,
+                "mix_unit": "episode",
+                "handover_training": "both",
+            },
+            "handover_training='both' is not allowed; use evidence or clock",
+        ),
         (
             {
                 "handover_bc_all": True,
@@ -565,6 +575,45 @@ def test_the_evidence_can_keep_every_bc_episode():
     assert agent.gate.keep_all_bc
     cfg = replace(TrainConfig(), handover_bc_all=True, handover_evidence=True, mix_steps=100,
                   mix_unit="episode", bc_centre_std=0.0, bc_noise=0.05)  # fmt: skip
+    check(cfg)  # accepted
+
+
+def test_the_clock_training_keeps_the_schedule_and_the_evidence_picks_evaluation():
+    from modem.agent.handover import EvidenceHandover
+
+    rule = EvidenceHandover(window=4, min_episodes=2, explore=0.2, training="clock")
+    assert rule.planner_probability(0.6, eval_mode=True) == 0.0  # no evidence: BC evaluates
+    for scheduled, share in ((0.0, 0.2), (0.6, 0.6), (1.0, 0.8)):  # the clock, in [0.2, 0.8]
+        assert rule.planner_probability(scheduled, eval_mode=False) == share
+    for r in (-50.0, -40.0):
+        rule.record(bc=True, episode_return=r)
+    for r in (-100.0, -90.0):
+        rule.record(bc=False, episode_return=r)
+    assert rule.p_better() < 0.01  # BC is the better one: it evaluates, the clock still trains
+    assert rule.planner_probability(0.9, eval_mode=True) == 0.0
+    assert rule.planner_probability(0.9, eval_mode=False) == 0.8
+    for r in (-10.0, -12.0, -8.0, -10.0):
+        rule.record(bc=False, episode_return=r)
+    assert rule.p_better() > 0.99  # the planner is: it evaluates, training is not matched to p
+    assert rule.planner_probability(0.3, eval_mode=True) == 1.0
+    assert rule.planner_probability(0.3, eval_mode=False) == 0.3
+    with pytest.raises(ValueError, match="training='often'"):
+        EvidenceHandover(training="often")
+    agent = make_agent(AnchorConfig(mix_start=0, mix_steps=10_000, bc_centre_std=0.0,
+                                    mix_unit="episode", handover_evidence=True,
+                                    handover_training="clock"))  # fmt: skip
+    assert agent.gate.training == "clock"
+    agent.snapshot_bc()
+    obs_batch = [{"state": np.zeros(3, np.float32)}] * 64
+    for bc, ret in ((True, -90.0), (False, -20.0), (True, -80.0), (False, -25.0)) * 3:
+        agent._episode_bc = torch.tensor([bc])
+        agent.record_episode(ret)
+    agent.act_batch(obs_batch, step=1, first=True, eval_mode=True)  # the planner evaluates
+    assert agent.last_decision["bc_centred"] == 0.0
+    agent.act_batch(obs_batch, step=1, first=True, eval_mode=False)  # schedule ~0: 0.2 planner
+    assert 0.6 < agent.last_decision["bc_centred"] < 0.95
+    cfg = replace(TrainConfig(), handover_evidence=True, handover_training="clock",
+                  mix_steps=100, mix_unit="episode")  # fmt: skip
     check(cfg)  # accepted
 
 

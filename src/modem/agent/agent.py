@@ -59,6 +59,8 @@ class AnchorConfig:
       acts with the more likely better one), instead of the schedule. ``handover_bc_all``: the
       BC side of that comparison is every BC episode, not its last 20 (for a BC controller
       that does not change: ``bc_centre_std=0`` and a fixed ``bc_noise``).
+      ``handover_training="clock"``: the evidence picks only evaluation's controller; training
+      keeps the schedule's share of planner episodes, in [0.2, 0.8].
     """
 
     bc_weight: float = 0.0
@@ -72,6 +74,7 @@ class AnchorConfig:
     handover_gate: bool = False  # ours: hold the handover while the planner trails BC (handover.py)
     handover_evidence: bool = False  # ours: P(planner) from the evidence, not the clock (same)
     handover_bc_all: bool = False  # ours: the evidence's BC side is every BC episode (same)
+    handover_training: str = "evidence"  # ours: training's split, evidence | clock (same)
 
     @property
     def needs_bc_model(self) -> bool:
@@ -163,7 +166,10 @@ class TDMPCAgent:
         self.gate: HandoverGate | EvidenceHandover | None = (
             HandoverGate()
             if config.anchor.handover_gate
-            else EvidenceHandover(keep_all_bc=config.anchor.handover_bc_all)
+            else EvidenceHandover(
+                keep_all_bc=config.anchor.handover_bc_all,
+                training=config.anchor.handover_training,
+            )
             if config.anchor.handover_evidence
             else None
         )

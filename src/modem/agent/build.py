@@ -96,6 +96,7 @@ def build_agent(
             handover_gate=cfg.handover_gate,
             handover_evidence=cfg.handover_evidence,
             handover_bc_all=cfg.handover_bc_all,
+            handover_training=cfg.handover_training,
         ),
     )
     agent = TDMPCAgent(

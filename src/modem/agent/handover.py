@@ -90,15 +90,25 @@ class EvidenceHandover(ControllerReturns):
     evidence. The schedule (``mix_steps``) then plays no part: where the planner is better
     sooner than the clock says (coffee-push, results.md section 5) it takes over sooner, and
     where it is worse (adroit-door) it does not take over. Not a published rule: say so where
-    it is used."""
+    it is used.
+
+    ``training="clock"``: the evidence chooses only the controller that evaluation acts with;
+    training keeps the schedule's share of planner episodes, kept in [explore, 1 - explore]
+    (train on the clock, deploy by the evidence). The planner then gets as many episodes to
+    learn from as under the clock (no lock-in on the BC controller when the evidence is slow,
+    results.md section 5, shelf-place seed 1), while evaluation keeps the BC policy where the
+    planner is not yet the more likely better one (adroit-door under the clock)."""
 
     window: int = 20  # episodes per controller in the comparison
     min_episodes: int = 5  # below this for either controller: no evidence yet
     explore: float = 0.2  # training: each controller's least share of the episodes
+    training: str = "evidence"  # evidence (probability matching) | clock (the schedule's share)
 
     def __post_init__(self) -> None:
         if self.min_episodes < 2 or not 0.0 <= self.explore <= 0.5:
             raise ValueError(f"min_episodes={self.min_episodes} (>= 2), explore={self.explore}")
+        if self.training not in ("evidence", "clock"):
+            raise ValueError(f"training={self.training!r}: use evidence or clock")
 
     def p_better(self) -> float | None:
         """P(the planner's mean return > the BC policy's), None without enough episodes."""
@@ -113,10 +123,12 @@ class EvidenceHandover(ControllerReturns):
     def planner_probability(self, scheduled: float, *, eval_mode: bool) -> float:
         """P(act with the learned planner); ``scheduled`` counts only before the evidence."""
         p = self.p_better()
-        if p is None:
-            return 0.0 if eval_mode else max(scheduled, self.explore)
         if eval_mode:
-            return 1.0 if p > 0.5 else 0.0
+            return 0.0 if p is None else float(p > 0.5)
+        if self.training == "clock":
+            return min(max(scheduled, self.explore), 1.0 - self.explore)
+        if p is None:
+            return max(scheduled, self.explore)
         return min(max(p, self.explore), 1.0 - self.explore)
 
     def log_values(self) -> dict[str, float]:

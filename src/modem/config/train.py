@@ -164,6 +164,11 @@ class TrainConfig:
     # noise-free BC action where the learned Q ranks it above the noisy one (train.csv's
     # ibrl_bc_share); adroit-door seed 1's BC episodes went from 0.04 to 0.26 success
     handover_bc_all: bool = False
+    # ours: with handover_evidence, how training splits its episodes between the two
+    # controllers: evidence (P(planner) = the evidence's p, in [0.2, 0.8]) | clock (the
+    # schedule's P(planner), in [0.2, 0.8]: train on the clock, deploy by the evidence, whose
+    # choice then only decides which controller evaluation acts with)
+    handover_training: str = "evidence"
     # MoDem-V2's ensemble: q_pairs pairs of Q heads (each bootstraps from its own target pair;
     # the policy maximises their mean of pair minima); the planner scores a sequence by
     # value_min_w * min + value_mean_w * mean + value_std_w * std over every head's return
@@ -450,6 +455,15 @@ def check_anchor(cfg: TrainConfig) -> None:
             f"for a BC controller that does not change: bc_centre_std=0 (the frozen BC action; "
             f"with bc_centre_std > 0 it is picked by the learned Q); bc_centre_std="
             f"{cfg.bc_centre_std}" + hint
+        )
+    if cfg.handover_training not in ("evidence", "clock"):
+        raise ModemUserError(
+            f"handover_training={cfg.handover_training!r} is not allowed; use evidence or clock"
+        )
+    if cfg.handover_training != "evidence" and not cfg.handover_evidence:
+        raise ModemUserError(
+            f"handover_training={cfg.handover_training} splits the episodes of "
+            "handover_evidence: set handover_evidence=true too, or leave handover_training out"
         )
     if cfg.handover_gate and cfg.handover_evidence:
         raise ModemUserError(
