@@ -93,6 +93,25 @@ def test_controller_episodes_prints_a_table_per_run(tmp_path):
     assert empty.returncode == 2 and "no run directory" in empty.stderr
 
 
+def test_handover_replay_keeps_the_bc_level_until_the_planner_is_the_better_one(tmp_path):
+    run = tmp_path / "sweep" / "seed=1,task=mw-reach"
+    run.mkdir(parents=True)
+    (run / "config.yaml").write_text("task: mw-reach\n")
+    (run / "eval.csv").write_text("step,phase,success\n0,bc,0.5\n1000,interact,0.1\n"
+                                  "2000,interact,0.9\n")  # fmt: skip
+    bc_then_planner = [(1.0, -50.0), (0.0, -100.0)] * 5 + [(0.0, -10.0)] * 5  # to 1500
+    rows = [f"{100 * (i + 1)},interact,{ret},{bc}" for i, (bc, ret) in enumerate(bc_then_planner)]
+    (run / "train.csv").write_text("step,phase,episode_return,bc_episode\n"
+                                   + "\n".join([*rows, "1600,interact,,"]) + "\n")  # fmt: skip
+    script = str(BENCH / "handover_replay.py")
+    args = [sys.executable, script, str(tmp_path / "sweep"), "--windowed", "--window", "5"]
+    proc = subprocess.run(args, capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert "1K 0.00 0.10->0.50" in proc.stdout  # the planner was worse: BC's level instead
+    assert "2K 1.00 0.90->0.90" in proc.stdout  # its last 5 beat BC's: its own evaluation
+    assert "mw-reach (1 seeds): BC 0.50, lowest +0.00, 2000: 0.90 / 0.90" in proc.stdout
+
+
 @pytest.mark.parametrize("reference", [None, "."], ids=["missing", "not-a-checkout"])
 def test_reference_speed_without_reference_exits_2(reference, tmp_path):
     args = [] if reference is None else ["--reference", str(tmp_path / reference)]

@@ -444,30 +444,32 @@ def archive_runs(paths: list[str | Path], dest: Path) -> tuple[list[Path], list[
     return archived, unfinished
 
 
+def bc_acted(row: dict) -> bool | None:
+    """Whether the BC controller acted a phase-3 training episode (a train.csv row) of a run
+    whose handover draws one controller per episode: its ``bc_episode`` is 1; in runs from
+    before that column, its ``bc_action_share`` is 1 (a planner episode in which IBRL kept
+    every BC action counts as BC there). None where the row says neither."""
+    if row.get("bc_episode") not in (None, ""):
+        return float(row["bc_episode"]) == 1.0
+    if row.get("bc_action_share") not in (None, ""):
+        return float(row["bc_action_share"]) >= 0.999
+    return None
+
+
 def controller_episodes(run_dir: Path, window: int) -> list[dict]:
     """The phase-3 training episodes of a run whose handover draws one controller per episode
     (``mix_unit=episode``), per ``window`` interaction steps: how often the episodes the BC
     controller acted succeeded, and those the learned planner acted (training noise
-    included). An episode is the BC controller's where train.csv's ``bc_episode`` is 1; in
-    runs from before that column, where its ``bc_action_share`` is 1 (a planner episode in
-    which IBRL kept every BC action counts as BC there). ``p_end`` is the evidence rule's
+    included; which acted: :func:`bc_acted`). ``p_end`` is the evidence rule's
     last logged P(the planner is better) (train.csv's ``handover_p_better``) at or before the
     window's end, None where the run logged none (``handover_evidence=false``)."""
     from modem.runlog import CsvLog
 
     logged = CsvLog(run_dir / "train.csv").rows()
     rows = [r for r in logged if r.get("phase") == "interact" and r.get("episode_success")]
-
-    def by_bc(row: dict) -> bool | None:
-        if row.get("bc_episode") not in (None, ""):
-            return float(row["bc_episode"]) == 1.0
-        if row.get("bc_action_share") not in (None, ""):
-            return float(row["bc_action_share"]) >= 0.999
-        return None
-
     table: dict[int, dict[bool, list[float]]] = {}
     for row in rows:
-        bc = by_bc(row)
+        bc = bc_acted(row)
         if bc is None:
             continue
         start = (int(float(row["step"])) - 1) // window * window

@@ -1,0 +1,103 @@
+"""What evaluation would have acted with if the evidence rule had chosen its controller, replayed
+over finished runs (issue 11, docs/results.md section 5: "train on the clock, deploy by the
+evidence", ``handover_training=clock``).
+
+    python benchmarks/handover_replay.py RUN_DIR... [--window 20] [--min-episodes 5] [--windowed]
+
+For runs whose handover draws one controller per episode (``mix_unit=episode``, e.g.
+``remedies=anchored``), feeds each run's phase-3 training episodes, in order, to
+:class:`modem.agent.handover.EvidenceHandover` (every BC episode kept, as
+``handover_bc_all=true``; ``--windowed``: its last ``--window`` only), and at each evaluation
+step takes the rule's P(the planner is better). Where P > 0.5 the replayed evaluation is the
+run's own (its planner acted); otherwise it is the run's BC level. That replacement is exact:
+the frozen BC policy evaluates to the same value at every step (same episode seeds, the same
+noise-free actions). What the replay does not give: the training episodes are the run's own,
+made under its rule; with ``handover_training=clock`` the planner's share is kept in
+[0.2, 0.8], and ``remedies=evidence`` fixes the BC noise at 0.05, so a real run's training
+data differ. Prints each run, then per task the mean over its seeds (steps every seed reached).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections import defaultdict
+from pathlib import Path
+
+import numpy as np
+
+from modem.agent.handover import EvidenceHandover
+from modem.report import bc_acted, run_dirs
+from modem.runlog import CsvLog
+
+
+def replay(run: Path, rule: EvidenceHandover) -> tuple[float, dict[int, tuple]] | None:
+    """(BC level, {eval step: (P or None, the run's evaluation, the replayed one)}), or None
+    for a run without per-episode controller logs."""
+    episodes = [r for r in CsvLog(run / "train.csv").rows()
+                if r.get("phase") == "interact" and r.get("episode_return") not in (None, "")
+                and bc_acted(r) is not None]  # fmt: skip
+    evals = CsvLog(run / "eval.csv").rows()
+    bc = [float(r["success"]) for r in evals if r["phase"] == "bc"]
+    if not episodes or not bc:
+        return None
+    out: dict[int, tuple] = {}
+    i = 0
+    for row in evals:
+        step = int(float(row["step"]))
+        if row["phase"] != "interact":
+            continue
+        while i < len(episodes) and int(float(episodes[i]["step"])) <= step:
+            rule.record(bc=bool(bc_acted(episodes[i])),
+                        episode_return=float(episodes[i]["episode_return"]))  # fmt: skip
+            i += 1
+        p = rule.p_better()
+        own = float(row["success"])
+        out[step] = (p, own, own if p is not None and p > 0.5 else bc[0])
+    return bc[0], out
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("runs", nargs="+", type=Path, help="run directories or folders of them")
+    parser.add_argument("--window", type=int, default=20, help="episodes per controller")
+    parser.add_argument("--min-episodes", type=int, default=5, help="before this: BC evaluates")
+    parser.add_argument("--windowed", action="store_true", help="BC side: its last --window")
+    args = parser.parse_args(argv)
+    if args.window < 1 or args.min_episodes < 2:
+        parser.error("use --window >= 1 and --min-episodes >= 2")
+    found = [d for p in args.runs for d in run_dirs(p)]
+    if not found:
+        print(f"no run directory (config.yaml and eval.csv) under {args.runs}", file=sys.stderr)
+        return 2
+    by_task: dict[str, list[tuple[float, dict[int, tuple]]]] = defaultdict(list)
+    for run in found:
+        rule = EvidenceHandover(window=args.window, min_episodes=args.min_episodes,
+                                keep_all_bc=not args.windowed)  # fmt: skip
+        result = replay(run, rule)
+        if result is None:
+            print(f"{run}: no per-episode controller log (mix_unit=episode runs only)")
+            continue
+        bc, steps = result
+        cells = " ".join(
+            f"{s // 1000}K {'-' if p is None else f'{p:.2f}'} {own:.2f}->{new:.2f}"
+            for s, (p, own, new) in steps.items()
+        )
+        print(f"{run.name}: BC {bc:.2f} | step P(planner better) own->replayed: {cells}")
+        task = run.name.split("task=")[-1] if "task=" in run.name else run.name
+        by_task[task].append(result)
+    print("\nper task, mean over seeds: BC, lowest replayed - BC, replayed / own at the last step")
+    for task, results in sorted(by_task.items()):
+        common = sorted(set.intersection(*(set(steps) for _, steps in results)))
+        if not common:
+            continue
+        bc = float(np.mean([b for b, _ in results]))
+        replayed = [float(np.mean([steps[s][2] for _, steps in results])) for s in common]
+        own = float(np.mean([steps[common[-1]][1] for _, steps in results]))
+        print(f"{task} ({len(results)} seeds): BC {bc:.2f}, lowest {min(replayed) - bc:+.2f}, "
+              f"{common[-1]}: {replayed[-1]:.2f} / {own:.2f}")  # fmt: skip
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
