@@ -410,6 +410,9 @@ def test_remedies_anchored_sets_the_bundle_under_your_own_settings():
     assert evidence == replace(cfg, remedies="evidence", handover_evidence=True,
                                handover_bc_all=True, bc_noise=0.05)  # fmt: skip
     check(evidence)
+    guarded = apply_preset(TrainConfig(remedies="guarded", steps=6000, seed_steps=1000), set())
+    assert guarded == replace(evidence, remedies="guarded", handover_training="clock")
+    check(guarded)
 
 
 # -- in the trainer --------------------------------------------------------------------------

@@ -93,7 +93,9 @@ class TrainConfig:
     # start: freeze_pretrain, plan_centre=policy, bc_weight=10, ibrl, and the handover to the
     # planner, episode by episode, over the rest of the run; docs/training.md) | evidence
     # (anchored, with the handover following the evidence: handover_evidence,
-    # handover_bc_all, bc_noise=0.05). Your own settings of those win.
+    # handover_bc_all, bc_noise=0.05) | guarded (evidence, but training keeps the clock and
+    # the evidence picks only evaluation's controller: handover_training=clock). Your own
+    # settings of those win.
     remedies: str = "none"
     # observations
     obs: str = "rgb+state"  # rgb+state | rgb | state
@@ -253,6 +255,8 @@ class Phases:
 # (docs/results.md section 5): a frozen BC policy beside the planner, a clock handover from
 # one to the other. remedies=evidence: the same, with the handover following the evidence
 # (EvidenceHandover over every BC episode, at a fixed noise of 0.05) instead of the clock.
+# remedies=guarded: evidence's rule, but training keeps the clock (handover_training=clock):
+# the evidence only picks the controller that evaluation acts with.
 # mix_steps, unless set, is the rest of the run after seeding.
 _ANCHORED: dict[str, Any] = dict(
     freeze_pretrain=True, plan_centre="policy", bc_weight=10.0, ibrl=True, bc_centre_std=0.0,
@@ -262,7 +266,8 @@ REMEDIES: dict[str, dict[str, Any]] = {
     "none": {},
     "anchored": _ANCHORED,
     "evidence": {**_ANCHORED, "handover_evidence": True, "bc_noise": 0.05, "handover_bc_all": True},
-}  # fmt: skip
+}
+REMEDIES["guarded"] = {**REMEDIES["evidence"], "handover_training": "clock"}  # fmt: skip
 
 
 def apply_preset(cfg: TrainConfig, overrides: set[str]) -> TrainConfig:
