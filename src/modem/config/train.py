@@ -262,12 +262,15 @@ _ANCHORED: dict[str, Any] = dict(
     freeze_pretrain=True, plan_centre="policy", bc_weight=10.0, ibrl=True, bc_centre_std=0.0,
     mix_unit="episode",
 )  # fmt: skip
+_EVIDENCE: dict[str, Any] = {
+    **_ANCHORED, "handover_evidence": True, "bc_noise": 0.05, "handover_bc_all": True,
+}  # fmt: skip
 REMEDIES: dict[str, dict[str, Any]] = {
     "none": {},
     "anchored": _ANCHORED,
-    "evidence": {**_ANCHORED, "handover_evidence": True, "bc_noise": 0.05, "handover_bc_all": True},
+    "evidence": _EVIDENCE,
+    "guarded": {**_EVIDENCE, "handover_training": "clock"},
 }
-REMEDIES["guarded"] = {**REMEDIES["evidence"], "handover_training": "clock"}  # fmt: skip
 
 
 def apply_preset(cfg: TrainConfig, overrides: set[str]) -> TrainConfig:
