@@ -15,6 +15,10 @@ noise-free actions). What the replay does not give: the training episodes are th
 made under its rule; with ``handover_training=clock`` the planner's share is kept in
 [0.2, 0.8], and ``remedies=evidence`` fixes the BC noise at 0.05, so a real run's training
 data differ. Prints each run, then per task the mean over its seeds (steps every seed reached).
+
+``--bc-level``: another rule instead, not built into the agent: the planner evaluates where the
+success rate of its last ``--window`` training episodes (at least ``--min-episodes``) is above
+the BC policy's evaluated success (the run's phase-1 evaluation); "P" is then that rate.
 """
 
 from __future__ import annotations
@@ -31,7 +35,32 @@ from modem.report import bc_acted, run_dirs
 from modem.runlog import CsvLog
 
 
-def replay(run: Path, rule: EvidenceHandover) -> tuple[float, dict[int, tuple]] | None:
+class BcLevelRule:
+    """``--bc-level``: the planner evaluates where the success rate of its last ``window``
+    training episodes (at least ``min_episodes``) is above ``bc``, the BC policy's evaluated
+    success; ``rate`` is what the replay prints in P's place."""
+
+    def __init__(self, window: int, min_episodes: int) -> None:
+        self.window, self.min_episodes = window, min_episodes
+        self.planner: list[float] = []
+        self.bc = 0.0
+
+    def record(self, *, bc: bool, success: float) -> None:
+        """One training episode's success, and whether the BC controller acted it."""
+        if not bc:
+            self.planner = [*self.planner, success][-self.window :]
+
+    def rate(self) -> float | None:
+        if len(self.planner) < self.min_episodes:
+            return None
+        return float(np.mean(self.planner))
+
+    def planner_evaluates(self) -> bool:
+        rate = self.rate()
+        return rate is not None and rate > self.bc
+
+
+def replay(run: Path, rule: EvidenceHandover | BcLevelRule) -> tuple[float, dict] | None:
     """(BC level, {eval step: (P or None, the run's evaluation, the replayed one)}), or None
     for a run without per-episode controller logs."""
     episodes = [r for r in CsvLog(run / "train.csv").rows()
@@ -41,6 +70,8 @@ def replay(run: Path, rule: EvidenceHandover) -> tuple[float, dict[int, tuple]] 
     bc = [float(r["success"]) for r in evals if r["phase"] == "bc"]
     if not episodes or not bc:
         return None
+    if isinstance(rule, BcLevelRule):
+        rule.bc = bc[0]
     out: dict[int, tuple] = {}
     i = 0
     for row in evals:
@@ -48,12 +79,21 @@ def replay(run: Path, rule: EvidenceHandover) -> tuple[float, dict[int, tuple]] 
         if row["phase"] != "interact":
             continue
         while i < len(episodes) and int(float(episodes[i]["step"])) <= step:
-            rule.record(bc=bool(bc_acted(episodes[i])),
-                        episode_return=float(episodes[i]["episode_return"]))  # fmt: skip
+            episode = episodes[i]
+            if isinstance(rule, BcLevelRule):
+                rule.record(bc=bool(bc_acted(episode)),
+                            success=float(episode.get("episode_success") or 0.0))  # fmt: skip
+            else:
+                rule.record(bc=bool(bc_acted(episode)),
+                            episode_return=float(episode["episode_return"]))  # fmt: skip
             i += 1
-        p = rule.p_better()
         own = float(row["success"])
-        out[step] = (p, own, own if p is not None and p > 0.5 else bc[0])
+        if isinstance(rule, BcLevelRule):
+            p, planner = rule.rate(), rule.planner_evaluates()
+        else:
+            p = rule.p_better()
+            planner = p is not None and p > 0.5
+        out[step] = (p, own, own if planner else bc[0])
     return bc[0], out
 
 
@@ -63,6 +103,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--window", type=int, default=20, help="episodes per controller")
     parser.add_argument("--min-episodes", type=int, default=5, help="before this: BC evaluates")
     parser.add_argument("--windowed", action="store_true", help="BC side: its last --window")
+    parser.add_argument(
+        "--bc-level",
+        action="store_true",
+        help="rule: the planner's training success vs BC's evaluated level",
+    )
     args = parser.parse_args(argv)
     if args.window < 1 or args.min_episodes < 2:
         parser.error("use --window >= 1 and --min-episodes >= 2")
@@ -72,8 +117,12 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     by_task: dict[str, list[tuple[float, dict[int, tuple]]]] = defaultdict(list)
     for run in found:
-        rule = EvidenceHandover(window=args.window, min_episodes=args.min_episodes,
-                                keep_all_bc=not args.windowed)  # fmt: skip
+        rule: EvidenceHandover | BcLevelRule = (
+            BcLevelRule(args.window, args.min_episodes)
+            if args.bc_level
+            else EvidenceHandover(window=args.window, min_episodes=args.min_episodes,
+                                  keep_all_bc=not args.windowed)
+        )  # fmt: skip
         result = replay(run, rule)
         if result is None:
             print(f"{run}: no per-episode controller log (mix_unit=episode runs only)")

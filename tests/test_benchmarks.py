@@ -110,6 +110,16 @@ def test_handover_replay_keeps_the_bc_level_until_the_planner_is_the_better_one(
     assert "1K 0.00 0.10->0.50" in proc.stdout  # the planner was worse: BC's level instead
     assert "2K 1.00 0.90->0.90" in proc.stdout  # its last 5 beat BC's: its own evaluation
     assert "mw-reach (1 seeds): BC 0.50, lowest +0.00, 2000: 0.90 / 0.90" in proc.stdout
+    # --bc-level: the planner's training success (here 0 of its first 5, 5 of its last 5,
+    # from episode_success) against BC's evaluated 0.5
+    train = "step,phase,episode_return,episode_success,bc_episode\n" + "\n".join(
+        f"{100 * (i + 1)},interact,{ret},{float(ret > -20)},{bc}"
+        for i, (bc, ret) in enumerate(bc_then_planner)
+    )
+    (run / "train.csv").write_text(train + "\n")
+    level = subprocess.run([*args, "--bc-level"], capture_output=True, text=True, timeout=120)
+    assert level.returncode == 0, level.stderr[-3000:]
+    assert "1K 0.00 0.10->0.50" in level.stdout and "2K 1.00 0.90->0.90" in level.stdout
 
 
 @pytest.mark.parametrize("reference", [None, "."], ids=["missing", "not-a-checkout"])
