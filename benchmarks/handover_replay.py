@@ -26,6 +26,7 @@ from __future__ import annotations
 import argparse
 import sys
 from collections import defaultdict
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -35,34 +36,48 @@ from modem.report import bc_acted, run_dirs
 from modem.runlog import CsvLog
 
 
+class EvidenceRule:
+    """The agent's rule (:class:`EvidenceHandover`) fed train.csv rows: the planner
+    evaluates where P(its mean return is the higher one) > 0.5."""
+
+    def __init__(self, rule: EvidenceHandover) -> None:
+        self.rule = rule
+
+    def record(self, row: dict) -> None:
+        self.rule.record(bc=bool(bc_acted(row)), episode_return=float(row["episode_return"]))
+
+    def decide(self) -> tuple[float | None, bool]:
+        """(P, whether the planner evaluates)."""
+        p = self.rule.p_better()
+        return p, p is not None and p > 0.5
+
+
 class BcLevelRule:
     """``--bc-level``: the planner evaluates where the success rate of its last ``window``
     training episodes (at least ``min_episodes``) is above ``bc``, the BC policy's evaluated
-    success; ``rate`` is what the replay prints in P's place."""
+    success; that rate is what the replay prints in P's place."""
 
-    def __init__(self, window: int, min_episodes: int) -> None:
-        self.window, self.min_episodes = window, min_episodes
+    def __init__(self, window: int, min_episodes: int, bc: float) -> None:
+        self.window, self.min_episodes, self.bc = window, min_episodes, bc
         self.planner: list[float] = []
-        self.bc = 0.0
 
-    def record(self, *, bc: bool, success: float) -> None:
-        """One training episode's success, and whether the BC controller acted it."""
-        if not bc:
+    def record(self, row: dict) -> None:
+        if not bc_acted(row):
+            success = float(row.get("episode_success") or 0.0)
             self.planner = [*self.planner, success][-self.window :]
 
-    def rate(self) -> float | None:
+    def decide(self) -> tuple[float | None, bool]:
+        """(the planner's success rate, whether the planner evaluates)."""
         if len(self.planner) < self.min_episodes:
-            return None
-        return float(np.mean(self.planner))
-
-    def planner_evaluates(self) -> bool:
-        rate = self.rate()
-        return rate is not None and rate > self.bc
+            return None, False
+        rate = float(np.mean(self.planner))
+        return rate, rate > self.bc
 
 
-def replay(run: Path, rule: EvidenceHandover | BcLevelRule) -> tuple[float, dict] | None:
+def replay(run: Path, make_rule: Callable[[float], EvidenceRule | BcLevelRule]
+           ) -> tuple[float, dict] | None:  # fmt: skip
     """(BC level, {eval step: (P or None, the run's evaluation, the replayed one)}), or None
-    for a run without per-episode controller logs."""
+    for a run without per-episode controller logs; ``make_rule(BC level)`` gives the rule."""
     episodes = [r for r in CsvLog(run / "train.csv").rows()
                 if r.get("phase") == "interact" and r.get("episode_return") not in (None, "")
                 and bc_acted(r) is not None]  # fmt: skip
@@ -70,8 +85,7 @@ def replay(run: Path, rule: EvidenceHandover | BcLevelRule) -> tuple[float, dict
     bc = [float(r["success"]) for r in evals if r["phase"] == "bc"]
     if not episodes or not bc:
         return None
-    if isinstance(rule, BcLevelRule):
-        rule.bc = bc[0]
+    rule = make_rule(bc[0])
     out: dict[int, tuple] = {}
     i = 0
     for row in evals:
@@ -79,20 +93,10 @@ def replay(run: Path, rule: EvidenceHandover | BcLevelRule) -> tuple[float, dict
         if row["phase"] != "interact":
             continue
         while i < len(episodes) and int(float(episodes[i]["step"])) <= step:
-            episode = episodes[i]
-            if isinstance(rule, BcLevelRule):
-                rule.record(bc=bool(bc_acted(episode)),
-                            success=float(episode.get("episode_success") or 0.0))  # fmt: skip
-            else:
-                rule.record(bc=bool(bc_acted(episode)),
-                            episode_return=float(episode["episode_return"]))  # fmt: skip
+            rule.record(episodes[i])
             i += 1
+        p, planner = rule.decide()
         own = float(row["success"])
-        if isinstance(rule, BcLevelRule):
-            p, planner = rule.rate(), rule.planner_evaluates()
-        else:
-            p = rule.p_better()
-            planner = p is not None and p > 0.5
         out[step] = (p, own, own if planner else bc[0])
     return bc[0], out
 
@@ -117,13 +121,15 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     by_task: dict[str, list[tuple[float, dict[int, tuple]]]] = defaultdict(list)
     for run in found:
-        rule: EvidenceHandover | BcLevelRule = (
-            BcLevelRule(args.window, args.min_episodes)
-            if args.bc_level
-            else EvidenceHandover(window=args.window, min_episodes=args.min_episodes,
-                                  keep_all_bc=not args.windowed)
-        )  # fmt: skip
-        result = replay(run, rule)
+
+        def make_rule(bc: float) -> EvidenceRule | BcLevelRule:
+            if args.bc_level:
+                return BcLevelRule(args.window, args.min_episodes, bc)
+            return EvidenceRule(EvidenceHandover(window=args.window,
+                                                 min_episodes=args.min_episodes,
+                                                 keep_all_bc=not args.windowed))  # fmt: skip
+
+        result = replay(run, make_rule)
         if result is None:
             print(f"{run}: no per-episode controller log (mix_unit=episode runs only)")
             continue
