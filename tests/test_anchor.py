@@ -291,6 +291,19 @@ def test_paper_defaults_have_every_remedy_off():
     assert not cfg.freeze_pretrain and cfg.plan_centre == "zero" and not cfg.ibrl
     assert cfg.bc_weight == cfg.bc_encoder == 0.0 and cfg.mix_steps == 0
     assert cfg.q_pairs == 1 and (cfg.value_min_w, cfg.value_mean_w, cfg.value_std_w) == (1, 0, 0)
+    assert not cfg.value_clip
+
+
+def test_value_clip_takes_its_range_from_the_tasks_rewards():
+    from modem.agent.build import loss_weights
+
+    clipped = replace(TrainConfig(), value_clip=True)
+    assert loss_weights(clipped, "mw-coffee-push", "sparse").value_range == pytest.approx(
+        (-100.0, 0.0)
+    )  # gamma 0.99, rewards -1 or 0 per step
+    assert loss_weights(TrainConfig(), "mw-coffee-push", "sparse").value_range is None
+    with pytest.raises(ModemUserError, match="walker-run has dense rewards"):
+        loss_weights(clipped, "walker-run", "dense")
 
 
 # -- the ensemble (MoDem-V2) -----------------------------------------------------------------

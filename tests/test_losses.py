@@ -8,7 +8,14 @@ import pytest
 import torch
 
 from batches import random_batch
-from modem.agent.losses import LossWeights, bc_loss, ema_update, policy_loss, tdmpc_loss
+from modem.agent.losses import (
+    LossWeights,
+    bc_loss,
+    ema_update,
+    policy_loss,
+    tdmpc_loss,
+    value_range,
+)
 from modem.agent.world_model import ModelSizes, WorldModel
 
 SIZES = ModelSizes(latent_dim=8, mlp_dim=32, enc_dim=16, num_channels=4)
@@ -49,6 +56,32 @@ def test_value_and_reward_terms_by_hand():
     assert logs["reward_loss"] == pytest.approx(float(expected_reward), rel=1e-5)
     assert logs["value_loss"] == pytest.approx(2 * float(expected_reward), rel=1e-5)
     torch.testing.assert_close(prio, 2 * (r[0].abs() + 0.5 * r[1].abs()))
+
+
+def test_value_clip_clamps_the_td_target_by_hand():
+    # fresh model: Q outputs 0, so the TD target is r_t itself, clipped to the range (HER's
+    # clip_return); the value loss and the logged target follow the clipped r, the reward loss
+    # the raw r
+    model = make_model()
+    batch = random_batch(h=2, b=4)
+    w = LossWeights(value_range=(-0.5, 0.25))
+    _, _, _, logs = tdmpc_loss(model, copy.deepcopy(model), batch, w)
+    r, clipped = batch.reward, batch.reward.clamp(-0.5, 0.25)
+    assert float(r.min()) < -0.5 and float(r.max()) > 0.25  # the clip does something here
+    expected_value = 2 * (clipped[0] ** 2 + 0.5 * clipped[1] ** 2).mean()
+    assert logs["value_loss"] == pytest.approx(float(expected_value), rel=1e-5)
+    assert logs["target_mean"] == pytest.approx(float(clipped.mean()), rel=1e-5)
+    assert logs["reward_loss"] == pytest.approx(float((r[0] ** 2 + 0.5 * r[1] ** 2).mean()))
+    assert logs["value_mean"] == 0.0  # Q of the replayed actions, still zero-initialised
+    unclipped = tdmpc_loss(model, copy.deepcopy(model), batch)[3]
+    assert unclipped["target_mean"] == pytest.approx(float(r.mean()), rel=1e-5)
+
+
+def test_value_range_of_sparse_rewards():
+    assert value_range("sparse", 0.99) == pytest.approx((-100.0, 0.0))
+    assert value_range("sparse", 0.9) == pytest.approx((-10.0, 0.0))
+    with pytest.raises(ValueError, match="dense"):
+        value_range("dense", 0.99)
 
 
 def test_importance_weights_scale_the_loss():

@@ -3,13 +3,14 @@ a task's spec: what MoDem's trainer, FERM, ``modem eval`` and ``modem diagnose``
 
 from __future__ import annotations
 
+from dataclasses import replace
 from typing import TYPE_CHECKING, Any
 
 import torch
 
 from modem.agent.agent import AgentConfig, AnchorConfig, TDMPCAgent
 from modem.agent.buffer import BufferSpec
-from modem.agent.losses import LossWeights
+from modem.agent.losses import LossWeights, value_range
 from modem.agent.planner import PlannerConfig
 from modem.agent.pretrained import (
     FrozenImageEncoder,
@@ -20,6 +21,7 @@ from modem.agent.pretrained import (
 )
 from modem.agent.world_model import ModelSizes
 from modem.config.train import Derived, TrainConfig, augment_images
+from modem.errors import ModemUserError
 
 if TYPE_CHECKING:
     from modem.envs import ModemEnv
@@ -43,6 +45,19 @@ def load_frozen_encoder(
         if log is not None:
             log(f"frozen image encoder: {description}")
     return FrozenImageEncoder(resnet, env.task_spec.frame_stack)
+
+
+def loss_weights(cfg: TrainConfig, task: str, reward_type: str) -> LossWeights:
+    """The paper's loss weights, with ``value_clip``'s range from the task's reward type."""
+    weights = LossWeights()
+    if not cfg.value_clip:
+        return weights
+    if reward_type != "sparse":
+        raise ModemUserError(
+            f"value_clip=true clips TD targets to the values sparse rewards allow; {task} has "
+            f"{reward_type} rewards, whose range is not known: leave value_clip=false"
+        )
+    return replace(weights, value_range=value_range(reward_type, weights.gamma))
 
 
 def build_agent(
@@ -70,7 +85,7 @@ def build_agent(
             enc_dim=cfg.enc_dim,
             num_channels=cfg.num_channels,
         ),
-        losses=LossWeights(),
+        losses=loss_weights(cfg, spec.task, spec.reward_type),
         q_pairs=cfg.q_pairs,
         planner=PlannerConfig(
             samples=cfg.samples,

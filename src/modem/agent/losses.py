@@ -51,6 +51,19 @@ class LossWeights:
     gamma: float = 0.99
     clamp: float = 1e4
     policy_std: float = 0.05  # noise of pi(z') in the TD target (TD-MPC: min_std)
+    # (low, high): TD targets clipped to the values the task's rewards allow (HER's
+    # clip_return; :func:`value_range`); None = not clipped (TD-MPC)
+    value_range: tuple[float, float] | None = None
+
+
+def value_range(reward_type: str, gamma: float) -> tuple[float, float]:
+    """The values a discounted return can take on a task with ``reward_type``: sparse rewards
+    are -1 or 0 per step (``ModemEnv.step``), so [-1/(1-gamma), 0]; HER clips its critic's
+    targets to the same range (openai/baselines her/ddpg.py: clip_return, clip_pos_returns).
+    Dense rewards have no known bound: a ValueError."""
+    if reward_type != "sparse":
+        raise ValueError(f"no known value range for {reward_type!r} rewards (sparse only)")
+    return (-1.0 / (1.0 - gamma), 0.0)
 
 
 def frozen_image_features(model: WorldModel, batch: Batch) -> torch.Tensor | None:
@@ -174,6 +187,8 @@ def tdmpc_terms(
             bc_next = bc_model.pi(bc_z.flatten(0, 1))
             q_next = torch.maximum(q_next, _pair_min(target.q_all(flat_next, bc_next)))
         td_target = batch.reward + w.gamma * q_next.view(pairs, horizon, -1)  # (P, H, B)
+        if w.value_range is not None:
+            td_target = td_target.clamp(*w.value_range)
 
     z = _encode_steps(model, batch, slice(0, 1), feats)[0]
     rollout = [z]  # z_0..z_H; the latent rollout first, then every head once on all steps
@@ -207,6 +222,9 @@ def tdmpc_terms(
         "value_loss": value_loss.detach().mean(),
         "total_loss": total.detach().mean(),
         "weighted_loss": loss.detach(),
+        # the critic against the range of values: Q of the replayed actions and its targets
+        "value_mean": q.detach().mean(),
+        "target_mean": td_target.mean(),
     }
     if bc_error is not None:
         stats["encoder_bc_loss"] = bc_error.detach()

@@ -137,6 +137,10 @@ class TrainConfig:
     bc_encoder: float = 0.0  # the same BC error, this weight, in the world-model loss (encoder)
     ibrl: bool = False  # IBRL: frozen BC action vs planner action, higher target min-Q wins
     # (acting and TD target; hengyuan-hu/ibrl rl/q_agent.py)
+    # HER's target clipping (Andrychowicz et al. 2017; openai/baselines her/ddpg.py clip_return
+    # = 1/(1-gamma), clip_pos_returns): TD targets clipped to the values a sparse task can have,
+    # [-1/(1-gamma), 0] (rewards -1 or 0 per step); sparse-reward tasks only
+    value_clip: bool = False
     mix_steps: int = 0  # MoDem-V2 mix_schedule: P(learned planner) 0 -> 1 over these steps,
     # else the BC-centred planner; 0 = off (always the learned planner)
     mix_start: int | None = None  # where that ramp starts; null = seed_steps
