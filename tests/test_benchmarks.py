@@ -93,6 +93,27 @@ def test_controller_episodes_prints_a_table_per_run(tmp_path):
     assert empty.returncode == 2 and "no run directory" in empty.stderr
 
 
+def test_value_trace_reads_q_back_from_the_policy_loss_and_marks_impossible_values(tmp_path):
+    run = tmp_path / "sweep" / "seed=1,task=adroit-door"
+    run.mkdir(parents=True)
+    (run / "config.yaml").write_text("task: adroit-door\nhorizon: 1\nbc_weight: 10.0\n")
+    (run / "eval.csv").write_text("step,phase,success\n0,bc,0.5\n1000,interact,0.25\n")
+    # horizon 1: the policy loss sums rho^0 + rho^1 = 1.5 times the mean Q
+    (run / "train.csv").write_text(
+        "step,phase,value_loss,policy_q_loss,value_mean,target_mean\n"
+        "500,pretrain,9.0,99.0,,\n"  # phase 2 rows are left out
+        "1000,interact,1.0,15.0,-20.0,-21.0\n"  # Q -10
+        "1500,interact,3.0,-3.0,-2.0,-1.0\n"  # Q +2: above what -1/0 rewards allow
+    )
+    script = str(BENCH / "value_trace.py")
+    proc = subprocess.run([sys.executable, script, str(tmp_path / "sweep"), "--window", "1000"],
+                          capture_output=True, text=True, timeout=120)  # fmt: skip
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert "values allowed: [-100, 0]" in proc.stdout
+    assert "| 0-1000 | 1.0 | -10.0 | -20.0 | -21.0 | 0.25 |" in proc.stdout
+    assert "| 1000-2000 | 3.0 | 2.0 ! | -2.0 | -1.0 | 0.25 |" in proc.stdout
+
+
 def test_handover_replay_keeps_the_bc_level_until_the_planner_is_the_better_one(tmp_path):
     run = tmp_path / "sweep" / "seed=1,task=mw-reach"
     run.mkdir(parents=True)
