@@ -182,6 +182,17 @@ def test_td3bc_term_reaches_only_the_policy_and_pulls_it_to_the_demo_actions():
     assert logs["policy_bc_loss"] < 0.1 * before
 
 
+@pytest.mark.parametrize("bc_batch, rows", [("demos", 4), ("all", 16)])
+def test_bc_batch_chooses_the_rows_of_the_policys_bc_term(bc_batch, rows):
+    agent = make_agent(AnchorConfig(bc_weight=1.0, bc_batch=bc_batch))
+    b = random_batch(h=3, b=16)
+    with torch.no_grad():  # the BC error the update logs, before its steps change anything
+        pi = agent.model.pi(agent.model.encode(None, b.state[0]))
+        expected = torch.nn.functional.mse_loss(pi[:rows], b.action[0, :rows])
+    _, logs = agent.update(b, n_demo=4)
+    assert logs["policy_bc_loss"] == pytest.approx(float(expected), rel=1e-5)
+
+
 def test_encoder_bc_term_reaches_the_encoder_not_the_dynamics():
     agent = make_agent()
     model = agent.model
@@ -229,6 +240,8 @@ def test_update_with_frozen_encoder_and_policy_trains_only_the_rest():
         ({"algo": "tdmpc-demos", "bc_weight": 0.4}, "bc_weight > 0 need(s) demo batches"),
         ({"oversample": False, "bc_encoder": 1.0}, "bc_encoder > 0 need(s) demo batches"),
         ({"q_pairs": 0}, "q_pairs=0 is not allowed"),
+        ({"bc_batch": "replay", "bc_weight": 1.0}, "bc_batch='replay' is not allowed"),
+        ({"bc_batch": "all"}, "which bc_weight=0 turns off: set bc_weight > 0 too"),
         ({"mix_unit": "hour"}, "mix_unit='hour' is not allowed"),
         ({"value_std_w": -10.0}, "value_std_w=-10.0 needs an ensemble"),
         ({"handover_gate": True}, "handover_gate=true gates the per-episode handover"),

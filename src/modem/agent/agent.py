@@ -39,6 +39,8 @@ class AnchorConfig:
       form (Fujimoto & Gu 2021): -Q / mean|Q| + bc_weight * ||pi(z_demo) - a_demo||^2 (TD3+BC's
       alpha = 2.5 is bc_weight = 0.4); ``bc_encoder`` > 0 adds that weight times the BC error
       to the world-model loss as well, so the encoder keeps what phase 1 taught it.
+      ``bc_batch="all"``: the policy's BC term covers every row of the batch (the replayed
+      actions too), as TD3+BC does on its offline dataset, not only the demos.
     - ``ibrl``: IBRL's rule (hengyuan-hu/ibrl rl/q_agent.py ``_act_ibrl``, ``update_critic``):
       the frozen BC policy proposes an action beside the planner's (and beside pi(z') in the TD
       target); the one with the higher min-Q of the EMA target is taken.
@@ -65,6 +67,7 @@ class AnchorConfig:
 
     bc_weight: float = 0.0
     bc_encoder: float = 0.0
+    bc_batch: str = "demos"  # the rows bc_weight's term covers: demos | all (TD3+BC's own)
     ibrl: bool = False
     mix_start: int = 0
     mix_steps: int = 0
@@ -410,8 +413,9 @@ class TDMPCAgent:
 
         if train_policy:
             demo = None
-            if anchor.bc_weight > 0 and n_demo > 0:
-                demo = (latents[0][:n_demo], batch.action[0, :n_demo])
+            rows = batch.action.shape[1] if anchor.bc_batch == "all" else n_demo
+            if anchor.bc_weight > 0 and rows > 0:
+                demo = (latents[0][:rows], batch.action[0, :rows])
             pi_loss, pi_logs = policy_loss(
                 self.model, latents, self.cfg.losses.rho, demo=demo, bc_weight=anchor.bc_weight,
                 terms=self.paths.policy_terms,

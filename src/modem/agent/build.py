@@ -102,6 +102,7 @@ def build_agent(
         anchor=AnchorConfig(
             bc_weight=cfg.bc_weight,
             bc_encoder=cfg.bc_encoder,
+            bc_batch=cfg.bc_batch,
             ibrl=cfg.ibrl,
             mix_start=cfg.seed_steps if cfg.mix_start is None else cfg.mix_start,
             mix_steps=cfg.mix_steps,

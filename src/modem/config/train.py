@@ -135,6 +135,9 @@ class TrainConfig:
     bc_weight: float = 0.0  # TD3+BC term on the demo part of each batch in the policy loss
     # (Q normalised by its batch mean |Q|; TD3+BC's alpha=2.5 is 0.4); 0 = off
     bc_encoder: float = 0.0  # the same BC error, this weight, in the world-model loss (encoder)
+    # the rows bc_weight's term covers: demos (ours: the demo part of each batch) | all (every
+    # row, replayed actions too: TD3+BC's own form, whose batch is its offline dataset)
+    bc_batch: str = "demos"
     ibrl: bool = False  # IBRL: frozen BC action vs planner action, higher target min-Q wins
     # (acting and TD target; hengyuan-hu/ibrl rl/q_agent.py)
     # HER's target clipping (Andrychowicz et al. 2017; openai/baselines her/ddpg.py clip_return
@@ -409,6 +412,13 @@ def check_anchor(cfg: TrainConfig) -> None:
     """The remedies of issue 11: their ranges, and that they have what they need."""
     if cfg.mix_unit not in ("step", "episode"):
         raise ModemUserError(f"mix_unit={cfg.mix_unit!r} is not allowed; use step or episode")
+    if cfg.bc_batch not in ("demos", "all"):
+        raise ModemUserError(f"bc_batch={cfg.bc_batch!r} is not allowed; use demos or all")
+    if cfg.bc_batch != "demos" and cfg.bc_weight == 0:
+        raise ModemUserError(
+            f"bc_batch={cfg.bc_batch} chooses the rows of the BC term, which bc_weight=0 turns "
+            "off: set bc_weight > 0 too (remedies=anchored: 10)"
+        )
     if cfg.plan_centre not in ("zero", "policy"):
         raise ModemUserError(f"plan_centre={cfg.plan_centre!r} is not allowed; use zero or policy")
     if not cfg.plan_centre_std > 0:
