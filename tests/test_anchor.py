@@ -140,6 +140,29 @@ def test_ibrl_takes_the_action_with_the_higher_target_q():
     assert not np.allclose(action, np.tanh(3.0)) and agent.last_decision["ibrl_bc"] == 0.0
 
 
+@pytest.mark.parametrize("std_w, bc_wins", [(0.0, False), (-10.0, True)])
+def test_ibrl_with_an_ensemble_compares_the_planners_value_of_every_head(std_w, bc_wins):
+    weights = dict(value_min_w=0.0, value_mean_w=1.0, value_std_w=std_w)
+    planner = PlannerConfig(samples=64, elites=8, iterations=2, **weights)
+    cfg = AgentConfig(sizes=SIZES, q_pairs=2, planner=planner, anchor=AnchorConfig(ibrl=True))
+    agent = TDMPCAgent(action_dim=2, image_channels=None, image_size=None, state_dim=3, config=cfg)
+    bc = agent.snapshot_bc()
+    with torch.no_grad():
+        bc.policy[-1].weight.zero_()
+        bc.policy[-1].bias.copy_(torch.tensor([3.0, 3.0]))  # tanh -> ~(0.995, 0.995)
+
+    def q_all(z, a):  # the BC action: 0 on every head; any other: mean 1, but the heads disagree
+        bc_like = (a.sum(-1, keepdim=True) > 1.9).float()
+        spread = torch.tensor([1.0, -1.0, 1.0, -1.0])[:, None, None]
+        return (1 - bc_like) * (1 + spread)  # (4, N, 1)
+
+    agent.target.q_all = q_all
+    obs = [{"state": np.zeros(3, np.float32)}]
+    action = agent.act_batch(obs, step=0, first=True, eval_mode=True)
+    assert np.allclose(action, np.tanh(3.0)) == bc_wins
+    assert agent.last_decision["ibrl_bc"] == float(bc_wins)
+
+
 def test_ibrl_bootstrap_takes_the_better_of_policy_and_bc_action():
     agent = make_agent()
     bc = agent.snapshot_bc()

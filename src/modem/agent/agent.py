@@ -24,7 +24,13 @@ from modem.agent.losses import (
     policy_loss,
     tdmpc_loss,
 )
-from modem.agent.planner import MPPIPlanner, PlannerConfig, elite_scores, linear_schedule
+from modem.agent.planner import (
+    MPPIPlanner,
+    PlannerConfig,
+    combine_heads,
+    elite_scores,
+    linear_schedule,
+)
 from modem.agent.pretrained import FrozenImageEncoder
 from modem.agent.world_model import ModelSizes, WorldModel
 
@@ -43,7 +49,8 @@ class AnchorConfig:
       actions too), as TD3+BC does on its offline dataset, not only the demos.
     - ``ibrl``: IBRL's rule (hengyuan-hu/ibrl rl/q_agent.py ``_act_ibrl``, ``update_critic``):
       the frozen BC policy proposes an action beside the planner's (and beside pi(z') in the TD
-      target); the one with the higher min-Q of the EMA target is taken.
+      target); the one with the higher min-Q of the EMA target is taken (with an ensemble,
+      ``q_pairs`` > 1: in acting, the planner's value of every head, :meth:`ibrl_value`).
     - ``mix_start`` / ``mix_steps``: MoDem-V2's handover (``mix_schedule``): each decision uses
       the learned planner with probability rising linearly 0 -> 1 from ``mix_start`` over
       ``mix_steps`` interaction steps, else the BC-centred planner (samples around the frozen
@@ -305,10 +312,9 @@ class TDMPCAgent:
                 centred = self.bc_centred(z, bc_action, step=step, eval_mode=eval_mode)
                 actions = torch.where(use_bc[:, None], centred, actions)
         took_bc = use_bc.float()
-        if anchor.ibrl:  # IBRL: the higher min-Q of the target network wins
+        if anchor.ibrl:  # IBRL: the higher value of the target network wins
             zt = self.target.encode(rgb, state)
-            q_act = torch.min(*self.target.q(zt, actions))[:, 0]
-            q_bc = torch.min(*self.target.q(zt, bc_action))[:, 0]
+            q_act, q_bc = self.ibrl_value(zt, actions), self.ibrl_value(zt, bc_action)
             pick_bc = q_bc > q_act
             actions = torch.where(pick_bc[:, None], bc_action, actions)
             self.last_decision["ibrl_bc"] = float(pick_bc.float().mean())
@@ -316,6 +322,17 @@ class TDMPCAgent:
         self.last_decision["bc_centred"] = float(use_bc.float().mean())
         self.last_decision["bc_action"] = float(took_bc.mean())
         return actions
+
+    def ibrl_value(self, z: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        """The target network's value of ``actions`` (N, A) at ``z`` in IBRL's choice (N,):
+        min(Q1, Q2) (IBRL, TD-MPC), or with an ensemble the planner's combination of every
+        head (``value_min_w`` / ``value_mean_w`` / ``value_std_w``), so that IBRL's choice
+        is as pessimistic as the planner's scores."""
+        pc = self.cfg.planner
+        weights = (pc.value_min_w, pc.value_mean_w, pc.value_std_w)
+        if weights == (1.0, 0.0, 0.0) and len(self.target.q_heads) <= 2:
+            return torch.min(*self.target.q(z, actions))[:, 0]
+        return combine_heads(self.target.q_all(z, actions), weights)[:, 0]
 
     @torch.no_grad()
     def bc_centred(

@@ -94,10 +94,15 @@ def rollout_value(
     if weights == (1.0, 0.0, 0.0) and len(getattr(model, "q_heads", ())) <= 2:
         q1, q2 = model.q(z, end_action)
         return g + discount * torch.min(q1, q2)
-    returns = g + discount * model.q_all(z, end_action)  # (K, N, 1), every head
-    value = weights[0] * returns.min(0).values + weights[1] * returns.mean(0)
+    return combine_heads(g + discount * model.q_all(z, end_action), weights)  # every head
+
+
+def combine_heads(values: torch.Tensor, weights: tuple[float, float, float]) -> torch.Tensor:
+    """MoDem-V2's ensemble value of every head's estimate ``values`` (K, N, 1): min_w * min +
+    mean_w * mean + std_w * std over the K heads (N, 1)."""
+    value = weights[0] * values.min(0).values + weights[1] * values.mean(0)
     if weights[2]:
-        value = value + weights[2] * returns.std(0)
+        value = value + weights[2] * values.std(0)
     return value
 
 

@@ -139,7 +139,8 @@ class TrainConfig:
     # row, replayed actions too: TD3+BC's own form, whose batch is its offline dataset)
     bc_batch: str = "demos"
     ibrl: bool = False  # IBRL: frozen BC action vs planner action, higher target min-Q wins
-    # (acting and TD target; hengyuan-hu/ibrl rl/q_agent.py)
+    # (acting and TD target; hengyuan-hu/ibrl rl/q_agent.py); with q_pairs > 1 acting compares
+    # the planner's value_*_w combination of every head
     # HER's target clipping (Andrychowicz et al. 2017; openai/baselines her/ddpg.py clip_return
     # = 1/(1-gamma), clip_pos_returns): TD targets clipped to the values a sparse task can have,
     # [-1/(1-gamma), 0] (rewards -1 or 0 per step); sparse-reward tasks only
