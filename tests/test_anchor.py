@@ -265,6 +265,7 @@ def test_update_with_frozen_encoder_and_policy_trains_only_the_rest():
         ({"q_pairs": 0}, "q_pairs=0 is not allowed"),
         ({"bc_batch": "replay", "bc_weight": 1.0}, "bc_batch='replay' is not allowed"),
         ({"bc_batch": "all"}, "which bc_weight=0 turns off: set bc_weight > 0 too"),
+        ({"conservative": -1.0}, "conservative=-1.0 is not allowed"),
         ({"mix_unit": "hour"}, "mix_unit='hour' is not allowed"),
         ({"value_std_w": -10.0}, "value_std_w=-10.0 needs an ensemble"),
         ({"handover_gate": True}, "handover_gate=true gates the per-episode handover"),
@@ -327,7 +328,7 @@ def test_paper_defaults_have_every_remedy_off():
     assert not cfg.freeze_pretrain and cfg.plan_centre == "zero" and not cfg.ibrl
     assert cfg.bc_weight == cfg.bc_encoder == 0.0 and cfg.mix_steps == 0
     assert cfg.q_pairs == 1 and (cfg.value_min_w, cfg.value_mean_w, cfg.value_std_w) == (1, 0, 0)
-    assert not cfg.value_clip
+    assert not cfg.value_clip and cfg.conservative == 0.0 and cfg.bc_batch == "demos"
 
 
 def test_value_clip_takes_its_range_from_the_tasks_rewards():

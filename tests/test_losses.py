@@ -77,6 +77,29 @@ def test_value_clip_clamps_the_td_target_by_hand():
     assert unclipped["target_mean"] == pytest.approx(float(r.mean()), rel=1e-5)
 
 
+def test_conservative_penalty_trains_only_the_q_heads_and_lowers_the_policys_q():
+    # CQL's penalty alone (every other weight 0): Q(z, pi(z)) - Q(z, a) over the rollout
+    model = make_model()
+    target = copy.deepcopy(model)
+    batch = random_batch(h=3, b=16)
+    w = LossWeights(consistency=0.0, reward=0.0, value=0.0, conservative=1.0)
+    loss, _, _, logs = tdmpc_loss(model, target, batch, w)
+    assert logs["conservative_gap"] == 0.0  # zero-initialised Q heads: no gap yet
+    loss.backward()
+    grads = {n for n, p in model.named_parameters() if p.grad is not None and p.grad.any()}
+    assert grads and all(n.startswith(("q1.", "q2.")) for n in grads), grads
+    optim = torch.optim.SGD(model.parameters(), lr=0.05)
+    gaps = []
+    for _ in range(20):
+        loss, _, _, logs = tdmpc_loss(model, target, batch, w)
+        optim.zero_grad()
+        loss.backward()
+        optim.step()
+        gaps.append(logs["conservative_gap"])
+    assert gaps[-1] < gaps[5] < gaps[1] < 0  # the policy's actions rated lower and lower
+    assert "conservative_gap" not in tdmpc_loss(model, target, batch)[3]  # off by default
+
+
 def test_value_range_of_sparse_rewards():
     assert value_range("sparse", 0.99) == pytest.approx((-100.0, 0.0))
     assert value_range("sparse", 0.9) == pytest.approx((-10.0, 0.0))

@@ -48,8 +48,9 @@ def load_frozen_encoder(
 
 
 def loss_weights(cfg: TrainConfig, task: str, reward_type: str) -> LossWeights:
-    """The paper's loss weights, with ``value_clip``'s range from the task's reward type."""
-    weights = LossWeights()
+    """The paper's loss weights, with ``conservative`` and ``value_clip``'s range from the
+    task's reward type."""
+    weights = LossWeights(conservative=cfg.conservative)
     if not cfg.value_clip:
         return weights
     if reward_type != "sparse":

@@ -54,6 +54,9 @@ class LossWeights:
     # (low, high): TD targets clipped to the values the task's rewards allow (HER's
     # clip_return; :func:`value_range`); None = not clipped (TD-MPC)
     value_range: tuple[float, float] | None = None
+    # CQL's penalty (Kumar et al. 2020, eq. 3 with the current policy as mu): this weight times
+    # Q(z, pi(z)) - Q(z, a) over the latent rollout, into the Q heads only; 0 = off (TD-MPC)
+    conservative: float = 0.0
 
 
 def value_range(reward_type: str, gamma: float) -> tuple[float, float]:
@@ -203,6 +206,14 @@ def tdmpc_terms(
     reward_loss = (rho * (r_hat - batch.reward) ** 2).sum(0)
     q_error = q - td_target.repeat_interleave(2, dim=0)  # head k's target: its pair's
     value_loss = (rho * q_error.pow(2).sum(0)).sum(0)  # summed over heads (MoDem-V2 sums ACs)
+    gap = None
+    if w.conservative > 0:  # CQL: push Q of the policy's actions down, of the data's up
+        zs = torch.stack(rollout[:-1]).detach()  # the penalty trains the Q heads only
+        za_pi = torch.cat([zs, model.pi(zs).detach()], dim=-1)
+        za_data = torch.cat([zs, batch.action], dim=-1)
+        q_pi = torch.stack([head(za_pi).squeeze(-1) for head in model.q_heads])
+        q_data = torch.stack([head(za_data).squeeze(-1) for head in model.q_heads])
+        gap = (q_pi - q_data).mean(0)  # (H, B), mean over heads
     priority = (rho * q_error.abs().sum(0)).sum(0) / pairs  # one pair's scale
     latents = [z.detach() for z in rollout]
 
@@ -212,6 +223,8 @@ def tdmpc_terms(
         + w.value * value_loss.clamp(max=w.clamp)
     )
     loss = (total * batch.weight).mean()
+    if gap is not None:
+        loss = loss + w.conservative * ((rho * gap).sum(0) * batch.weight).mean()
     bc_error = None
     if bc_rows > 0 and bc_weight > 0:
         bc_error = F.mse_loss(model.pi(z[:bc_rows]), batch.action[0, :bc_rows])
@@ -228,6 +241,8 @@ def tdmpc_terms(
     }
     if bc_error is not None:
         stats["encoder_bc_loss"] = bc_error.detach()
+    if gap is not None:
+        stats["conservative_gap"] = gap.detach().mean()
     return loss, priority.detach().clamp(max=w.clamp), latents, stats
 
 

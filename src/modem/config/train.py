@@ -145,6 +145,11 @@ class TrainConfig:
     # = 1/(1-gamma), clip_pos_returns): TD targets clipped to the values a sparse task can have,
     # [-1/(1-gamma), 0] (rewards -1 or 0 per step); sparse-reward tasks only
     value_clip: bool = False
+    # CQL's penalty (Kumar et al. 2020, eq. 3, the current policy as its mu): this weight times
+    # Q(z, pi(z)) - Q(z, a_replayed) over the latent rollout, in the world-model loss, reaching
+    # only the Q heads; 0 = off. Against a critic that rates the policy's own actions above
+    # the data's (adroit-door: docs/results.md section 5, "The critic")
+    conservative: float = 0.0
     mix_steps: int = 0  # MoDem-V2 mix_schedule: P(learned planner) 0 -> 1 over these steps,
     # else the BC-centred planner; 0 = off (always the learned planner)
     mix_start: int | None = None  # where that ramp starts; null = seed_steps
@@ -426,7 +431,7 @@ def check_anchor(cfg: TrainConfig) -> None:
         raise ModemUserError(
             f"plan_centre_std={cfg.plan_centre_std} is not allowed; it must be > 0"
         )
-    for key in ("bc_weight", "bc_encoder", "mix_steps", "bc_centre_std"):
+    for key in ("bc_weight", "bc_encoder", "mix_steps", "bc_centre_std", "conservative"):
         if getattr(cfg, key) < 0:
             raise ModemUserError(f"{key}={getattr(cfg, key)} is not allowed; it must be >= 0")
     if cfg.bc_noise is not None and not 0 <= cfg.bc_noise <= 1:
