@@ -332,15 +332,17 @@ def test_paper_defaults_have_every_remedy_off():
 
 
 def test_value_clip_takes_its_range_from_the_tasks_rewards():
+    from types import SimpleNamespace
+
     from modem.agent.build import loss_weights
 
     clipped = replace(TrainConfig(), value_clip=True)
-    assert loss_weights(clipped, "mw-coffee-push", "sparse").value_range == pytest.approx(
-        (-100.0, 0.0)
-    )  # gamma 0.99, rewards -1 or 0 per step
-    assert loss_weights(TrainConfig(), "mw-coffee-push", "sparse").value_range is None
+    sparse = SimpleNamespace(task="mw-coffee-push", reward_type="sparse")
+    # gamma 0.99, rewards -1 or 0 per step
+    assert loss_weights(clipped, sparse).value_range == pytest.approx((-100.0, 0.0))
+    assert loss_weights(TrainConfig(), sparse).value_range is None
     with pytest.raises(ModemUserError, match="walker-run has dense rewards"):
-        loss_weights(clipped, "walker-run", "dense")
+        loss_weights(clipped, SimpleNamespace(task="walker-run", reward_type="dense"))
 
 
 # -- the ensemble (MoDem-V2) -----------------------------------------------------------------

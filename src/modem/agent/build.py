@@ -25,6 +25,7 @@ from modem.errors import ModemUserError
 
 if TYPE_CHECKING:
     from modem.envs import ModemEnv
+    from modem.envs.base import TaskSpec
 
 
 def load_frozen_encoder(
@@ -47,18 +48,18 @@ def load_frozen_encoder(
     return FrozenImageEncoder(resnet, env.task_spec.frame_stack)
 
 
-def loss_weights(cfg: TrainConfig, task: str, reward_type: str) -> LossWeights:
-    """The paper's loss weights, with ``conservative`` and ``value_clip``'s range from the
-    task's reward type."""
+def loss_weights(cfg: TrainConfig, spec: TaskSpec) -> LossWeights:
+    """The paper's loss weights, with ``conservative``, and ``value_clip``'s range from the
+    task's reward type (``spec.reward_type``)."""
     weights = LossWeights(conservative=cfg.conservative)
     if not cfg.value_clip:
         return weights
-    if reward_type != "sparse":
+    if spec.reward_type != "sparse":
         raise ModemUserError(
-            f"value_clip=true clips TD targets to the values sparse rewards allow; {task} has "
-            f"{reward_type} rewards, whose range is not known: leave value_clip=false"
+            f"value_clip=true clips TD targets to the values sparse rewards allow; {spec.task} "
+            f"has {spec.reward_type} rewards, whose range is not known: leave value_clip=false"
         )
-    return replace(weights, value_range=value_range(reward_type, weights.gamma))
+    return replace(weights, value_range=value_range(spec.reward_type, weights.gamma))
 
 
 def build_agent(
@@ -86,7 +87,7 @@ def build_agent(
             enc_dim=cfg.enc_dim,
             num_channels=cfg.num_channels,
         ),
-        losses=loss_weights(cfg, spec.task, spec.reward_type),
+        losses=loss_weights(cfg, spec),
         q_pairs=cfg.q_pairs,
         planner=PlannerConfig(
             samples=cfg.samples,
