@@ -14,23 +14,19 @@ long before the schedule hands over, the clock is slower than the evidence
 
 from __future__ import annotations
 
-import argparse
 import sys
-from pathlib import Path
 
-from modem.report import controller_episodes, run_dirs
+from modem.report import controller_episodes
+from run_logs import found_runs, log_parser
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("runs", nargs="+", type=Path, help="run directories or folders of them")
-    parser.add_argument("--window", type=int, default=4000, help="interaction steps per row")
+    parser = log_parser(__doc__, window=4000, window_help="interaction steps per row")
     args = parser.parse_args(argv)
     if args.window < 1:
         parser.error(f"--window {args.window}: use a number of steps >= 1")
-    found = [d for p in args.runs for d in run_dirs(p)]
+    found = found_runs(args.runs)
     if not found:
-        print(f"no run directory (config.yaml and eval.csv) under {args.runs}", file=sys.stderr)
         return 2
 
     def rate(value: float | None, n: int) -> str:

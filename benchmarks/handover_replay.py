@@ -23,8 +23,6 @@ the BC policy's evaluated success (the run's phase-1 evaluation); "P" is then th
 
 from __future__ import annotations
 
-import argparse
-import sys
 from collections import defaultdict
 from collections.abc import Callable
 from pathlib import Path
@@ -32,8 +30,9 @@ from pathlib import Path
 import numpy as np
 
 from modem.agent.handover import EvidenceHandover
-from modem.report import bc_acted, run_dirs
+from modem.report import bc_acted
 from modem.runlog import CsvLog
+from run_logs import found_runs, log_parser
 
 
 class EvidenceRule:
@@ -102,9 +101,7 @@ def replay(run: Path, make_rule: Callable[[float], EvidenceRule | BcLevelRule]
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("runs", nargs="+", type=Path, help="run directories or folders of them")
-    parser.add_argument("--window", type=int, default=20, help="episodes per controller")
+    parser = log_parser(__doc__, window=20, window_help="episodes per controller")
     parser.add_argument("--min-episodes", type=int, default=5, help="before this: BC evaluates")
     parser.add_argument("--windowed", action="store_true", help="BC side: its last --window")
     parser.add_argument(
@@ -115,9 +112,8 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if args.window < 1 or args.min_episodes < 2:
         parser.error("use --window >= 1 and --min-episodes >= 2")
-    found = [d for p in args.runs for d in run_dirs(p)]
+    found = found_runs(args.runs)
     if not found:
-        print(f"no run directory (config.yaml and eval.csv) under {args.runs}", file=sys.stderr)
         return 2
     by_task: dict[str, list[tuple[float, dict[int, tuple]]]] = defaultdict(list)
     for run in found:

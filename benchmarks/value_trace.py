@@ -15,7 +15,6 @@ can support, marked ``!``.
 
 from __future__ import annotations
 
-import argparse
 import math
 import sys
 from pathlib import Path
@@ -23,8 +22,8 @@ from pathlib import Path
 import yaml
 
 from modem.agent.losses import LossWeights, value_range
-from modem.report import run_dirs
 from modem.runlog import CsvLog
+from run_logs import found_runs, log_parser
 
 
 def _mean(values: list[float]) -> float | None:
@@ -76,15 +75,12 @@ def trace(run: Path, window: int) -> tuple[list[dict], tuple[float, float] | Non
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("runs", nargs="+", type=Path, help="run directories or folders of them")
-    parser.add_argument("--window", type=int, default=4000, help="interaction steps per row")
+    parser = log_parser(__doc__, window=4000, window_help="interaction steps per row")
     args = parser.parse_args(argv)
     if args.window < 1:
         parser.error(f"--window {args.window}: use a number of steps >= 1")
-    found = [d for p in args.runs for d in run_dirs(p)]
+    found = found_runs(args.runs)
     if not found:
-        print(f"no run directory (config.yaml and eval.csv) under {args.runs}", file=sys.stderr)
         return 2
     for run in found:
         rows, bounds = trace(run, args.window)
