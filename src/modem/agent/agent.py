@@ -27,8 +27,8 @@ from modem.agent.losses import (
 from modem.agent.planner import (
     MPPIPlanner,
     PlannerConfig,
-    combine_heads,
     elite_scores,
+    head_value,
     linear_schedule,
 )
 from modem.agent.pretrained import FrozenImageEncoder
@@ -330,9 +330,7 @@ class TDMPCAgent:
         is as pessimistic as the planner's scores."""
         pc = self.cfg.planner
         weights = (pc.value_min_w, pc.value_mean_w, pc.value_std_w)
-        if weights == (1.0, 0.0, 0.0) and len(self.target.q_heads) <= 2:
-            return torch.min(*self.target.q(z, actions))[:, 0]
-        return combine_heads(self.target.q_all(z, actions), weights)[:, 0]
+        return head_value(self.target, z, actions, weights)[:, 0]
 
     @torch.no_grad()
     def bc_centred(

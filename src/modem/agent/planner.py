@@ -91,10 +91,26 @@ def rollout_value(
         g = g + discount * reward
         discount *= gamma
     end_action = model.pi(z, policy_std, end_noise)
+    return head_value(model, z, end_action, weights, start=g, discount=discount)
+
+
+def head_value(
+    model: torch.nn.Module,
+    z: torch.Tensor,
+    action: torch.Tensor,
+    weights: tuple[float, float, float],
+    *,
+    start: torch.Tensor | float = 0.0,
+    discount: float = 1.0,
+) -> torch.Tensor:
+    """``start + discount * Q(z, action)`` scored as the planner scores it (N, 1): min(Q1, Q2)
+    for TD-MPC's weights (1, 0, 0) and one pair of heads, else :func:`combine_heads` over
+    every head's ``start + discount * Q``. The planner's value at the horizon and IBRL's choice
+    (``TDMPCAgent.ibrl_value``) share it."""
     if weights == (1.0, 0.0, 0.0) and len(getattr(model, "q_heads", ())) <= 2:
-        q1, q2 = model.q(z, end_action)
-        return g + discount * torch.min(q1, q2)
-    return combine_heads(g + discount * model.q_all(z, end_action), weights)  # every head
+        q1, q2 = model.q(z, action)
+        return start + discount * torch.min(q1, q2)
+    return combine_heads(start + discount * model.q_all(z, action), weights)  # every head
 
 
 def combine_heads(values: torch.Tensor, weights: tuple[float, float, float]) -> torch.Tensor:
