@@ -19,10 +19,9 @@ import math
 import sys
 from pathlib import Path
 
-import yaml
-
 from modem.agent.losses import LossWeights, value_range
-from modem.runlog import CsvLog
+from modem.config.train import run_reward_type
+from modem.runlog import CsvLog, read_config
 from run_logs import found_runs, log_parser
 
 
@@ -41,12 +40,10 @@ def _number(row: dict[str, str], key: str) -> float | None:
 def trace(run: Path, window: int) -> tuple[list[dict], tuple[float, float] | None]:
     """Rows of (steps, value_loss, q_policy, value_mean, target_mean, success at the window's
     end) for one run, and its task's value range (None for dense rewards)."""
-    config = yaml.safe_load((run / "config.yaml").read_text()) or {}
+    cfg = read_config(run)
     w = LossWeights()
-    weights = sum(w.rho**t for t in range(int(config.get("horizon", 5)) + 1))
-    task = str(config.get("task", ""))
-    reward = config.get("reward") or ("sparse" if task.startswith(("mw-", "adroit-")) else None)
-    bounds = value_range("sparse", w.gamma) if reward == "sparse" else None
+    weights = sum(w.rho**t for t in range(cfg.horizon + 1))
+    bounds = value_range("sparse", w.gamma) if run_reward_type(cfg) == "sparse" else None
     bins: dict[int, dict[str, list[float]]] = {}
     for row in CsvLog(run / "train.csv").rows():
         if row.get("phase") != "interact":
@@ -56,7 +53,7 @@ def trace(run: Path, window: int) -> tuple[list[dict], tuple[float, float] | Non
             if (value := _number(row, key)) is not None:
                 b.setdefault(key, []).append(value)
         loss = _number(row, "policy_q_loss")
-        if loss is None and not float(config.get("bc_weight", 0) or 0):
+        if loss is None and not cfg.bc_weight:
             loss = _number(row, "policy_loss")
         if loss is not None:
             b.setdefault("q_policy", []).append(-loss / weights)

@@ -325,11 +325,14 @@ def test_modem_eval_uses_the_mean_action_of_the_checkpoint(tmp_path):
 
 
 def test_dapg_trains_on_dense_rewards_unless_told_otherwise():
-    from modem.config.train import env_reward
+    from modem.config.train import env_reward, run_reward_type
 
     assert env_reward(TrainConfig(algo="dapg", obs="state")) == "dense"  # the DAPG paper's
     assert env_reward(TrainConfig(algo="dapg", obs="state", reward="sparse")) == "sparse"
     assert env_reward(TrainConfig(algo="modem")) is None  # the suite's default (REFERENCE.md)
+    assert run_reward_type(TrainConfig(algo="modem", task="mw-reach")) == "sparse"
+    assert run_reward_type(TrainConfig(algo="dapg", obs="state", task="adroit-door")) == "dense"
+    assert run_reward_type(TrainConfig(algo="modem", task="walker-run")) == "dense"
     with pytest.raises(ModemUserError, match="demos keep the rewards"):
         check(TrainConfig(algo="modem", reward="dense"))
     with pytest.raises(ModemUserError, match="reward='shaped' is not allowed"):

@@ -7,7 +7,7 @@ import builtins
 import pytest
 
 from modem.envs import make_env, parse_task
-from modem.envs.registry import list_tasks
+from modem.envs.registry import list_tasks, suite_reward_type
 from modem.errors import ModemUserError, SuiteNotInstalledError
 
 
@@ -130,3 +130,9 @@ def test_episode_length_and_action_repeat_overrides():
         *_, truncated, info = env.step(env.action_space.sample())
         assert truncated == (i == 6)
     assert info["env_steps"] == 28
+
+
+@pytest.mark.parametrize("task", ["mw-reach", "adroit-door", "walker-run"])
+def test_suite_reward_type_from_the_name_is_the_reward_make_env_gives(task):
+    assert suite_reward_type(task) == make_env(task, obs="state").task_spec.reward_type
+    assert suite_reward_type("gym:MyRobot-v0") == "dense"

@@ -523,6 +523,7 @@ def write_report(paths: list[str], out: Path, steps: list[int] | None = None) ->
 
 def plot_eval(run_dir: Path) -> Path | None:
     """eval.csv -> eval.png (success, or return for dense tasks, with the 95% CI)."""
+    from modem.config.train import run_reward_type
     from modem.runlog import CsvLog, read_config
 
     rows = CsvLog(run_dir / "eval.csv").rows()
@@ -534,7 +535,7 @@ def plot_eval(run_dir: Path) -> Path | None:
     import matplotlib.pyplot as plt
 
     cfg = read_config(run_dir)
-    sparse = any(float(r["success"]) > 0 for r in rows) or cfg.task.startswith(("mw-", "adroit-"))
+    sparse = any(float(r["success"]) > 0 for r in rows) or run_reward_type(cfg) == "sparse"
     key = "success" if sparse else "return"
     bc_rows = [r for r in rows if r["phase"] == "bc"]
     rows = [r for r in rows if r["phase"] != "bc"]

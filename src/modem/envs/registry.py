@@ -12,6 +12,8 @@ SUITES: tuple[str, ...] = ("metaworld", "adroit", "dmcontrol", "gym")
 # Episode length in interaction steps (REFERENCE.md, Units).
 EPISODE_LENGTH = {"metaworld": 100, "dmcontrol": 500}
 ADROIT_EPISODE_LENGTH = {"door": 100, "hammer": 125, "pen": 50}
+# the suites whose tasks are scored by success, with sparse rewards by default
+SPARSE_PREFIXES = ("mw-", "adroit-")
 
 # The tasks the paper reports. REFERENCE.md names no Meta-World list; these are the 15 tasks of
 # the paper's medium / hard / very hard groups (difficulty split of Seo et al. 2022), see
@@ -152,6 +154,13 @@ def parse_task(task: str) -> ParsedTask:
 
         raise SuiteNotInstalledError(f"{name} is a DMControl task. {INSTALL_HINT}")
     raise _unknown(name)
+
+
+def suite_reward_type(task: str) -> str:
+    """The reward ``task`` gets when ``reward`` is not set, from its name alone (no suite is
+    imported): ``"sparse"`` (success - 1 per step) for Meta-World and Adroit, ``"dense"`` for
+    DMControl and gym: tasks."""
+    return "sparse" if task.strip().lower().startswith(SPARSE_PREFIXES) else "dense"
 
 
 def default_episode_length(parsed: ParsedTask) -> int | None:
