@@ -129,6 +129,9 @@ def test_the_head_start_table_measures_each_seed_against_its_own_bc_level(tmp_pa
     make_run(tmp_path / "high", "h2", [(1000, 0.8)], bc=0.2, seed=2)
     (high,) = head_start_table(find_runs([tmp_path / "high"]))
     assert high["above_bc"] is True and high["lowest_vs_bc"] == pytest.approx(0.7)
+    make_run(tmp_path / "one", "o1", [(1000, 0.9)], bc=0.1)
+    (one,) = head_start_table(find_runs([tmp_path / "one"]))
+    assert one["above_bc"] is None  # one seed: its CI over seeds is a point, no comparison
 
 
 def test_baselines_and_old_runs_share_one_table(tmp_path):

@@ -303,7 +303,8 @@ def head_start_table(runs: list[Run], seed: int = 0) -> list[dict]:
     first evaluation after phase 1, the one at the end of seeding and model pretraining),
     ``lowest_vs_bc`` (the lowest mean over seeds at any step that every seed reached, minus
     ``bc``, and its ``lowest_step``), ``end`` (the mean at the last step every seed reached,
-    ``end_step``, with its CI) and ``above_bc``: the end's CI lies wholly above the BC's."""
+    ``end_step``, with its CI) and ``above_bc``: the end's CI lies wholly above the BC's (None
+    for one seed, whose "CI" over seeds is a point and says nothing about the spread)."""
     rng = np.random.default_rng(seed)
     groups: dict[tuple[str, str], list[Run]] = {}
     for run, label in zip(runs, method_labels(runs), strict=True):
@@ -326,7 +327,7 @@ def head_start_table(runs: list[Run], seed: int = 0) -> list[dict]:
                          after_phase_2=float(np.mean([r.values[0] for r in members])),
                          lowest_vs_bc=means[lowest] - float(bc.mean()), lowest_step=lowest,
                          end_step=end, end=means[end], end_ci_low=end_lo, end_ci_high=end_hi,
-                         above_bc=bool(end_lo > bc_hi)))  # fmt: skip
+                         above_bc=bool(end_lo > bc_hi) if len(members) > 1 else None))  # fmt: skip
     return rows
 
 
@@ -413,7 +414,7 @@ def plot_curves(runs: list[Run], out_dir: Path, seed: int = 0) -> list[Path]:
 
 def markdown(rows: list[dict], columns: list[str]) -> str:
     def fmt(v):
-        return f"{v:.3g}" if isinstance(v, float) else str(v)
+        return f"{v:.3g}" if isinstance(v, float) else "-" if v is None else str(v)
 
     lines = ["| " + " | ".join(columns) + " |", "|" + "---|" * len(columns)]
     lines += ["| " + " | ".join(fmt(r[c]) for c in columns) + " |" for r in rows]
@@ -513,7 +514,7 @@ def write_report(paths: list[str], out: Path, steps: list[int] | None = None) ->
         markdown(suites, ["suite", "method", "step", "tasks", "n", "iqm", "ci_low", "ci_high"]),
         "Head start (runs that evaluated their BC policy): mean over seeds against the same "
         "seeds' BC level; lowest = the lowest mean at a step every seed reached, minus BC; "
-        "above_bc = the 95% CIs at the end and of BC do not overlap",
+        "above_bc = the 95% CIs at the end and of BC do not overlap (- for one seed)",
         markdown(head_start, HEAD_START_COLUMNS),
         "curves: " + ", ".join(str(p) for p in plots),
     ])  # fmt: skip
