@@ -181,6 +181,27 @@ def test_ibrl_bootstrap_takes_the_better_of_policy_and_bc_action():
     assert plain["value_loss"] < logs["value_loss"]
 
 
+def test_ibrl_bootstrap_false_keeps_the_rule_in_acting_only(monkeypatch):
+    import modem.agent.agent as agent_module
+
+    seen = []
+    real = agent_module.tdmpc_loss
+
+    def spy(*args, bc_model=None, **kwargs):
+        seen.append(bc_model)
+        return real(*args, bc_model=bc_model, **kwargs)
+
+    monkeypatch.setattr(agent_module, "tdmpc_loss", spy)
+    for bootstrap in (True, False):
+        agent = make_agent(AnchorConfig(ibrl=True, ibrl_bootstrap=bootstrap))
+        agent.snapshot_bc()
+        agent.update(random_batch(h=3, b=8))
+        assert (seen[-1] is agent.bc_model) == bootstrap  # the TD target's BC proposal
+        assert agent.cfg.anchor.needs_bc_model  # acting still compares with the BC action
+    with pytest.raises(ModemUserError, match="ibrl_bootstrap=false"):
+        check(TrainConfig(ibrl_bootstrap=False))
+
+
 # -- the BC terms ----------------------------------------------------------------------------
 def test_td3bc_term_reaches_only_the_policy_and_pulls_it_to_the_demo_actions():
     agent = make_agent()

@@ -48,9 +48,11 @@ class AnchorConfig:
       ``bc_batch="all"``: the policy's BC term covers every row of the batch (the replayed
       actions too), as TD3+BC does on its offline dataset, not only the demos.
     - ``ibrl``: IBRL's rule (hengyuan-hu/ibrl rl/q_agent.py ``_act_ibrl``, ``update_critic``):
-      the frozen BC policy proposes an action beside the planner's (and beside pi(z') in the TD
-      target); the one with the higher min-Q of the EMA target is taken (with an ensemble,
-      ``q_pairs`` > 1: in acting, the planner's value of every head, :meth:`ibrl_value`).
+      the frozen BC policy proposes an action beside the planner's (and, with
+      ``ibrl_bootstrap``, beside pi(z') in the TD target); the one with the higher min-Q of the
+      EMA target is taken (with an ensemble, ``q_pairs`` > 1: in acting, the planner's value of
+      every head, :meth:`ibrl_value`). ``ibrl_bootstrap=False``: acting only, the TD target
+      bootstraps from pi(z') alone (IBRL's ``act_method=ibrl`` with ``bootstrap_method=rl``).
     - ``mix_start`` / ``mix_steps``: MoDem-V2's handover (``mix_schedule``): each decision uses
       the learned planner with probability rising linearly 0 -> 1 from ``mix_start`` over
       ``mix_steps`` interaction steps, else the BC-centred planner (samples around the frozen
@@ -76,6 +78,7 @@ class AnchorConfig:
     bc_encoder: float = 0.0
     bc_batch: str = "demos"  # the rows bc_weight's term covers: demos | all (TD3+BC's own)
     ibrl: bool = False
+    ibrl_bootstrap: bool = True  # with ibrl: the rule in the TD target too (IBRL's default)
     mix_start: int = 0
     mix_steps: int = 0
     mix_unit: str = "step"  # step (MoDem-V2: a new draw every decision) | episode
@@ -410,7 +413,7 @@ class TDMPCAgent:
                 self.target,
                 batch,
                 self.cfg.losses,
-                bc_model=self.bc_model if anchor.ibrl else None,
+                bc_model=self.bc_model if anchor.ibrl and anchor.ibrl_bootstrap else None,
                 bc_rows=n_demo if (anchor.bc_encoder > 0 and train_encoder) else 0,
                 bc_weight=anchor.bc_encoder,
                 image_features=image_features,

@@ -106,6 +106,7 @@ def build_agent(
             bc_encoder=cfg.bc_encoder,
             bc_batch=cfg.bc_batch,
             ibrl=cfg.ibrl,
+            ibrl_bootstrap=cfg.ibrl_bootstrap,
             mix_start=cfg.seed_steps if cfg.mix_start is None else cfg.mix_start,
             mix_steps=cfg.mix_steps,
             mix_unit=cfg.mix_unit,

@@ -95,7 +95,7 @@ def eager_notes(config: AgentConfig, frozen_encoder: bool) -> list[str]:
     if config.anchor.ibrl:
         notes.append(
             "compile: IBRL's choice between the planner's and the BC action runs eager (two Q "
-            "passes); its TD-target bootstrap is in the compiled loss"
+            "passes); its TD-target bootstrap (ibrl_bootstrap) is in the compiled loss"
         )
     return notes
 

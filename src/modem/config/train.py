@@ -141,6 +141,9 @@ class TrainConfig:
     ibrl: bool = False  # IBRL: frozen BC action vs planner action, higher target min-Q wins
     # (acting and TD target; hengyuan-hu/ibrl rl/q_agent.py); with q_pairs > 1 acting compares
     # the planner's value_*_w combination of every head
+    # with ibrl: the rule in the TD target too (IBRL's bootstrap_method=ibrl, its default);
+    # false = acting only, the target bootstraps from pi(z') (bootstrap_method=rl)
+    ibrl_bootstrap: bool = True
     # HER's target clipping (Andrychowicz et al. 2017; openai/baselines her/ddpg.py clip_return
     # = 1/(1-gamma), clip_pos_returns): TD targets clipped to the values a sparse task can have,
     # [-1/(1-gamma), 0] (rewards -1 or 0 per step); sparse-reward tasks only
@@ -447,6 +450,11 @@ def check_anchor(cfg: TrainConfig) -> None:
         )
     if cfg.mix_start is not None and cfg.mix_start < 0:
         raise ModemUserError(f"mix_start={cfg.mix_start} is not allowed; it must be >= 0")
+    if not cfg.ibrl_bootstrap and not cfg.ibrl:
+        raise ModemUserError(
+            "ibrl_bootstrap=false takes IBRL's rule out of the TD target, which ibrl=false "
+            "already does: set ibrl=true too (remedies=anchored has it), or leave ibrl_bootstrap"
+        )
     p = phases(cfg)
     hint = (
         f" (they come from remedies={cfg.remedies}; remedies=none is the paper's MoDem)"
