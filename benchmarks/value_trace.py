@@ -20,8 +20,7 @@ import sys
 from pathlib import Path
 
 from modem.agent.losses import LossWeights, value_range
-from modem.config.train import run_reward_type
-from modem.runlog import CsvLog, read_config
+from modem.runlog import CsvLog, read_config, run_reward_type
 from run_logs import found_runs, log_parser
 
 

@@ -325,7 +325,8 @@ def test_modem_eval_uses_the_mean_action_of_the_checkpoint(tmp_path):
 
 
 def test_dapg_trains_on_dense_rewards_unless_told_otherwise():
-    from modem.config.train import env_reward, run_reward_type
+    from modem.config.train import env_reward
+    from modem.runlog import run_reward_type
 
     assert env_reward(TrainConfig(algo="dapg", obs="state")) == "dense"  # the DAPG paper's
     assert env_reward(TrainConfig(algo="dapg", obs="state", reward="sparse")) == "sparse"

@@ -524,8 +524,7 @@ def write_report(paths: list[str], out: Path, steps: list[int] | None = None) ->
 
 def plot_eval(run_dir: Path) -> Path | None:
     """eval.csv -> eval.png (success, or return for dense tasks, with the 95% CI)."""
-    from modem.config.train import run_reward_type
-    from modem.runlog import CsvLog, read_config
+    from modem.runlog import CsvLog, read_config, run_reward_type
 
     rows = CsvLog(run_dir / "eval.csv").rows()
     if not rows:

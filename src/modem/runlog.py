@@ -152,6 +152,15 @@ def save_config(cfg: TrainConfig, run_dir: Path) -> None:
     OmegaConf.save(OmegaConf.create(to_dict(cfg)), run_dir / "config.yaml")
 
 
+def run_reward_type(cfg: TrainConfig) -> str:
+    """The reward a run learns from: ``reward``, else the algo's (dapg: dense), else the
+    suite's default (sparse for Meta-World and Adroit, dense otherwise)."""
+    from modem.config.train import env_reward
+    from modem.envs.registry import suite_reward_type
+
+    return env_reward(cfg) or suite_reward_type(cfg.task)
+
+
 def read_config(run_dir: Path) -> TrainConfig:
     """The config a run directory was started with (older layouts are mapped by from_dict)."""
     from omegaconf import OmegaConf

@@ -576,14 +576,6 @@ def env_reward(cfg: TrainConfig) -> str | None:
     return cfg.reward
 
 
-def run_reward_type(cfg: TrainConfig) -> str:
-    """The reward this run learns from: ``reward``, else the algo's (dapg: dense), else the
-    suite's default (sparse for Meta-World and Adroit, dense otherwise)."""
-    from modem.envs.registry import suite_reward_type
-
-    return env_reward(cfg) or suite_reward_type(cfg.task)
-
-
 def augment_images(cfg: TrainConfig) -> bool:
     """Random-shift augmentation of training images: ``augment``, or by default on (REFERENCE.md)
     except for BC on a frozen encoder (as R3M's BC, which trains on fixed features)."""
