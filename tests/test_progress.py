@@ -88,6 +88,27 @@ def test_speed_and_eta_follow_the_current_phase():
     )
 
 
+def test_a_new_phase_starts_the_speed_afresh():
+    """Phase 2's model pretraining moves no step: the first line of phase 3 shows phase 3's
+    speed, not one diluted by the pretraining's minutes (a 64 px run printed 0.4 steps/s and an
+    ETA of 3h37m at 0.8 steps/s)."""
+    out, clock = io.StringIO(), FakeClock()
+    bar = PlainProgress(1000, file=out, clock=clock)
+    bar.set_postfix(phase="seed")
+    for _ in range(2):
+        clock.now += 1.0
+        bar.update(100)  # seeding: 100 steps/s
+    clock.now += 600  # pretraining: no step, and no line (nothing calls the bar)
+    bar.set_postfix(phase="interact", success="0.55")  # no line: the speed starts here
+    bar.set_postfix(phase="interact", success="0.60")  # the same phase: nothing restarts
+    clock.now += 100
+    bar.update(100)
+    assert out.getvalue().splitlines()[-2:] == [
+        "progress: step 200/1000 (20%), phase seed, 100.0 steps/s, ETA 8s",
+        "progress: step 300/1000 (30%), phase interact, success 0.60, 1.0 steps/s, ETA 11m40s",
+    ]
+
+
 def test_progress_bar_is_tqdm_only_on_a_terminal():
     from tqdm import tqdm
 

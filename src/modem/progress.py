@@ -82,7 +82,9 @@ class PlainProgress:
     """Progress lines for a log file: one when ``n`` enters a new tenth of ``total`` and one
     when ``every_s`` seconds passed since the last (checked at each ``update`` and
     ``set_postfix``), plus one at ``close`` unless the last line was at the same step. The
-    speed and the ETA are those since the previous line (phases run at different speeds)::
+    speed and the ETA are those since the previous line (phases run at different speeds), and
+    a new ``phase`` in ``set_postfix`` starts them afresh: the time before it (phase 1's BC
+    updates, phase 2's model pretraining) moved no step, so it would halve the first speed::
 
         progress: step 1200/6000 (20%), phase interact, success 0.45, 35.1 steps/s, ETA 2m17s
     """
@@ -119,6 +121,8 @@ class PlainProgress:
         self._maybe_print()
 
     def set_postfix(self, **kwargs: Any) -> None:
+        if "phase" in kwargs and kwargs["phase"] != self.postfix.get("phase"):
+            self._last_time, self._last_n = self.clock(), self.n
         self.postfix = dict(kwargs)
         self._maybe_print()
 
