@@ -209,7 +209,10 @@ def test_confidence_intervals():
 
     s = summarize("success", [1, 0, 0, 0, 0, 0, 0, 0, 0, 0])
     assert s["success"] == 0.1 and 0 <= s["success_ci_low"] < 0.1 < s["success_ci_high"] < 0.5
-    assert summarize("success", [0.0] * 10)["success_ci_low"] == pytest.approx(0.0, abs=1e-12)
+    for n in (5, 10, 20, 50):  # exact bounds at 0 and 1 (no "-0.00" in a printed interval)
+        assert summarize("success", [0.0] * n)["success_ci_low"] == 0.0
+        assert summarize("success", [1.0] * n)["success_ci_high"] == 1.0
+        assert f"{summarize('success', [0.0] * n)['success_ci_low']:.2f}" == "0.00"
     r = summarize("return", [1.0, 3.0])
     assert r["return"] == 2.0 and r["return_ci_low"] < 2.0 < r["return_ci_high"]
 

@@ -290,7 +290,10 @@ def summarize(name: str, values: list[float]) -> dict[str, float]:
         z = 1.96
         centre = (mean + z * z / (2 * n)) / (1 + z * z / n)
         half = z * math.sqrt(mean * (1 - mean) / n + z * z / (4 * n * n)) / (1 + z * z / n)
-        return {name: mean, f"{name}_ci_low": centre - half, f"{name}_ci_high": centre + half}
+        # Wilson's bounds lie in [0, 1]; rounding can put them a hair outside (-1e-17 at 0/20,
+        # printed "-0.00"), so clamp.
+        low, high = max(0.0, centre - half), min(1.0, centre + half)
+        return {name: mean, f"{name}_ci_low": low, f"{name}_ci_high": high}
     half = 1.96 * float(arr.std(ddof=1)) / math.sqrt(n) if n > 1 else 0.0
     return {name: mean, f"{name}_ci_low": mean - half, f"{name}_ci_high": mean + half}
 
