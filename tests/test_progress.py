@@ -109,6 +109,26 @@ def test_a_new_phase_starts_the_speed_afresh():
     ]
 
 
+def test_a_line_at_the_same_step_repeats_the_last_speed():
+    """After an evaluation longer than ``every_s`` the new success is printed at the step of
+    the line before: that line's speed and ETA hold, not "0.0 steps/s, ETA ?" (a 64 px run's
+    log had one after every evaluation); the next line's speed is the interaction's again."""
+    out, clock = io.StringIO(), FakeClock()
+    bar = PlainProgress(1000, file=out, clock=clock)
+    bar.set_postfix(phase="interact", success="0.10")
+    clock.now += 50.0
+    bar.update(100)  # 2 steps/s: a line (a new tenth)
+    clock.now += 90.0  # an evaluation: no step
+    bar.set_postfix(phase="interact", success="0.60")  # 90 s > every_s: a line
+    clock.now += 50.0
+    bar.update(100)
+    assert out.getvalue().splitlines() == [
+        "progress: step 100/1000 (10%), phase interact, success 0.10, 2.0 steps/s, ETA 7m30s",
+        "progress: step 100/1000 (10%), phase interact, success 0.60, 2.0 steps/s, ETA 7m30s",
+        "progress: step 200/1000 (20%), phase interact, success 0.60, 2.0 steps/s, ETA 6m40s",
+    ]
+
+
 def test_progress_bar_is_tqdm_only_on_a_terminal():
     from tqdm import tqdm
 

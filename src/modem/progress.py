@@ -84,7 +84,9 @@ class PlainProgress:
     ``set_postfix``), plus one at ``close`` unless the last line was at the same step. The
     speed and the ETA are those since the previous line (phases run at different speeds), and
     a new ``phase`` in ``set_postfix`` starts them afresh: the time before it (phase 1's BC
-    updates, phase 2's model pretraining) moved no step, so it would halve the first speed::
+    updates, phase 2's model pretraining) moved no step, so it would halve the first speed. A
+    line at the same step as the one before (the new success after an evaluation) repeats that
+    line's speed and ETA instead of "0.0 steps/s, ETA ?"::
 
         progress: step 1200/6000 (20%), phase interact, success 0.45, 35.1 steps/s, ETA 2m17s
     """
@@ -110,6 +112,7 @@ class PlainProgress:
         self.postfix: dict[str, Any] = {}
         self._initial = self._last_n = self.n
         self._last_time = clock()
+        self._last_rate = float("nan")  # the speed the last line showed
         self._last_mark = self._mark(self.n)
         self._closed = False
 
@@ -123,6 +126,7 @@ class PlainProgress:
     def set_postfix(self, **kwargs: Any) -> None:
         if "phase" in kwargs and kwargs["phase"] != self.postfix.get("phase"):
             self._last_time, self._last_n = self.clock(), self.n
+            self._last_rate = float("nan")
         self.postfix = dict(kwargs)
         self._maybe_print()
 
@@ -135,7 +139,10 @@ class PlainProgress:
     def line(self) -> str:
         """The progress line for the current state."""
         elapsed = self.clock() - self._last_time
-        rate = (self.n - self._last_n) / elapsed if elapsed > 0 else float("nan")
+        if self.n == self._last_n:  # no step since the last line: its speed still holds
+            rate = self._last_rate
+        else:
+            rate = (self.n - self._last_n) / elapsed if elapsed > 0 else float("nan")
         remaining = (self.total - self.n) / rate if rate > 0 else float("nan")
         parts = [f"{self.unit} {self.n}/{self.total} ({100 * self.n / self.total:.0f}%)"]
         parts += [f"{key} {value}" for key, value in self.postfix.items()]
@@ -145,6 +152,9 @@ class PlainProgress:
 
     def print_line(self) -> None:
         print(self.line(), file=self.file if self.file is not None else sys.stderr, flush=True)
+        if self.n != self._last_n:
+            elapsed = self.clock() - self._last_time
+            self._last_rate = (self.n - self._last_n) / elapsed if elapsed > 0 else float("nan")
         self._last_time = self.clock()
         self._last_n = self.n
 
