@@ -136,13 +136,15 @@ class PlainProgress:
             self._last_mark = max(mark, self._last_mark)
             self.print_line()
 
-    def line(self) -> str:
-        """The progress line for the current state."""
+    def _speed(self) -> float:
+        """Steps per second since the last line; with no step since, the last line's speed."""
+        if self.n == self._last_n:
+            return self._last_rate
         elapsed = self.clock() - self._last_time
-        if self.n == self._last_n:  # no step since the last line: its speed still holds
-            rate = self._last_rate
-        else:
-            rate = (self.n - self._last_n) / elapsed if elapsed > 0 else float("nan")
+        return (self.n - self._last_n) / elapsed if elapsed > 0 else float("nan")
+
+    def line(self, rate: float) -> str:
+        """The progress line for the current state at ``rate`` steps per second."""
         remaining = (self.total - self.n) / rate if rate > 0 else float("nan")
         parts = [f"{self.unit} {self.n}/{self.total} ({100 * self.n / self.total:.0f}%)"]
         parts += [f"{key} {value}" for key, value in self.postfix.items()]
@@ -151,10 +153,9 @@ class PlainProgress:
         return "progress: " + ", ".join(parts)
 
     def print_line(self) -> None:
-        print(self.line(), file=self.file if self.file is not None else sys.stderr, flush=True)
-        if self.n != self._last_n:
-            elapsed = self.clock() - self._last_time
-            self._last_rate = (self.n - self._last_n) / elapsed if elapsed > 0 else float("nan")
+        self._last_rate = self._speed()
+        out = self.file if self.file is not None else sys.stderr
+        print(self.line(self._last_rate), file=out, flush=True)
         self._last_time = self.clock()
         self._last_n = self.n
 
