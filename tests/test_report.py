@@ -15,6 +15,7 @@ from modem.errors import ModemUserError
 from modem.report import (
     archive_runs,
     bootstrap_ci,
+    end_table,
     find_runs,
     head_start_table,
     iqm,
@@ -132,6 +133,27 @@ def test_the_head_start_table_measures_each_seed_against_its_own_bc_level(tmp_pa
     make_run(tmp_path / "one", "o1", [(1000, 0.9)], bc=0.1)
     (one,) = head_start_table(find_runs([tmp_path / "one"]))
     assert one["above_bc"] is None  # one seed: its CI over seeds is a point, no comparison
+
+
+def test_the_end_table_compares_methods_at_the_last_step_every_run_reached(tmp_path):
+    for seed, (m, t, bc) in enumerate([(0.9, 0.0, 0.3), (0.8, 0.1, 0.4), (1.0, 0.0, 0.2)], 1):
+        make_run(tmp_path, f"m{seed}", [(1000, 0.5), (2000, m), (3000, 1.0)], bc=bc, seed=seed)
+        make_run(tmp_path, f"t{seed}", [(1000, 0.0), (2000, t)], algo="tdmpc", seed=seed)
+    make_run(tmp_path, "d1", [(1000, 0.0), (2000, 0.95)], algo="tdmpc-demos")  # one seed
+    make_run(tmp_path / "other", "w1", [(500, 0.2)], task="mw-soccer")
+    rows = {(r["task"], r["method"]): r for r in end_table(find_runs([tmp_path]))}
+    modem = rows[("mw-drawer-close", "modem")]
+    # 2000: tdmpc stopped there, so modem's 3000 does not count
+    assert modem["end_step"] == 2000 and modem["end"] == pytest.approx(0.9) and modem["n"] == 3
+    assert modem["above"] == "bc-policy, tdmpc"  # not tdmpc-demos: one seed, not compared
+    assert rows[("mw-drawer-close", "bc-policy")]["end"] == pytest.approx(0.3)
+    assert rows[("mw-drawer-close", "bc-policy")]["above"] == "tdmpc"
+    assert rows[("mw-drawer-close", "tdmpc")]["above"] == ""
+    assert rows[("mw-drawer-close", "tdmpc-demos")]["above"] == ""  # its one seed is the best
+    assert rows[("mw-soccer", "modem")]["end_step"] == 500  # each task its own end
+    text = write_report([str(tmp_path)], tmp_path / "out")
+    assert "| mw-drawer-close | modem | 3 | 2000 | 0.9 |" in text
+    assert (tmp_path / "out" / "end.csv").is_file()
 
 
 def test_baselines_and_old_runs_share_one_table(tmp_path):

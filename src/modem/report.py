@@ -331,6 +331,41 @@ def head_start_table(runs: list[Run], seed: int = 0) -> list[dict]:
     return rows
 
 
+END_COLUMNS = ["task", "method", "n", "end_step", "end", "end_ci_low", "end_ci_high", "above"]
+
+
+def end_table(runs: list[Run], seed: int = 0) -> list[dict]:
+    """Per (task, method): where each method stands at the end of the task's budget, and which
+    others it is above. ``end_step`` is the same for every method of a task: the last step
+    that every (non-constant) run of the task reached; constant methods (``bc-policy``,
+    ``bc-frozen``) count with their one value. ``end`` is the mean over seeds with its 95%
+    bootstrap CI; ``above`` names the methods of the task whose CI lies wholly below this one's
+    (comma-separated; only methods with at least two seeds are compared, on either side: one
+    seed's "CI" over seeds is a point)."""
+    rng = np.random.default_rng(seed)
+    groups: dict[str, dict[str, list[Run]]] = {}
+    for run, label in zip(runs, method_labels(runs), strict=True):
+        if run.constant or len(run.steps):
+            groups.setdefault(run.task, {}).setdefault(label, []).append(run)
+    rows = []
+    for task, methods in sorted(groups.items()):
+        lasts = [int(r.steps[-1]) for ms in methods.values() for r in ms if not r.constant]
+        if not lasts:
+            continue
+        end = min(lasts)
+        stats = {}
+        for label, members in sorted(methods.items()):
+            vals = np.array([value_at(r, end) for r in members], dtype=np.float64)
+            lo, hi = bootstrap_ci(vals, rng)
+            stats[label] = (len(vals), float(vals.mean()), lo, hi)
+        for label, (n, mean, lo, hi) in stats.items():
+            above = [other for other, (n2, _, _, hi2) in stats.items()
+                     if other != label and n > 1 and n2 > 1 and hi2 < lo]  # fmt: skip
+            rows.append(dict(task=task, method=label, n=n, end_step=end, end=mean,
+                             end_ci_low=lo, end_ci_high=hi, above=", ".join(above)))  # fmt: skip
+    return rows
+
+
 def suite_table(runs: list[Run], steps: list[int], seed: int = 0) -> list[dict]:
     """One row per (suite, method, step): IQM over tasks and seeds, stratified bootstrap CI;
     only tasks where the method has a value at that step count (``tasks`` says how many)."""
@@ -414,7 +449,7 @@ def plot_curves(runs: list[Run], out_dir: Path, seed: int = 0) -> list[Path]:
 
 def markdown(rows: list[dict], columns: list[str]) -> str:
     def fmt(v):
-        return f"{v:.3g}" if isinstance(v, float) else "-" if v is None else str(v)
+        return f"{v:.3g}" if isinstance(v, float) else "-" if v is None or v == "" else str(v)
 
     lines = ["| " + " | ".join(columns) + " |", "|" + "---|" * len(columns)]
     lines += ["| " + " | ".join(fmt(r[c]) for c in columns) + " |" for r in rows]
@@ -499,8 +534,10 @@ def write_report(paths: list[str], out: Path, steps: list[int] | None = None) ->
     tasks = task_table(runs, steps)
     suites = suite_table(runs, steps)
     head_start = head_start_table(runs)
+    ends = end_table(runs)
     out.mkdir(parents=True, exist_ok=True)
-    tables = {"tasks.csv": tasks, "suites.csv": suites, "head_start.csv": head_start}
+    tables = {"tasks.csv": tasks, "suites.csv": suites, "head_start.csv": head_start,
+              "end.csv": ends}  # fmt: skip
     for name, rows in tables.items():
         with (out / name).open("w", newline="") as f:
             writer = csv.DictWriter(f, fieldnames=list(rows[0]) if rows else ["empty"])
@@ -516,6 +553,10 @@ def write_report(paths: list[str], out: Path, steps: list[int] | None = None) ->
         "seeds' BC level; lowest = the lowest mean at a step every seed reached, minus BC; "
         "above_bc = the 95% CIs at the end and of BC do not overlap (- for one seed)",
         markdown(head_start, HEAD_START_COLUMNS),
+        "At the end of each task's budget (the last step every run of the task reached): mean "
+        "over seeds, 95% bootstrap CI; above = the methods whose CI lies wholly below this "
+        "one's (methods with one seed are not compared)",
+        markdown(ends, END_COLUMNS),
         "curves: " + ", ".join(str(p) for p in plots),
     ])  # fmt: skip
     (out / "report.md").write_text(text + "\n")
