@@ -306,6 +306,8 @@ def test_update_with_frozen_encoder_and_policy_trains_only_the_rest():
             "handover_evidence=true needs num_envs=1",
         ),
         ({"handover_bc_all": True}, "set handover_evidence=true too"),
+        ({"mix_draw": "even"}, "mix_draw='even' is not allowed; use random or systematic"),
+        ({"mix_draw": "systematic", "mix_steps": 100}, "mix_draw=systematic spreads the"),
         ({"handover_training": "clock"}, "set handover_evidence=true too, or leave"),
         (
             {
@@ -744,3 +746,84 @@ def test_a_gated_run_logs_the_gate_and_keeps_its_evidence_in_the_checkpoint(tmp_
     assert closed and set(closed) <= {"0.0", "1.0"}
     gate = load_checkpoint(run / "checkpoint.pt")["handover_gate"]
     assert len(gate["bc"]) + len(gate["planner"]) == len(closed)  # one return per episode (< 10)
+
+
+# -- systematic draws of the episodes' controllers (ours) ------------------------------------
+def test_systematic_draws_follow_the_running_sum_to_within_one_episode():
+    from modem.agent.handover import SystematicDraws
+
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        draws = SystematicDraws(offset=float(rng.random()))
+        total, planner = 0.0, 0
+        for p in rng.random(60):
+            planner += sum(draws.planner_episodes(float(p)))
+            total += p
+            assert math.floor(total) <= planner <= math.ceil(total)
+    # each episode's own chance is its P(planner): over the offsets, episode k of a constant
+    # p = 0.3 goes to the planner for 30% of them
+    chosen = [SystematicDraws(offset=u).planner_episodes(0.3, 5) for u in np.arange(1000) / 1000]
+    assert np.mean(chosen, axis=0) == pytest.approx([0.3] * 5, abs=0.002)  # a 1/1000 grid
+    assert SystematicDraws(offset=0.5).planner_episodes(0.0, 3) == [False] * 3
+    assert SystematicDraws(offset=0.5).planner_episodes(1.0, 3) == [True] * 3
+    again = SystematicDraws(offset=0.0)
+    again.load_state_dict(draws.state_dict())
+    assert again == draws
+    one, two = SystematicDraws.from_seed(1), SystematicDraws.from_seed(2)
+    assert one == SystematicDraws.from_seed(1) != two
+    with pytest.raises(ValueError, match=r"offset=1\.0"):
+        SystematicDraws(offset=1.0)
+    with pytest.raises(ValueError, match=r"p_planner=1\.5"):
+        draws.planner_episodes(1.5)
+
+
+def test_the_agent_draws_training_episodes_systematically_and_evaluation_at_random():
+    anchor = AnchorConfig(mix_start=0, mix_steps=200, bc_centre_std=0.0, mix_unit="episode",
+                          mix_draw="systematic")  # fmt: skip
+    agent = make_agent(anchor)
+    agent.snapshot_bc()
+    obs = {"state": np.zeros(3, np.float32)}
+    expected = copy_of(agent.episode_draws)
+    for _ in range(40):  # P(planner) = 0.5 at step 100: every other episode
+        agent.act_batch([obs], step=100, first=True, eval_mode=False)
+        planner = expected.planner_episodes(0.5)[0]
+        assert agent.bc_acted_episode == (not planner)
+        agent.act_batch([obs], step=150, first=False, eval_mode=False)
+        assert agent.bc_acted_episode == (not planner)  # one controller to the episode's end
+    assert agent.episode_draws.total == pytest.approx(20.0)
+    # evaluation keeps independent draws from the agent's generator, and leaves the sum alone
+    total = agent.episode_draws.total
+    agent.act_batch([obs] * 64, step=100, first=True, eval_mode=True)
+    assert 0.2 < agent.last_decision["bc_centred"] < 0.8
+    assert agent.episode_draws.total == total
+    # N environments: one draw each, in order
+    agent.act_batch([obs] * 4, step=100, first=True, eval_mode=False)
+    assert agent.episode_draws.total == pytest.approx(total + 2.0)
+    assert agent.last_decision["bc_centred"] == 0.5
+    assert make_agent(replace(anchor, mix_draw="random")).episode_draws is None
+
+
+def copy_of(draws):
+    from modem.agent.handover import SystematicDraws
+
+    return SystematicDraws(offset=draws.offset, total=draws.total)
+
+
+def test_a_systematic_run_keeps_its_draws_in_the_checkpoint(tmp_path, demo_cache):
+    import csv
+
+    from modem.config.train import apply_preset
+    from modem.entry import train
+    from modem.runlog import load_checkpoint
+
+    keys = {"remedies", "mix_draw"}
+    cfg = TrainConfig(**TINY, remedies="anchored", mix_draw="systematic",
+                      run_dir=str(tmp_path / "r"))  # fmt: skip
+    cfg = apply_preset(cfg, keys)
+    run = train(cfg, frozenset(keys))
+    with (run / "train.csv").open() as f:
+        bc = [float(r["bc_episode"]) for r in csv.DictReader(f) if r["phase"] == "interact"]
+    draws = load_checkpoint(run / "checkpoint.pt")["episode_draws"]
+    assert 0.0 <= draws["offset"] < 1.0
+    p_sum = draws["total"]  # the clock's P(planner) summed over the training episodes
+    assert bc and math.floor(p_sum) <= len(bc) - sum(bc) <= math.ceil(p_sum)

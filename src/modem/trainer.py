@@ -131,6 +131,7 @@ class Trainer(Runner):
             "demo_buffer": None if self.demo_buffer is None else self.demo_buffer.state_dict(),
             "bc_model": None if a.bc_model is None else a.bc_model.state_dict(),
             "handover_gate": None if a.gate is None else a.gate.state_dict(),
+            "episode_draws": None if a.episode_draws is None else a.episode_draws.state_dict(),
         }
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
@@ -144,6 +145,8 @@ class Trainer(Runner):
             a.snapshot_bc().load_state_dict(state["bc_model"])
         if a.gate is not None and state.get("handover_gate") is not None:
             a.gate.load_state_dict(state["handover_gate"])
+        if a.episode_draws is not None and state.get("episode_draws") is not None:
+            a.episode_draws.load_state_dict(state["episode_draws"])
         a.updates = int(state["agent_updates"])
         a.generator.set_state(state["agent_rng"])
         torch.set_rng_state(state["torch_rng"])

@@ -14,7 +14,7 @@ import torch
 
 from modem.agent.augment import random_shift, shift_pad
 from modem.agent.compiled import HotPaths, eager_notes, hot_paths
-from modem.agent.handover import EvidenceHandover, HandoverGate
+from modem.agent.handover import EvidenceHandover, HandoverGate, SystematicDraws
 from modem.agent.losses import (
     Batch,
     LossWeights,
@@ -59,6 +59,10 @@ class AnchorConfig:
       BC policy's action, std ``bc_centre_std``, picked by min-Q; 0 = the BC action itself).
       ``mix_steps=0`` = off. ``mix_unit=episode``: one draw per episode (drawn at its first
       step), so an episode is acted by one of the two from start to end, not alternately.
+      ``mix_draw="systematic"`` (ours): training episodes get their controller by
+      systematic sampling of the running P(planner) (:class:`modem.agent.handover.
+      SystematicDraws`, from a stream of its own), so the planner's share follows the clock to
+      within one episode; evaluation episodes keep independent draws.
       In training the BC controller's action gets Gaussian noise of std ``bc_noise``, or of
       the planner's ``min_std`` schedule when None (MoDem-V2).
     - ``handover_gate`` (ours, :mod:`modem.agent.handover`; needs ``mix_unit=episode``): while
@@ -82,6 +86,9 @@ class AnchorConfig:
     mix_start: int = 0
     mix_steps: int = 0
     mix_unit: str = "step"  # step (MoDem-V2: a new draw every decision) | episode
+    # with mix_unit=episode, how training episodes get their controller: random (independent
+    # draws from the agent's generator) | systematic (ours: handover.SystematicDraws)
+    mix_draw: str = "random"
     bc_centre_std: float = 0.1
     bc_noise: float | None = None  # the BC controller's training noise; None = min_std
     handover_gate: bool = False  # ours: hold the handover while the planner trails BC (handover.py)
@@ -175,6 +182,10 @@ class TDMPCAgent:
         self.bc_model: WorldModel | None = None
         self.last_decision: dict[str, float] = {}  # share of BC actions in the last act call
         self._episode_bc: torch.Tensor | None = None  # mix_unit=episode: this episode's draw
+        # mix_draw=systematic: the training episodes' controllers, spread along the clock
+        self.episode_draws: SystematicDraws | None = (
+            SystematicDraws.from_seed(seed) if config.anchor.mix_draw == "systematic" else None
+        )
         # the rule that adjusts (gate) or replaces (evidence) the handover schedule, or None
         self.gate: HandoverGate | EvidenceHandover | None = (
             HandoverGate()
@@ -298,6 +309,9 @@ class TDMPCAgent:
             and len(self._episode_bc) == n
         ):
             use_bc = self._episode_bc
+        elif per_episode and first and not eval_mode and self.episode_draws is not None:
+            planner = self.episode_draws.planner_episodes(min(max(p_plan, 0.0), 1.0), n)
+            use_bc = torch.tensor([not p for p in planner], dtype=torch.bool, device=z.device)
         elif p_plan < 1.0:
             draw = torch.rand(n, device=z.device, generator=self._generator_on(z.device))
             use_bc = draw >= p_plan

@@ -110,6 +110,7 @@ def build_agent(
             mix_start=cfg.seed_steps if cfg.mix_start is None else cfg.mix_start,
             mix_steps=cfg.mix_steps,
             mix_unit=cfg.mix_unit,
+            mix_draw=cfg.mix_draw,
             bc_centre_std=cfg.bc_centre_std,
             bc_noise=cfg.bc_noise,
             handover_gate=cfg.handover_gate,

@@ -11,7 +11,8 @@ to end). While the planner's mean trails the BC policy's (both with at least ``m
 episodes), evaluation acts with the BC policy and training keeps at most ``floor`` of its
 episodes for the planner, so the model goes on learning from its own behaviour and the gate
 can reopen; otherwise the schedule holds. This is policy selection by online returns, not a
-published rule: say so where it is used.
+published rule: say so where it is used. :class:`SystematicDraws` spreads a clock's planner
+episodes evenly instead of drawing each on its own (``mix_draw=systematic``).
 """
 
 from __future__ import annotations
@@ -20,6 +21,8 @@ import math
 from collections import deque
 from dataclasses import dataclass, field
 from typing import Any
+
+import numpy as np
 
 
 @dataclass
@@ -141,3 +144,45 @@ def _mean_var(values: deque) -> tuple[float, float]:
     n = len(values)
     mean = sum(values) / n
     return mean, sum((v - mean) ** 2 for v in values) / (n - 1)
+
+
+@dataclass
+class SystematicDraws:
+    """Which controller acts each training episode, drawn systematically (ours,
+    ``mix_draw=systematic``): one uniform ``offset`` in [0, 1), then an episode goes to the
+    planner whenever the running sum of P(planner) over the training episodes so far passes
+    the next integer (systematic sampling, as in a particle filter's systematic resampling).
+    After k episodes the planner has acted floor(S_k) or ceil(S_k) of them, S_k the sum of their
+    P(planner), in every run, where independent draws (``mix_draw=random``) scatter: at 50
+    episodes of guarded's quick clock, 14-31 planner episodes against an expected 24.7
+    (docs/results.md section 5). Each episode's own chance is still its P(planner). The
+    offset comes from a stream of its own (the run's seed), not from the agent's generator."""
+
+    offset: float
+    total: float = 0.0  # the running sum of P(planner) over the training episodes so far
+
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.offset < 1.0:
+            raise ValueError(f"offset={self.offset} must lie in [0, 1)")
+
+    @classmethod
+    def from_seed(cls, seed: int) -> SystematicDraws:
+        return cls(offset=float(np.random.default_rng([seed, 0x5D]).random()))
+
+    def planner_episodes(self, p_planner: float, n: int = 1) -> list[bool]:
+        """For ``n`` episodes that start now, each with P(planner) ``p_planner``: whether the
+        planner acts each (in order)."""
+        if not 0.0 <= p_planner <= 1.0:
+            raise ValueError(f"p_planner={p_planner} must lie in [0, 1]")
+        chosen = []
+        for _ in range(n):
+            before = math.floor(self.offset + self.total)
+            self.total += p_planner
+            chosen.append(math.floor(self.offset + self.total) > before)
+        return chosen
+
+    def state_dict(self) -> dict[str, float]:
+        return {"offset": self.offset, "total": self.total}
+
+    def load_state_dict(self, state: dict[str, float]) -> None:
+        self.offset, self.total = float(state["offset"]), float(state["total"])

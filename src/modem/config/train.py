@@ -158,6 +158,11 @@ class TrainConfig:
     mix_start: int | None = None  # where that ramp starts; null = seed_steps
     mix_unit: str = "step"  # step (MoDem-V2: drawn every decision) | episode (one draw per
     # episode: no switching between the two controllers inside an episode)
+    # with mix_unit=episode, how the training episodes get their controller: random (one
+    # independent draw each, from the agent's generator) | systematic (ours: the planner acts
+    # whenever the running sum of P(planner) passes the next integer, so its share follows
+    # the clock to within one episode in every run; agent/handover.py SystematicDraws)
+    mix_draw: str = "random"
     bc_centre_std: float = 0.1  # std of the BC-centred planner's candidates; 0 = act with the
     # frozen BC policy itself before the handover (exploration noise min_std in training)
     # std of the exploration noise on the BC controller's actions in training episodes; null =
@@ -474,6 +479,14 @@ def check_anchor(cfg: TrainConfig) -> None:
                 f"{key}=true {verb} the per-episode handover: it needs mix_steps > 0 and "
                 f"mix_unit=episode; mix_steps={cfg.mix_steps}, mix_unit={cfg.mix_unit}" + hint
             )
+    if cfg.mix_draw not in ("random", "systematic"):
+        raise ModemUserError(f"mix_draw={cfg.mix_draw!r} is not allowed; use random or systematic")
+    if cfg.mix_draw != "random" and (cfg.mix_steps <= 0 or cfg.mix_unit != "episode"):
+        raise ModemUserError(
+            f"mix_draw={cfg.mix_draw} spreads the per-episode handover's draws: it needs "
+            f"mix_steps > 0 and mix_unit=episode; mix_steps={cfg.mix_steps}, "
+            f"mix_unit={cfg.mix_unit}" + hint
+        )
     if cfg.handover_bc_all and not cfg.handover_evidence:
         raise ModemUserError(
             "handover_bc_all=true changes the evidence of handover_evidence: set "
