@@ -153,10 +153,11 @@ class SystematicDraws:
     planner whenever the running sum of P(planner) over the training episodes so far passes
     the next integer (systematic sampling, as in a particle filter's systematic resampling).
     After k episodes the planner has acted floor(S_k) or ceil(S_k) of them, S_k the sum of their
-    P(planner), in every run, where independent draws (``mix_draw=random``) scatter: at 50
-    episodes of guarded's quick clock, 14-31 planner episodes against an expected 24.7
-    (docs/results.md section 5). Each episode's own chance is still its P(planner). The
-    offset comes from a stream of its own (the run's seed), not from the agent's generator."""
+    P(planner), in every run, where independent draws (``mix_draw=random``) scatter: over the
+    50 phase-3 episodes of guarded's quick clock, which expects 24.7 planner episodes, seeds
+    1-3 drew 14 to 29 (docs/results.md section 5). Each episode's own chance is still its
+    P(planner). The offset comes from a stream of its own (the run's seed), not from the
+    agent's generator."""
 
     offset: float
     total: float = 0.0  # the running sum of P(planner) over the training episodes so far
