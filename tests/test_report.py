@@ -95,6 +95,19 @@ def test_values_at_steps_labels_and_the_bc_policy(tmp_path):
     assert suites[("tdmpc", 2000)]["iqm"] == 0.5 and suites[("tdmpc", 2000)]["tasks"] == 1
 
 
+def test_the_bc_policy_is_labelled_by_the_settings_that_change_it_only(tmp_path):
+    """Two MoDem ablations of one seed share one BC policy; a setting of phases 2-3 that tells
+    them apart (here mix_draw) must not split the BC level into two methods."""
+    make_run(tmp_path, "r1", [(1000, 0.5)], bc=0.4, mix_draw="random")
+    make_run(tmp_path, "s1", [(1000, 0.6)], bc=0.4, mix_draw="systematic")
+    make_run(tmp_path, "s2", [(1000, 0.6)], bc=0.2, mix_draw="systematic", seed=2)  # seed 2: one
+    runs = find_runs([tmp_path])
+    labels = set(method_labels(runs))
+    assert labels == {"bc-policy", "modem mix_draw=random", "modem mix_draw=systematic"}
+    rows = {r["method"]: r for r in task_table(runs, [1000]) if r["step"] == 0}
+    assert rows["bc-policy"]["n"] == 2 and rows["bc-policy"]["mean"] == pytest.approx(0.3)
+
+
 def test_write_report_and_cli(tmp_path, capsys):
     make_run(tmp_path / "runs", "m1", [(1000, 0.5), (2000, 1.0)], bc=0.4)
     make_run(tmp_path / "runs", "w1", [(1000, 0.3)], task="walker-run", algo="tdmpc")

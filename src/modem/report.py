@@ -158,8 +158,9 @@ def with_bc_policy(runs: list[Run]) -> list[Run]:
         if run.bc_value is None or run.algo not in ("bc", "modem"):
             continue
         key = (run.task, run.seed, *(str(run.config.get(k)) for k in BC_KEYS))
-        if key not in policies:
-            policies[key] = replace(run, algo="bc-policy", steps=np.array([0]),
+        if key not in policies:  # labelled by the settings that change the BC policy only
+            config = {k: v for k, v in run.config.items() if k in BC_KEYS or k in NOT_A_METHOD}
+            policies[key] = replace(run, algo="bc-policy", steps=np.array([0]), config=config,
                                     values=np.array([run.bc_value]), constant=True)  # fmt: skip
     frozen = [replace(r, steps=np.array([0]), values=np.array([r.bc_value]), constant=True)
               for r in runs if r.algo == "bc-frozen" and r.bc_value is not None]  # fmt: skip
