@@ -783,7 +783,7 @@ def test_the_agent_draws_training_episodes_systematically_and_evaluation_at_rand
     agent = make_agent(anchor)
     agent.snapshot_bc()
     obs = {"state": np.zeros(3, np.float32)}
-    expected = copy_of(agent.episode_draws)
+    expected = replace(agent.episode_draws)  # a copy that the agent does not advance
     for _ in range(40):  # P(planner) = 0.5 at step 100: every other episode
         agent.act_batch([obs], step=100, first=True, eval_mode=False)
         planner = expected.planner_episodes(0.5)[0]
@@ -801,12 +801,6 @@ def test_the_agent_draws_training_episodes_systematically_and_evaluation_at_rand
     assert agent.episode_draws.total == pytest.approx(total + 2.0)
     assert agent.last_decision["bc_centred"] == 0.5
     assert make_agent(replace(anchor, mix_draw="random")).episode_draws is None
-
-
-def copy_of(draws):
-    from modem.agent.handover import SystematicDraws
-
-    return SystematicDraws(offset=draws.offset, total=draws.total)
 
 
 def test_a_systematic_run_keeps_its_draws_in_the_checkpoint(tmp_path, demo_cache):
