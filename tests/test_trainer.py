@@ -97,10 +97,25 @@ def test_demo_fraction_schedules(tmp_path):
     assert const.demo_fraction(0) == const.demo_fraction(10_000) == 0.25
 
 
+def test_updates_per_step_multiplies_phase_3_updates_only(tmp_path, monkeypatch):
+    at: list[int] = []  # the step each update's demo share is read at
+    original = Trainer.demo_fraction
+    monkeypatch.setattr(Trainer, "demo_fraction", lambda self, s: at.append(s) or original(self, s))
+    run = train(TrainConfig(**TINY, updates_per_step=3, run_dir=str(tmp_path / "r")))
+    state = torch.load(run / "checkpoint.pt", weights_only=True)
+    interact = TINY["steps"] - TINY["seed_steps"]
+    assert state["agent_updates"] == TINY["pretrain_updates"] + 3 * interact
+    phase_3 = [s for s in at if s >= TINY["seed_steps"]]
+    # three updates per interaction step, each at its own step (plus one log read per episode)
+    assert all(phase_3.count(s) >= 3 for s in range(TINY["seed_steps"], TINY["steps"]))
+
+
 @pytest.mark.parametrize(
     ("changes", "message"),
     [
         ({"algo": "sac"}, "algo='sac' is not allowed"),
+        ({"updates_per_step": 0}, "updates_per_step=0 is not allowed"),
+        ({"updates_per_step": 2, "algo": "bc"}, "updates_per_step=2 sets phase 3's"),
         ({"algo": "modem", "demos": 0}, "needs demonstrations"),
         ({"elites": 64, "samples": 16}, "elites=64 must not exceed samples=16"),
         ({"steps": 0}, "steps=0 is not allowed"),

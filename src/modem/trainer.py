@@ -4,7 +4,7 @@
 2. ``phase_2_seed``: seeding episodes with the BC policy plus noise (uniform random actions for
    TD-MPC), then model pretraining updates on seed data + oversampled demos.
 3. ``phase_3_interact``: planning with MPPI, one update per interaction step (done at episode
-   ends, as the reference), annealed oversampling, periodic evaluation and checkpoints.
+   ends, as the reference; ``updates_per_step`` raises it), annealed oversampling, periodic evaluation and checkpoints.
 
 The baselines TD-MPC, TD-MPC with demos and BC are configurations of the same loop
 (``algo=tdmpc|tdmpc-demos|bc|bc-frozen``); DAPG and FERM are runners of their own
@@ -80,13 +80,17 @@ class Trainer(Runner):
         )
 
     def updates(self, count: int, step: int, *, pretrain: bool = False) -> dict[str, float]:
-        """``count`` model updates on mixed demo/replay batches; priorities written back.
-        ``pretrain`` (phase 2) with ``freeze_pretrain``: encoder and policy stay as BC left
-        them (MoDem-V2 ``freeze_bc``)."""
+        """Model updates on mixed demo/replay batches; priorities written back. ``count``
+        updates in phase 2 (``pretrain``), ``updates_per_step`` per interaction step of the
+        ``count`` steps from ``step`` in phase 3 (the demo share follows the step).
+        ``pretrain`` with ``freeze_pretrain``: encoder and policy stay as BC left them
+        (MoDem-V2 ``freeze_bc``)."""
         frozen = pretrain and self.cfg.freeze_pretrain
+        per_step = 1 if pretrain else self.cfg.updates_per_step
         logs: dict[str, float] = {}
-        for i in range(count):
-            fraction = self.demo_fraction(step + i)
+        for i in range(count * per_step):
+            at = step + i // per_step  # the interaction step this update belongs to
+            fraction = self.demo_fraction(at)
             batch, idx = sample_mixed(
                 self.replay if len(self.replay) else None,
                 self.demo_buffer,
@@ -99,7 +103,7 @@ class Trainer(Runner):
             priorities, logs = self.agent.update(
                 batch, n_demo=n_demo, train_encoder=not frozen, train_policy=not frozen
             )
-            self.check_finite(logs, step + i)
+            self.check_finite(logs, at)
             if "demos" in idx:
                 self.demo_buffer.update_priorities(idx["demos"], priorities[:n_demo])
             if "replay" in idx:
@@ -283,7 +287,7 @@ class Trainer(Runner):
         self.checkpoint()
 
     def phase_3_interact(self, bar) -> None:
-        """Plan, act, update (one per step), evaluate, checkpoint, until ``steps``."""
+        """Plan, act, update (``updates_per_step`` per step), evaluate, checkpoint, until ``steps``."""
         cfg = self.cfg
         self.print("phase 3: interactive learning")
         last_ckpt = self.progress.step
@@ -347,7 +351,7 @@ class Trainer(Runner):
     def _interact_side_by_side(self, bar) -> None:
         """One batch of phase-3 episodes planned together (one batched planning call per step,
         at the step count of the batch's first episode), then, episode by episode in index
-        order, one update per interaction step, its train.csv row and the evaluation when
+        order, ``updates_per_step`` updates per interaction step, its train.csv row and the evaluation when
         due, as ``num_envs=1`` does after each episode."""
         start_step = self.progress.step
         bc_shares: list[float] = []

@@ -118,6 +118,9 @@ class TrainConfig:
     # bc_pretrain=false the BC policy only seeds and the agent is re-initialised after seeding
     seed_steps: int = 5000
     pretrain_updates: int | None = None  # after seeding; null = seed_steps
+    # phase 3's update-to-data ratio: model updates per interaction step (the reference: 1);
+    # RLPD (Ball et al. 2023) and REDQ (Chen et al. 2021) raise it for sample efficiency
+    updates_per_step: int = 1
     oversample: bool | None = None  # demo part in every batch (else demos appended to replay)
     oversample_schedule: str = "annealed"  # annealed | constant
     demo_fraction_start: float | None = None  # null = suite default (0.75 or 0.5)
@@ -359,7 +362,7 @@ def check(cfg: TrainConfig) -> None:
     positive = ("steps", "batch_size", "horizon", "samples", "elites", "eval_every",
                 "eval_episodes", "eval_parallel", "num_envs", "checkpoint_every", "mlp_dim",
                 "enc_dim", "num_channels", "frame_stack", "action_repeat",
-                "image_size")  # fmt: skip
+                "image_size", "updates_per_step")  # fmt: skip
     for key in positive:
         if getattr(cfg, key) < 1:
             raise ModemUserError(f"{key}={getattr(cfg, key)} is not allowed; it must be >= 1")
@@ -415,6 +418,12 @@ def check(cfg: TrainConfig) -> None:
                 f"{key}=true needs num_envs=1 (its evidence is per episode acted by one "
                 f"controller, recorded one env at a time); num_envs={cfg.num_envs}"
             )
+    if cfg.updates_per_step > 1 and cfg.algo not in ("modem", "tdmpc", "tdmpc-demos"):
+        raise ModemUserError(
+            f"updates_per_step={cfg.updates_per_step} sets phase 3's model updates per step of "
+            f"the TD-MPC agent, which algo={cfg.algo} does not train; leave it at 1 (or use "
+            "algo=modem, tdmpc or tdmpc-demos)"
+        )
     check_anchor(cfg)
     if cfg.algo in ("modem", "tdmpc-demos", "bc", "bc-frozen", "ferm") and cfg.demos == 0:
         raise ModemUserError(
