@@ -4,7 +4,8 @@
 2. ``phase_2_seed``: seeding episodes with the BC policy plus noise (uniform random actions for
    TD-MPC), then model pretraining updates on seed data + oversampled demos.
 3. ``phase_3_interact``: planning with MPPI, one update per interaction step (done at episode
-   ends, as the reference; ``updates_per_step`` raises it), annealed oversampling, periodic evaluation and checkpoints.
+   ends, as the reference; ``updates_per_step`` raises it), annealed oversampling, periodic
+   evaluation and checkpoints.
 
 The baselines TD-MPC, TD-MPC with demos and BC are configurations of the same loop
 (``algo=tdmpc|tdmpc-demos|bc|bc-frozen``); DAPG and FERM are runners of their own
@@ -287,7 +288,8 @@ class Trainer(Runner):
         self.checkpoint()
 
     def phase_3_interact(self, bar) -> None:
-        """Plan, act, update (``updates_per_step`` per step), evaluate, checkpoint, until ``steps``."""
+        """Plan, act, update (``updates_per_step`` per step), evaluate, checkpoint, until
+        ``steps``."""
         cfg = self.cfg
         self.print("phase 3: interactive learning")
         last_ckpt = self.progress.step
@@ -351,8 +353,8 @@ class Trainer(Runner):
     def _interact_side_by_side(self, bar) -> None:
         """One batch of phase-3 episodes planned together (one batched planning call per step,
         at the step count of the batch's first episode), then, episode by episode in index
-        order, ``updates_per_step`` updates per interaction step, its train.csv row and the evaluation when
-        due, as ``num_envs=1`` does after each episode."""
+        order, ``updates_per_step`` updates per interaction step, its train.csv row and the
+        evaluation when due, as ``num_envs=1`` does after each episode."""
         start_step = self.progress.step
         bc_shares: list[float] = []
         ibrl_shares: list[float] = []
