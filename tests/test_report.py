@@ -108,6 +108,17 @@ def test_the_bc_policy_is_labelled_by_the_settings_that_change_it_only(tmp_path)
     assert rows["bc-policy"]["n"] == 2 and rows["bc-policy"]["mean"] == pytest.approx(0.3)
 
 
+def test_the_default_bc_updates_is_labelled_by_its_value(tmp_path):
+    """bc_updates=null trains 2 x demos x episode length BC steps: the label says how many, and
+    a run that set that number by hand is the same method."""
+    make_run(tmp_path, "d1", [(1000, 0.5)], bc=0.4)  # null: 2 x 5 demos x 100 steps
+    make_run(tmp_path, "e1", [(1000, 0.5)], bc=0.4, bc_updates=1000, seed=2)
+    make_run(tmp_path, "l1", [(1000, 0.6)], bc=0.5, bc_updates=4000)
+    runs = find_runs([tmp_path])
+    modem = {lab for lab in method_labels(runs) if lab.startswith("modem")}
+    assert modem == {"modem bc_updates=1000", "modem bc_updates=4000"}
+
+
 def test_write_report_and_cli(tmp_path, capsys):
     make_run(tmp_path / "runs", "m1", [(1000, 0.5), (2000, 1.0)], bc=0.4)
     make_run(tmp_path / "runs", "w1", [(1000, 0.3)], task="walker-run", algo="tdmpc")

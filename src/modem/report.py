@@ -78,6 +78,10 @@ def read_run(path: Path) -> Run | None:
     if config.get("algo") == "tdmpc":
         config["demos"] = 0  # plain TD-MPC ignores demos: not a distinguishing setting
     task = str(config["task"])
+    if config.get("bc_updates") is None:  # null = 2 x demos x episode length, as trained
+        length = _episode_length(task)
+        if length is not None:
+            config["bc_updates"] = 2 * int(config["demos"]) * length
     metric = "success" if suite_of(task) in ("metaworld", "adroit") else "return"
     bc = [float(r[metric]) for r in rows if r["phase"] == "bc"]
     curve = sorted(  # by step; at equal steps the later row (e.g. "final") wins in value_at
@@ -88,6 +92,17 @@ def read_run(path: Path) -> Run | None:
     values = np.array([v for _, v in curve], dtype=np.float64)
     return Run(path, task, suite_of(task), str(config["algo"]), int(config["seed"]), config,
                metric, steps, values, bc[-1] if bc else None)  # fmt: skip
+
+
+def _episode_length(task: str) -> int | None:
+    """A benchmark task's interaction steps per episode, from its name (None for gym: tasks,
+    whose length is their env's)."""
+    from modem.envs.registry import ADROIT_EPISODE_LENGTH, EPISODE_LENGTH
+
+    suite = suite_of(task)
+    if suite == "adroit":
+        return ADROIT_EPISODE_LENGTH.get(task[len("adroit-") :])
+    return EPISODE_LENGTH.get(suite)
 
 
 def run_dirs(path: Path) -> list[Path]:
