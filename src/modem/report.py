@@ -95,14 +95,13 @@ def read_run(path: Path) -> Run | None:
 
 
 def _episode_length(task: str) -> int | None:
-    """A benchmark task's interaction steps per episode, from its name (None for gym: tasks,
-    whose length is their env's)."""
-    from modem.envs.registry import ADROIT_EPISODE_LENGTH, EPISODE_LENGTH
+    """A benchmark task's interaction steps per episode, from its name alone (no suite is
+    imported: archived runs are read without them); None for gym: tasks, whose length is
+    their env's."""
+    from modem.envs.registry import ParsedTask, default_episode_length
 
     suite = suite_of(task)
-    if suite == "adroit":
-        return ADROIT_EPISODE_LENGTH.get(task[len("adroit-") :])
-    return EPISODE_LENGTH.get(suite)
+    return default_episode_length(ParsedTask(suite, task, task.removeprefix("adroit-")))
 
 
 def run_dirs(path: Path) -> list[Path]:

@@ -9,6 +9,7 @@ from typing import Any
 from modem.errors import ModemUserError
 
 ALGOS = ("modem", "tdmpc", "tdmpc-demos", "bc", "bc-frozen", "dapg", "ferm")
+TDMPC_ALGOS = ("modem", "tdmpc", "tdmpc-demos")  # the algos that train the TD-MPC agent
 SCHEDULES = ("annealed", "constant")
 DEVICES = ("auto", "cpu", "cuda")
 
@@ -345,7 +346,7 @@ def check(cfg: TrainConfig) -> None:
     allowed("oversample_schedule", SCHEDULES)
     allowed("device", DEVICES)
     allowed("precision", ("fp32", "bf16"))
-    if cfg.compile and cfg.algo not in ("modem", "tdmpc", "tdmpc-demos"):
+    if cfg.compile and cfg.algo not in TDMPC_ALGOS:
         raise ModemUserError(
             f"compile=true compiles the TD-MPC agent's update and planner, which algo={cfg.algo} "
             "does not run; leave compile=false (or use algo=modem, tdmpc or tdmpc-demos)"
@@ -418,7 +419,7 @@ def check(cfg: TrainConfig) -> None:
                 f"{key}=true needs num_envs=1 (its evidence is per episode acted by one "
                 f"controller, recorded one env at a time); num_envs={cfg.num_envs}"
             )
-    if cfg.updates_per_step > 1 and cfg.algo not in ("modem", "tdmpc", "tdmpc-demos"):
+    if cfg.updates_per_step > 1 and cfg.algo not in TDMPC_ALGOS:
         raise ModemUserError(
             f"updates_per_step={cfg.updates_per_step} sets phase 3's model updates per step of "
             f"the TD-MPC agent, which algo={cfg.algo} does not train; leave it at 1 (or use "
