@@ -18,7 +18,14 @@ from omegaconf import OmegaConf
 
 from modem.cli import main
 from modem.errors import ModemUserError
-from modem.sweep import _default_threads, _submitit_failure, check_same_run, expand, run_sweep
+from modem.sweep import (
+    _default_threads,
+    _submitit_failure,
+    check_same_method,
+    check_same_run,
+    expand,
+    run_sweep,
+)
 
 TINY = [
     "task=mw-reach", "obs=state", "steps=200", "seed_steps=100", "pretrain_updates=5", "demos=2",
@@ -122,6 +129,29 @@ def test_a_run_folder_of_other_settings_is_refused(tmp_path):
     check_same_run(tmp_path / "hand", {"remedies": "evidence"}, {"remedies"})
     with pytest.raises(ModemUserError, match="holds a run with remedies=anchored"):
         check_same_run(tmp_path / "hand", {"remedies": "none"}, {"remedies"})
+
+
+def test_a_new_seed_of_another_method_than_its_siblings_is_refused(tmp_path):
+    from modem.config.train import TrainConfig, apply_preset, to_dict
+
+    def quick(**settings):
+        return apply_preset(TrainConfig(preset="quick", **settings), {"preset", *settings})
+
+    sweep = tmp_path / "s"
+    old = to_dict(quick(task="mw-reach", seed=1, updates_per_step=1))  # before the preset moved
+    del old["updates_per_step"]  # and older than the setting: it counts as its default, 1
+    for folder in ("seed=1,task=mw-reach", "algo=tdmpc,seed=1,task=mw-reach"):
+        (sweep / folder).mkdir(parents=True)
+        OmegaConf.save(OmegaConf.create(old), sweep / folder / "config.yaml")
+    new = sweep / "seed=2,task=mw-reach"
+    with pytest.raises(ModemUserError, match=r"seed=1,task=mw-reach of this sweep ran with "
+                       r"updates_per_step=1, .* would run with updates_per_step=2"):  # fmt: skip
+        check_same_method(new, quick(task="mw-reach", seed=2))
+    check_same_method(new, quick(task="mw-reach", seed=2, updates_per_step=1, threads=1))
+    # another grid point (the tdmpc folder is not a sibling of a modem run), another task
+    check_same_method(sweep / "algo=modem,seed=2,task=mw-reach", quick(task="mw-reach"))
+    check_same_method(sweep / "seed=2,task=mw-push", quick(task="mw-push"))
+    check_same_method(sweep / "run", quick(task="mw-reach"))  # a sweep of no grid
 
 
 def tiny(*changes: str) -> list[str]:

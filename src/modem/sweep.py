@@ -12,7 +12,9 @@ run in parts has the layout of the whole.
 Running the same sweep again continues it: finished runs are kept, interrupted ones resume
 from their last checkpoint, missing ones start. A run folder that holds a run of other
 settings (a second sweep of the same name with another fixed ``steps=``) is refused, not
-continued. All combinations are checked before any work.
+continued, and so is a new run whose settings (after its preset and remedies bundle) differ
+from those of the other seeds of its grid point (a default that moved since they ran). All
+combinations are checked before any work.
 Local parallel runs split the CPU threads between them (``threads`` unless you set it).
 A run that fails does not stop the others; its error is written to ``sweep-error.txt`` in its
 directory and the sweep ends by naming every failed run in one line each (with the log that
@@ -29,8 +31,12 @@ import sys
 import time
 import traceback
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from modem.errors import ModemUserError
+
+if TYPE_CHECKING:
+    from modem.config.train import TrainConfig
 
 # launcher=<name> -> Hydra's launcher plugin; the submitit ones run each job in a process of
 # its own (submitit-local: on this machine, slurm: one SLURM job each) with its log in the sweep
@@ -130,6 +136,56 @@ def check_same_run(run_dir: Path, values: dict, user_keys: set[str]) -> None:
             )
 
 
+def _grid_point(run_dir: Path) -> dict[str, str] | None:
+    """A sweep run folder's name (``key=value,...``: the swept settings, task, seed) as a dict
+    without the seed; None where it does not read as one (e.g. ``run``)."""
+    point = dict(part.partition("=")[::2] for part in run_dir.name.split(","))
+    if any(not key or not value for key, value in point.items()):
+        return None
+    point.pop("seed", None)
+    return point
+
+
+def check_same_method(run_dir: Path, resolved: TrainConfig) -> None:
+    """Raise if a new run of a sweep would not run the method its siblings ran: the other
+    seeds of its grid point (same folder name but the seed) in the same sweep.
+
+    ``resolved`` is the new run's config after its preset and remedies bundle. A sweep
+    continued after a default moved (the quick preset's updates_per_step, 2026-12-20) would
+    otherwise add seeds of another method under the same name, which a report groups apart
+    or, where the setting does not vary, mixes. A setting a saved run lacks (it is older than
+    the setting) counts as its default, as when the run is resumed."""
+    from omegaconf import OmegaConf
+
+    from modem.config.train import flat_dict, from_dict
+    from modem.report import _as_bundle
+
+    point = _grid_point(run_dir)
+    if point is None or not run_dir.parent.is_dir():
+        return
+    ignored = {"seed", *NOT_IN_DIRNAME, *NOT_COMPARED}
+    mine = _as_bundle(flat_dict(resolved))
+    for sibling in sorted(run_dir.parent.iterdir()):
+        path = sibling / "config.yaml"
+        if sibling == run_dir or _grid_point(sibling) != point or not path.is_file():
+            continue
+        try:
+            saved = from_dict(OmegaConf.to_container(OmegaConf.load(path), resolve=True))
+        except (ModemUserError, TypeError, ValueError):  # not a config this version reads
+            continue
+        saved = _as_bundle(flat_dict(saved))
+        differ = [k for k in sorted(saved.keys() & mine.keys() - ignored) if saved[k] != mine[k]]
+        if differ:
+            was = " ".join(f"{k}={_as_setting(saved[k])}" for k in differ)
+            now = " ".join(f"{k}={_as_setting(mine[k])}" for k in differ)
+            raise ModemUserError(
+                f"{sibling.name} of this sweep ran with {was}, but this run ({run_dir.name}) "
+                f"would run with {now} (a default may have changed since, e.g. the quick "
+                f"preset's updates_per_step): its seeds would be another method. Add {was} to "
+                "the command to continue the sweep's method, or give this sweep another name="
+            )
+
+
 def _saved_bundle(saved: dict) -> str | None:
     """The ``remedies`` bundle a saved run's settings equal (modem.report names runs by it)."""
     from modem.report import _as_bundle
@@ -145,6 +201,15 @@ def _as_setting(value) -> str:
     return (
         "null" if value is None else str(value).lower() if isinstance(value, bool) else str(value)
     )
+
+
+def _resolved(values: dict, user_keys: set[str]) -> TrainConfig:
+    """A job's config as its run will have it: preset and remedies applied, checked."""
+    from modem.config.train import apply_preset, check, from_dict
+
+    cfg = apply_preset(from_dict(values), set(user_keys))
+    check(cfg)
+    return cfg
 
 
 def _job_log(launcher_target: str) -> Path | None:
@@ -183,6 +248,8 @@ def _job(cfg) -> None:
     try:
         if (run_dir / "checkpoint.pt").exists() or finished:
             check_same_run(run_dir, values, user_keys)
+        else:
+            check_same_method(run_dir, _resolved(values, user_keys))
         if (run_dir / "checkpoint.pt").exists():
             values["resume"] = str(run_dir)
         elif finished:  # e.g. restored from an archive (report archive=)
