@@ -143,6 +143,21 @@ def test_quick_preset_keeps_explicit_overrides():
     cfg = apply_preset(TrainConfig(preset="quick", steps=123), {"steps", "preset"})
     assert cfg.steps == 123 and cfg.obs == "state" and cfg.samples == 128
     assert cfg.task == "mw-coffee-push" and cfg.remedies == "anchored"  # the README main job
+    assert cfg.updates_per_step == 2
+
+
+def test_quick_preset_updates_twice_per_step_only_with_a_remedies_bundle():
+    def quick(**settings):
+        check(cfg := apply_preset(TrainConfig(preset="quick", **settings), {"preset", *settings}))
+        return cfg.updates_per_step
+
+    assert quick() == quick(remedies="guarded") == quick(remedies="evidence") == 2
+    assert quick(remedies="none") == 1  # the paper's algorithm at the preset's sizes
+    for algo in ("tdmpc", "tdmpc-demos", "bc"):  # the baselines stay the baselines
+        assert quick(algo=algo) == 1
+    assert quick(updates_per_step=1) == 1 and quick(remedies="none", updates_per_step=3) == 3
+    paper = apply_preset(TrainConfig(remedies="anchored"), {"remedies"})
+    assert paper.updates_per_step == 1  # preset=paper adds nothing to a bundle
 
 
 def test_existing_run_dir_is_not_overwritten(tmp_path):

@@ -120,7 +120,8 @@ class TrainConfig:
     seed_steps: int = 5000
     pretrain_updates: int | None = None  # after seeding; null = seed_steps
     # phase 3's update-to-data ratio: model updates per interaction step (the reference: 1);
-    # RLPD (Ball et al. 2023) and REDQ (Chen et al. 2021) raise it for sample efficiency
+    # RLPD (Ball et al. 2023) and REDQ (Chen et al. 2021) raise it for sample efficiency;
+    # preset=quick sets 2 for algo=modem with a remedies bundle
     updates_per_step: int = 1
     oversample: bool | None = None  # demo part in every batch (else demos appended to replay)
     oversample_schedule: str = "annealed"  # annealed | constant
@@ -253,8 +254,8 @@ class TrainConfig:
 # where 5 scripted demos give a BC policy of about 35% success that the anchored MoDem lifts
 # to 0.75 in 6000 steps (3 seeds) while the paper's MoDem falls to 0 (docs/training.md). It
 # uses remedies=anchored (for algo=modem), which keeps the BC policy's level at this budget
-# (docs/results.md section 5); remedies=none gives the paper's algorithm. Every other value
-# stays the paper's.
+# (docs/results.md section 5), with two model updates per interaction step; remedies=none
+# gives the paper's algorithm (one update per step). Every other value stays the paper's.
 PRESETS: dict[str, dict[str, Any]] = {
     "paper": {},
     "quick": dict(
@@ -264,6 +265,12 @@ PRESETS: dict[str, dict[str, Any]] = {
         checkpoint_every=1000, remedies="anchored",
     ),
 }  # fmt: skip
+# What a preset sets for MoDem with a remedies bundle only, after the bundle, so that
+# `preset=quick remedies=none` stays the paper's algorithm at the preset's sizes (and the
+# baselines of a quick sweep stay the baselines): the quick preset's second model update per
+# interaction step, which gained on the held-out tasks (docs/results.md section 5, "Two model
+# updates per interaction step"). updates_per_step=1 gives the quick runs archived before it.
+PRESET_WITH_REMEDIES: dict[str, dict[str, Any]] = {"paper": {}, "quick": {"updates_per_step": 2}}
 
 
 @dataclass(frozen=True)
@@ -299,9 +306,10 @@ REMEDIES: dict[str, dict[str, Any]] = {
 
 
 def apply_preset(cfg: TrainConfig, overrides: set[str]) -> TrainConfig:
-    """The preset's values, then the ``remedies`` bundle's, except for keys the user set
-    explicitly. A preset's ``remedies`` applies to algo=modem only (the baselines of a quick
-    sweep stay the baselines); ``remedies`` set by hand is checked like any setting."""
+    """The preset's values, then the ``remedies`` bundle's and, with a bundle, the preset's
+    PRESET_WITH_REMEDIES, except for keys the user set explicitly. A preset's ``remedies``
+    applies to algo=modem only (the baselines of a quick sweep stay the baselines);
+    ``remedies`` set by hand is checked like any setting."""
     if cfg.preset not in PRESETS:
         raise ModemUserError(f"preset={cfg.preset!r} is not allowed; use {', '.join(PRESETS)}")
     values = {k: v for k, v in PRESETS[cfg.preset].items() if k not in overrides}
@@ -316,8 +324,11 @@ def apply_preset(cfg: TrainConfig, overrides: set[str]) -> TrainConfig:
             f"algo={cfg.algo}"
         )
     values = {k: v for k, v in REMEDIES[cfg.remedies].items() if k not in overrides}
-    if cfg.remedies != "none" and "mix_steps" not in overrides:
-        values["mix_steps"] = max(1, cfg.steps - cfg.seed_steps)
+    if cfg.remedies != "none":
+        with_remedies = PRESET_WITH_REMEDIES[cfg.preset].items()
+        values |= {k: v for k, v in with_remedies if k not in overrides}
+        if "mix_steps" not in overrides:
+            values["mix_steps"] = max(1, cfg.steps - cfg.seed_steps)
     return replace(cfg, **values)
 
 
