@@ -155,10 +155,9 @@ def check_same_method(run_dir: Path, resolved: TrainConfig) -> None:
     otherwise add seeds of another method under the same name, which a report groups apart
     or, where the setting does not vary, mixes. A setting a saved run lacks (it is older than
     the setting) counts as its default, as when the run is resumed."""
-    from omegaconf import OmegaConf
-
-    from modem.config.train import flat_dict, from_dict
+    from modem.config.train import flat_dict
     from modem.report import _as_bundle
+    from modem.runlog import read_config
 
     point = _grid_point(run_dir)
     if point is None or not run_dir.parent.is_dir():
@@ -166,12 +165,11 @@ def check_same_method(run_dir: Path, resolved: TrainConfig) -> None:
     ignored = {"seed", *NOT_IN_DIRNAME, *NOT_COMPARED}
     mine = _as_bundle(flat_dict(resolved))
     for sibling in sorted(run_dir.parent.iterdir()):
-        path = sibling / "config.yaml"
-        if sibling == run_dir or _grid_point(sibling) != point or not path.is_file():
+        if sibling == run_dir or _grid_point(sibling) != point:
             continue
         try:
-            saved = from_dict(OmegaConf.to_container(OmegaConf.load(path), resolve=True))
-        except (ModemUserError, TypeError, ValueError):  # not a config this version reads
+            saved = read_config(sibling)
+        except (ModemUserError, TypeError, ValueError):  # no config.yaml, or one we cannot read
             continue
         saved = _as_bundle(flat_dict(saved))
         differ = [k for k in sorted(saved.keys() & mine.keys() - ignored) if saved[k] != mine[k]]
