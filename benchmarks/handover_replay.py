@@ -9,12 +9,20 @@ For runs whose handover draws one controller per episode (``mix_unit=episode``, 
 :class:`modem.agent.handover.EvidenceHandover` (every BC episode kept, as
 ``handover_bc_all=true``; ``--windowed``: its last ``--window`` only), and at each evaluation
 step takes the rule's P(the planner is better). Where P > 0.5 the replayed evaluation is the
-run's own (its planner acted); otherwise it is the run's BC level. That replacement is exact:
-the frozen BC policy evaluates to the same value at every step (same episode seeds, the same
-noise-free actions). What the replay does not give: the training episodes are the run's own,
-made under its rule; with ``handover_training=clock`` the planner's share is kept in
-[0.2, 0.8], and ``remedies=evidence`` fixes the BC noise at 0.05, so a real run's training
-data differ. Prints each run, then per task the mean over its seeds (steps every seed reached).
+run's own; otherwise it is the run's BC level. The BC level is exact: the frozen BC policy
+evaluates to the same value at every step (same episode seeds, the same noise-free actions).
+The run's own value is the planner's alone only where the run's clock had handed over fully
+(P(planner) = 1: at the last evaluation of a run whose schedule spans the rest of it); before
+that its evaluation episodes were split between the two controllers by the clock, where the
+rule would have evaluated the planner alone. So the last step is exact, earlier steps are not
+(a mix of the two is too kind where the planner is the worse one, too harsh where it is the
+better). What the replay does not give: the training
+episodes are the run's own, made under its rule; with ``remedies=guarded`` the planner's share
+is kept in [0.2, 0.8] and the BC noise fixed at 0.05, so a real run's training data differ;
+``remedies=vetted`` trains as the bundle does (``handover_explore=0``, the windowed evidence:
+``--windowed``), so over the bundle's runs the replay is that rule on the same training rule,
+with the run's own random draws. Prints each run, then per task the mean over its seeds (steps
+every seed reached).
 
 ``--bc-level``: another rule instead, not built into the agent: the planner evaluates where the
 success rate of its last ``--window`` training episodes (at least ``--min-episodes``) is above

@@ -309,6 +309,16 @@ def test_update_with_frozen_encoder_and_policy_trains_only_the_rest():
         ({"mix_draw": "even"}, "mix_draw='even' is not allowed; use random or systematic"),
         ({"mix_draw": "systematic", "mix_steps": 100}, "mix_draw=systematic spreads the"),
         ({"handover_training": "clock"}, "set handover_evidence=true too, or leave"),
+        ({"handover_explore": 0.0}, "set handover_evidence=true too, or leave handover_ex"),
+        (
+            {
+                "handover_evidence": True,
+                "mix_steps": 100,
+                "mix_unit": "episode",
+                "handover_explore": 0.6,
+            },
+            "handover_explore=0.6 is each controller's least share",
+        ),
         (
             {
                 "handover_evidence": True,
@@ -488,6 +498,11 @@ def test_remedies_anchored_sets_the_bundle_under_your_own_settings():
     guarded = apply_preset(TrainConfig(remedies="guarded", steps=6000, seed_steps=1000), set())
     assert guarded == replace(evidence, remedies="guarded", handover_training="clock")
     check(guarded)
+    vetted = apply_preset(TrainConfig(remedies="vetted", steps=6000, seed_steps=1000), set())
+    # the bundle's training as it is (its BC noise, the windowed evidence), plus the evidence
+    assert vetted == replace(cfg, remedies="vetted", handover_evidence=True,
+                             handover_training="clock", handover_explore=0.0)  # fmt: skip
+    check(vetted)
 
 
 # -- in the trainer --------------------------------------------------------------------------
@@ -693,6 +708,39 @@ def test_the_clock_training_keeps_the_schedule_and_the_evidence_picks_evaluation
     cfg = replace(TrainConfig(), handover_evidence=True, handover_training="clock",
                   mix_steps=100, mix_unit="episode")  # fmt: skip
     check(cfg)  # accepted
+
+
+def test_vetted_trains_on_the_clock_exactly_and_evaluates_the_favoured_controller():
+    from modem.agent.handover import EvidenceHandover
+
+    rule = EvidenceHandover(window=4, min_episodes=2, explore=0.0, training="clock")
+    for scheduled in (0.0, 0.3, 0.97, 1.0):  # training: the schedule's share, to 1
+        assert rule.planner_probability(scheduled, eval_mode=False) == scheduled
+    assert rule.planner_probability(1.0, eval_mode=True) == 0.0  # no evidence yet: BC
+    for bc, ret in ((True, -50.0), (False, -100.0), (True, -40.0), (False, -90.0)):
+        rule.record(bc=bc, episode_return=ret)
+    assert rule.planner_probability(1.0, eval_mode=True) == 0.0  # BC is the better one
+    assert rule.planner_probability(1.0, eval_mode=False) == 1.0  # the clock still trains
+    for r in (-10.0, -12.0, -8.0, -10.0):
+        rule.record(bc=False, episode_return=r)
+    assert rule.planner_probability(0.4, eval_mode=True) == 1.0  # now the planner evaluates
+    assert rule.planner_probability(0.4, eval_mode=False) == 0.4
+
+    anchor = dict(mix_start=0, mix_steps=10_000, bc_centre_std=0.0, mix_unit="episode")
+    agent = make_agent(AnchorConfig(**anchor, handover_evidence=True, handover_training="clock",
+                                    handover_explore=0.0))  # fmt: skip
+    assert agent.gate.explore == 0.0
+    agent.snapshot_bc()
+    for bc, ret in ((True, -20.0), (False, -90.0), (True, -25.0), (False, -80.0)) * 3:
+        agent._episode_bc = torch.tensor([bc])
+        agent.record_episode(ret)
+    obs_batch = [{"state": np.zeros(3, np.float32)}] * 64
+    agent.act_batch(obs_batch, step=10_000, first=True, eval_mode=True)  # BC is the better one
+    assert agent.last_decision["bc_centred"] == 1.0
+    agent.act_batch(obs_batch, step=10_000, first=True, eval_mode=False)  # the clock: planner
+    assert agent.last_decision["bc_centred"] == 0.0
+    agent.act_batch(obs_batch, step=1, first=True, eval_mode=False)  # the clock near 0: BC
+    assert agent.last_decision["bc_centred"] == 1.0
 
 
 def test_the_agent_acts_with_the_controller_the_evidence_favours():

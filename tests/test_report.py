@@ -218,9 +218,12 @@ def test_a_remedies_bundle_is_named_once_in_labels(tmp_path):
     make_run(tmp_path, "evid-again", [(1000, 0.5)], remedies="anchored", **evidence)
     guarded = {**bundle, **REMEDIES["guarded"]}
     make_run(tmp_path, "guard", [(1000, 0.5)], remedies="evidence", **guarded)  # by hand too
+    vetted = {**bundle, **REMEDIES["vetted"]}
+    make_run(tmp_path, "vet", [(1000, 0.5)], remedies="anchored", **vetted)  # by hand
     runs = find_runs([tmp_path])
     labels = {r.path.name: lab for r, lab in zip(runs, method_labels(runs), strict=True)}
     assert "evid-again" not in labels
+    assert labels["vet"] == "modem remedies=vetted"
     assert labels["guard"] == "modem remedies=guarded"  # not handover_training=... on the rest
     assert labels["paper"] == "modem remedies=none"
     assert labels["anch"] == "modem remedies=anchored"

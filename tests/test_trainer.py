@@ -152,6 +152,7 @@ def test_quick_preset_updates_twice_per_step_only_with_a_remedies_bundle():
         return cfg.updates_per_step
 
     assert quick() == quick(remedies="guarded") == quick(remedies="evidence") == 2
+    assert quick(remedies="vetted") == 2
     assert quick(remedies="none") == 1  # the paper's algorithm at the preset's sizes
     for algo in ("tdmpc", "tdmpc-demos", "bc"):  # the baselines stay the baselines
         assert quick(algo=algo) == 1

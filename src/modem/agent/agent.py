@@ -76,6 +76,8 @@ class AnchorConfig:
       that does not change: ``bc_centre_std=0`` and a fixed ``bc_noise``).
       ``handover_training="clock"``: the evidence picks only evaluation's controller; training
       keeps the schedule's share of planner episodes, in [0.2, 0.8].
+      ``handover_explore``: that 0.2 (each controller's least share in training); 0 with
+      ``handover_training="clock"`` is the schedule's share exactly.
     """
 
     bc_weight: float = 0.0
@@ -95,6 +97,7 @@ class AnchorConfig:
     handover_evidence: bool = False  # ours: P(planner) from the evidence, not the clock (same)
     handover_bc_all: bool = False  # ours: the evidence's BC side is every BC episode (same)
     handover_training: str = "evidence"  # ours: training's split, evidence | clock (same)
+    handover_explore: float = 0.2  # ours: each controller's least share in training (same)
 
     @property
     def needs_bc_model(self) -> bool:
@@ -193,6 +196,7 @@ class TDMPCAgent:
             else EvidenceHandover(
                 keep_all_bc=config.anchor.handover_bc_all,
                 training=config.anchor.handover_training,
+                explore=config.anchor.handover_explore,
             )
             if config.anchor.handover_evidence
             else None

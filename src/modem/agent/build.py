@@ -117,6 +117,7 @@ def build_agent(
             handover_evidence=cfg.handover_evidence,
             handover_bc_all=cfg.handover_bc_all,
             handover_training=cfg.handover_training,
+            handover_explore=cfg.handover_explore,
         ),
     )
     agent = TDMPCAgent(

@@ -95,8 +95,10 @@ class TrainConfig:
     # planner, episode by episode, over the rest of the run; docs/training.md) | evidence
     # (anchored, with the handover following the evidence: handover_evidence,
     # handover_bc_all, bc_noise=0.05) | guarded (evidence, but training keeps the clock and
-    # the evidence picks only evaluation's controller: handover_training=clock). Your own
-    # settings of those win.
+    # the evidence picks only evaluation's controller: handover_training=clock) | vetted
+    # (anchored's training exactly, the evidence picking only evaluation's controller:
+    # handover_evidence, handover_training=clock, handover_explore=0). Your own settings of
+    # those win.
     remedies: str = "none"
     # observations
     obs: str = "rgb+state"  # rgb+state | rgb | state
@@ -197,6 +199,12 @@ class TrainConfig:
     # schedule's P(planner), in [0.2, 0.8]: train on the clock, deploy by the evidence, whose
     # choice then only decides which controller evaluation acts with)
     handover_training: str = "evidence"
+    # ours: with handover_evidence, each controller's least share of the training episodes
+    # (the [explore, 1 - explore] above; 0.2 keeps both measured). 0 with
+    # handover_training=clock: training takes the schedule's share exactly, as the bundle
+    # does without the evidence (remedies=vetted), and the evidence only picks evaluation's
+    # controller
+    handover_explore: float = 0.2
     # MoDem-V2's ensemble: q_pairs pairs of Q heads (each bootstraps from its own target pair;
     # the policy maximises their mean of pair minima); the planner scores a sequence by
     # value_min_w * min + value_mean_w * mean + value_std_w * std over every head's return
@@ -288,7 +296,10 @@ class Phases:
 # one to the other. remedies=evidence: the same, with the handover following the evidence
 # (EvidenceHandover over every BC episode, at a fixed noise of 0.05) instead of the clock.
 # remedies=guarded: evidence's rule, but training keeps the clock (handover_training=clock):
-# the evidence only picks the controller that evaluation acts with.
+# the evidence only picks the controller that evaluation acts with. remedies=vetted: the
+# bundle's training exactly (the clock's own share, to 1; its BC noise; the evidence over the
+# last 20 episodes of each controller), and the evidence only picks evaluation's controller:
+# the planner evaluates once its training episodes are the more likely better ones.
 # mix_steps, unless set, is the rest of the run after seeding.
 _ANCHORED: dict[str, Any] = dict(
     freeze_pretrain=True, plan_centre="policy", bc_weight=10.0, ibrl=True, bc_centre_std=0.0,
@@ -302,7 +313,11 @@ REMEDIES: dict[str, dict[str, Any]] = {
     "anchored": _ANCHORED,
     "evidence": _EVIDENCE,
     "guarded": {**_EVIDENCE, "handover_training": "clock"},
-}
+    "vetted": {
+        **_ANCHORED, "handover_evidence": True, "handover_training": "clock",
+        "handover_explore": 0.0,
+    },
+}  # fmt: skip
 
 
 def apply_preset(cfg: TrainConfig, overrides: set[str]) -> TrainConfig:
@@ -534,6 +549,16 @@ def check_anchor(cfg: TrainConfig) -> None:
         raise ModemUserError(
             f"handover_training={cfg.handover_training} splits the episodes of "
             "handover_evidence: set handover_evidence=true too, or leave handover_training out"
+        )
+    if not 0.0 <= cfg.handover_explore <= 0.5:
+        raise ModemUserError(
+            f"handover_explore={cfg.handover_explore} is each controller's least share of the "
+            "training episodes: use a value in [0, 0.5] (default 0.2)"
+        )
+    if cfg.handover_explore != 0.2 and not cfg.handover_evidence:
+        raise ModemUserError(
+            f"handover_explore={cfg.handover_explore} bounds the split of handover_evidence: "
+            "set handover_evidence=true too, or leave handover_explore out"
         )
     if cfg.handover_gate and cfg.handover_evidence:
         raise ModemUserError(
