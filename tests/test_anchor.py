@@ -739,7 +739,7 @@ def test_vetted_trains_on_the_clock_exactly_and_evaluates_the_favoured_controlle
     assert agent.last_decision["bc_centred"] == 1.0
     agent.act_batch(obs_batch, step=10_000, first=True, eval_mode=False)  # the clock: planner
     assert agent.last_decision["bc_centred"] == 0.0
-    agent.act_batch(obs_batch, step=1, first=True, eval_mode=False)  # the clock near 0: BC
+    agent.act_batch(obs_batch, step=0, first=True, eval_mode=False)  # the clock at 0: BC
     assert agent.last_decision["bc_centred"] == 1.0
 
 
