@@ -775,8 +775,27 @@ def test_an_evidence_run_logs_its_probability_and_keeps_its_evidence(tmp_path, d
     p_better = [float(r["handover_p_better"]) for r in rows]  # nan: no evidence yet
     assert p_better and all(math.isnan(p) or 0.0 <= p <= 1.0 for p in p_better)
     assert {r["bc_episode"] for r in rows} <= {"0.0", "1.0"}  # which controller acted each
-    evidence = load_checkpoint(run / "checkpoint.pt")["handover_gate"]
+    state = load_checkpoint(run / "checkpoint.pt")
+    evidence = state["handover_gate"]
     assert len(evidence["bc"]) + len(evidence["planner"]) == len(rows)  # one return per episode
+
+    # modem eval / diagnose build the agent with the run's evidence: evaluation acts with the
+    # controller the run's own evaluation chose (before, a fresh rule without evidence: BC)
+    from modem.agent.build import build_eval_agent
+    from modem.config.train import derive
+    from modem.runlog import read_config
+    from modem.runner import make_eval_envs
+
+    saved = read_config(run)
+    env = make_eval_envs(replace(saved, eval_episodes=1))[0]
+    d = derive(saved, env.task_spec.suite, env.task_spec.episode_length)
+    agent = build_eval_agent(saved, d, env, torch.device("cpu"), state)
+    assert agent.gate.state_dict() == evidence
+    for planner_return, p_eval in ((1.0, 1.0), (-1.0, 0.0)):  # planner better, then worse
+        state["handover_gate"] = {"bc": [0.0, 0.1] * 3, "planner": [planner_return, 0.1] * 3}
+        agent = build_eval_agent(saved, d, env, torch.device("cpu"), state)
+        assert agent.gate.planner_probability(0.0, eval_mode=True) == p_eval
+    env.close()
 
 
 def test_a_gated_run_logs_the_gate_and_keeps_its_evidence_in_the_checkpoint(tmp_path, demo_cache):

@@ -174,7 +174,7 @@ def _load(path: Path):
 def diagnose(path: Path, states: int = 512, episodes: int = 2, log=None) -> dict[str, Any]:
     """Diagnose the checkpoint at ``path`` (a run directory or a checkpoint file) on its demos:
     prints a table, writes ``diagnose-<step>.json`` into the run directory, returns the dict."""
-    from modem.agent.build import build_agent
+    from modem.agent.build import build_eval_agent
     from modem.config.train import derive
     from modem.demos.training import load_training_demos
     from modem.runner import _write, eval_episodes, make_eval_envs, pick_device
@@ -191,10 +191,7 @@ def diagnose(path: Path, states: int = 512, episodes: int = 2, log=None) -> dict
     spec = envs[0].task_spec
     device = pick_device(cfg.device)
     d = derive(cfg, spec.suite, spec.episode_length)
-    agent = build_agent(
-        cfg, d, envs[0], device, model_state=state["model"], bc_state=state.get("bc_model")
-    )
-    agent.target.load_state_dict(state["target"])  # IBRL's choice reads the target's Q
+    agent = build_eval_agent(cfg, d, envs[0], device, state)
     model, bc = agent.model, agent.bc_model
     model.eval()
     step = int(state["progress"]["step"])

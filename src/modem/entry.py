@@ -130,7 +130,7 @@ def evaluate_checkpoint(
     them), which gives the episodes of an evaluation in this process. ``noise`` > 0: every
     action plus clipped Gaussian noise of that std (as seeding adds 0.05 to the BC policy's),
     to measure what noisy training episodes achieve."""
-    from modem.agent.build import build_agent
+    from modem.agent.build import build_eval_agent
     from modem.baselines import runner_class
     from modem.config.train import derive
 
@@ -166,11 +166,7 @@ def evaluate_checkpoint(
         else:
             spec = spec_env.task_spec
             d = derive(cfg, spec.suite, spec.episode_length)
-            agent = build_agent(
-                cfg, d, spec_env, device, model_state=state["model"],
-                bc_state=state.get("bc_model"),
-            )  # fmt: skip
-            agent.target.load_state_dict(state["target"])  # IBRL's choice reads the target's Q
+            agent = build_eval_agent(cfg, d, spec_env, device, state)
             plan = plan and not d.phases.bc_only  # BC runs have only their policy
         step = int(state["progress"]["step"])
         successes, returns, frames = eval_episodes(

@@ -141,6 +141,23 @@ def build_agent(
     return agent
 
 
+def build_eval_agent(
+    cfg: TrainConfig, d: Derived, env: ModemEnv, device: torch.device, state: dict[str, Any]
+) -> TDMPCAgent:
+    """The agent of a saved run (``state``: its checkpoint) as it evaluated: its model, its
+    frozen BC model, its target network (IBRL's choice reads the target's Q) and its handover
+    rule's evidence (``handover_gate`` / ``handover_evidence`` choose from it the controller
+    that evaluation acts with; without it evaluation would act with the BC policy). What
+    ``modem eval`` and ``modem diagnose`` load."""
+    agent = build_agent(
+        cfg, d, env, device, model_state=state["model"], bc_state=state.get("bc_model")
+    )
+    agent.target.load_state_dict(state["target"])
+    if agent.gate is not None and state.get("handover_gate") is not None:
+        agent.gate.load_state_dict(state["handover_gate"])
+    return agent
+
+
 def buffer_spec(
     cfg: TrainConfig, env: ModemEnv, capacity: int, frames_path: str | None = None
 ) -> BufferSpec:
