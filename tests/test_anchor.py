@@ -503,6 +503,10 @@ def test_remedies_anchored_sets_the_bundle_under_your_own_settings():
     assert vetted == replace(cfg, remedies="vetted", handover_evidence=True,
                              handover_training="clock", handover_explore=0.0)  # fmt: skip
     check(vetted)
+    # one default for the explore share: the config's, the agent's and the rule's
+    from modem.agent.handover import EvidenceHandover
+
+    assert TrainConfig.handover_explore == AnchorConfig.handover_explore == EvidenceHandover.explore
 
 
 # -- in the trainer --------------------------------------------------------------------------

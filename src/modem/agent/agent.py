@@ -97,7 +97,7 @@ class AnchorConfig:
     handover_evidence: bool = False  # ours: P(planner) from the evidence, not the clock (same)
     handover_bc_all: bool = False  # ours: the evidence's BC side is every BC episode (same)
     handover_training: str = "evidence"  # ours: training's split, evidence | clock (same)
-    handover_explore: float = 0.2  # ours: each controller's least share in training (same)
+    handover_explore: float = EvidenceHandover.explore  # ours: least share in training (same)
 
     @property
     def needs_bc_model(self) -> bool:

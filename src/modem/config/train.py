@@ -553,9 +553,10 @@ def check_anchor(cfg: TrainConfig) -> None:
     if not 0.0 <= cfg.handover_explore <= 0.5:
         raise ModemUserError(
             f"handover_explore={cfg.handover_explore} is each controller's least share of the "
-            "training episodes: use a value in [0, 0.5] (default 0.2)"
+            "training episodes: use a value in [0, 0.5] "
+            f"(default {TrainConfig.handover_explore})"
         )
-    if cfg.handover_explore != 0.2 and not cfg.handover_evidence:
+    if cfg.handover_explore != TrainConfig.handover_explore and not cfg.handover_evidence:
         raise ModemUserError(
             f"handover_explore={cfg.handover_explore} bounds the split of handover_evidence: "
             "set handover_evidence=true too, or leave handover_explore out"
