@@ -141,6 +141,36 @@ def test_evaluation_with_action_noise_adds_it_to_every_action(run, capsys, monke
     assert "noise=2.0 is not allowed" in capsys.readouterr().err
 
 
+def test_evaluation_on_the_layouts_of_training_episodes(run, capsys, monkeypatch):
+    from modem.envs import ModemEnv
+    from modem.runner import eval_episode_seed, train_episode_seed
+
+    seeds: list[int] = []
+    real = ModemEnv.reset
+
+    def spy(self, *args, **kwargs):
+        seeds.append(kwargs.get("seed"))
+        return real(self, *args, **kwargs)
+
+    monkeypatch.setattr(ModemEnv, "reset", spy)
+    seed = TINY_RUN.get("seed", TrainConfig.seed)
+    evaluate_checkpoint(run, episodes=2, plan=False, log=lambda _: None)
+    assert seeds == [eval_episode_seed(seed, j) for j in range(2)]  # as the run evaluated
+    seeds.clear()
+    result = evaluate_checkpoint(
+        run, episodes=2, plan=False, layouts="training", first=3, log=lambda _: None
+    )
+    assert seeds == [train_episode_seed(seed, i) for i in (3, 4)]  # training episodes 3 and 4
+    assert result["layouts"] == "training"
+    assert main(["eval", f"checkpoint={run}", "episodes=1", "plan=false", "layouts=training"]) == 0
+    assert "layouts of training episodes 0-0" in capsys.readouterr().out
+    assert main(["eval", f"checkpoint={run}", "layouts=train"]) == 2
+    assert "layouts='train' is not allowed" in capsys.readouterr().err
+    assert main(["eval", f"checkpoint={run}", "first=3"]) == 2  # first without layouts=training
+    assert main(["eval", f"checkpoint={run}", "layouts=training", "first=-1"]) == 2
+    assert "first=-1 is not allowed" in capsys.readouterr().err
+
+
 def test_cli_eval_policy_only_and_diagnose(run, capsys):
     assert main(["eval", f"checkpoint={run}", "episodes=1", "plan=false"]) == 0
     assert "policy only" in capsys.readouterr().out

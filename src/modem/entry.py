@@ -15,6 +15,7 @@ from modem.envs.workers import EnvWorkers
 from modem.errors import ModemUserError
 from modem.runlog import load_checkpoint, read_config, save_config
 from modem.runner import (
+    LAYOUTS,
     Runner,
     _number,
     _write,
@@ -121,6 +122,8 @@ def evaluate_checkpoint(
     video_format: str | None = None,
     num_envs: int | None = None,
     noise: float = 0.0,
+    layouts: str = "eval",
+    first: int = 0,
 ) -> dict:
     """Load a run's checkpoint and evaluate it for ``episodes`` episodes: planning, or with
     ``plan=False`` the policy alone (DAPG and FERM have no planner: the same either way).
@@ -129,7 +132,10 @@ def evaluate_checkpoint(
     in that many environment workers (the run's ``eval_parallel`` side by side, spread over
     them), which gives the episodes of an evaluation in this process. ``noise`` > 0: every
     action plus clipped Gaussian noise of that std (as seeding adds 0.05 to the BC policy's),
-    to measure what noisy training episodes achieve."""
+    to measure what noisy training episodes achieve. ``layouts="training"``: the episodes
+    start from the layouts of the run's training episodes ``first``, ``first + 1``, .. instead
+    of its evaluation seeds (did the agent do better where it trained, or were its training
+    episodes' layouts easier?)."""
     from modem.agent.build import build_eval_agent
     from modem.baselines import runner_class
     from modem.config.train import derive
@@ -145,6 +151,16 @@ def evaluate_checkpoint(
         raise ModemUserError(f"video_format={video_format!r} is not allowed; use mp4 or gif")
     if not 0 <= noise <= 1:
         raise ModemUserError(f"noise={noise} is not allowed; use a std in [0, 1] (0 = none)")
+    if layouts not in LAYOUTS:
+        raise ModemUserError(
+            f"layouts={layouts!r} is not allowed; use eval (the run's evaluation seeds) or "
+            "training (the seeds of its training episodes, from first=N)"
+        )
+    if first < 0 or (first and layouts == "eval"):
+        raise ModemUserError(
+            f"first={first} is not allowed: it is the first training episode whose layout is "
+            "used, >= 0, with layouts=training"
+        )
     num_envs = cfg.num_envs if num_envs is None else num_envs
     if num_envs < 1:
         raise ModemUserError(f"num_envs={num_envs} is not allowed; it must be >= 1")
@@ -170,8 +186,9 @@ def evaluate_checkpoint(
             plan = plan and not d.phases.bc_only  # BC runs have only their policy
         step = int(state["progress"]["step"])
         successes, returns, frames = eval_episodes(
-            agent, envs, cfg, step, episodes, video, plan=plan, log=log, width=width, noise=noise
-        )
+            agent, envs, cfg, step, episodes, video, plan=plan, log=log, width=width,
+            noise=noise, layouts=layouts, first=first,
+        )  # fmt: skip
     finally:
         if workers is not None:
             workers.close()
@@ -190,6 +207,9 @@ def evaluate_checkpoint(
         "episodes"
         + ("" if plan else ", policy only")
         + (f", action noise {noise}" if noise else "")
-    )
+        + (f", layouts of training episodes {first}-{first + episodes - 1}" if first or
+           layouts == "training" else "")
+    )  # fmt: skip
     result["noise"] = noise
+    result["layouts"] = layouts
     return result

@@ -28,6 +28,20 @@ from modem.errors import ModemUserError
 from modem.runlog import RunLog, mark_complete, save_checkpoint
 
 EVAL_SEED_BASE = 10**9
+TRAIN_SEED_STRIDE = 1_000_003
+LAYOUTS = ("eval", "training")  # modem eval layouts=: the evaluation's or the training's
+
+
+def train_episode_seed(seed: int, index: int) -> int:
+    """The reset seed of a run's training episode ``index`` (seeding and interaction alike)."""
+    return seed * TRAIN_SEED_STRIDE + index
+
+
+def eval_episode_seed(seed: int, index: int) -> int:
+    """The reset seed of a run's evaluation episode ``index`` (the same at every evaluation)."""
+    return EVAL_SEED_BASE + seed * 1000 + index
+
+
 EVAL_ATTEMPTS = 3  # tries of a group of evaluation episodes whose environment workers fail
 
 
@@ -155,8 +169,12 @@ def eval_episodes(
     log=_write,
     width: int | None = None,
     noise: float = 0.0,
+    layouts: str = "eval",
+    first: int = 0,
 ) -> tuple[list[float], list[float], list[np.ndarray]]:
-    """Evaluation episodes on fixed seeds (episode j: ``EVAL_SEED_BASE + 1000 seed + j``),
+    """Evaluation episodes on fixed seeds (episode j: ``EVAL_SEED_BASE + 1000 seed + j``;
+    ``layouts="training"``: the seeds of the run's training episodes ``first``, ``first + 1``
+    .., to see how the agent does on layouts its training episodes had),
     ``width`` (default ``len(envs)``) at a time side by side with batched planning without
     noise (``plan``) or the policy; ``envs`` are envs of this process or environment workers
     (``num_envs`` > 1), which give the same episodes. A group of episodes whose worker failed
@@ -170,7 +188,8 @@ def eval_episodes(
     frames: list[np.ndarray] = []
     for first_episode in range(0, episodes, width):
         last = min(first_episode + width, episodes)
-        seeds = [EVAL_SEED_BASE + cfg.seed * 1000 + j for j in range(first_episode, last)]
+        seed_of = train_episode_seed if layouts == "training" else eval_episode_seed
+        seeds = [seed_of(cfg.seed, first + j) for j in range(first_episode, last)]
         for _ in range(EVAL_ATTEMPTS):
             result = _eval_group(
                 agent, group, seeds, step, plan, video and first_episode == 0, noise
@@ -309,7 +328,7 @@ class ActBatch(Protocol):
 class EpisodeResult:
     """One training episode of ``Runner.run_episodes``."""
 
-    index: int  # training episode index (its seed is seed * 1_000_003 + index)
+    index: int  # training episode index (its seed: train_episode_seed(seed, index))
     steps: int  # interaction steps taken
     end_step: int  # progress.step after it, the batch's episodes counted in index order
     ret: float
@@ -431,7 +450,7 @@ class Runner(ABC):
         :class:`~modem.agent.buffer.EpisodeBuffer` the subclass owns; the episode is dropped,
         and logged, when the simulator became unstable). Returns its return and success."""
         env = self.env
-        seed = self.cfg.seed * 1_000_003 + self.progress.episode
+        seed = train_episode_seed(self.cfg.seed, self.progress.episode)
         self.progress.episode += 1
         obs, _ = env.reset(seed=seed)
         frames, states, actions, rewards = [], [], [], []
@@ -487,7 +506,7 @@ class Runner(ABC):
         """The batched counterpart of ``run_episode``: ``count`` training episodes side by side
         in the environment workers, acted by ``act(observations, t)`` -> actions (count, A),
         one call per step for all of them. Episode ``i`` (counted from ``progress.episode``)
-        keeps its seed ``seed * 1_000_003 + i``. The complete episodes are added to
+        keeps its seed ``train_episode_seed(seed, i)``. The complete episodes are added to
         ``self.replay`` in index order; one whose simulator became unstable, or whose worker
         died or stopped answering, is dropped (the worker is replaced). ``progress.step`` moves
         on by every step taken. Returns the episodes in index order; the caller logs them
@@ -497,7 +516,7 @@ class Runner(ABC):
         first = self.progress.episode
         self.progress.episode += count
         records = [_Collected(first + k) for k in range(count)]
-        obs = pool.reset([self.cfg.seed * 1_000_003 + r.index for r in records])
+        obs = pool.reset([train_episode_seed(self.cfg.seed, r.index) for r in records])
         done = [False] * count
         for k, o in enumerate(obs):
             if o is None:

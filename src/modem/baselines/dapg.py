@@ -44,9 +44,7 @@ from modem.config.train import TrainConfig, to_dict
 from modem.demos.training import load_training_demos
 from modem.envs import ModemEnv
 from modem.errors import ModemUserError
-from modem.runner import Progress, Runner, _write, make_train_env
-
-EPISODE_SEED_STRIDE = 1_000_003  # episode i resets with seed * stride + i (as the Trainer)
+from modem.runner import Progress, Runner, _write, make_train_env, train_episode_seed
 
 
 # -- rollouts ---------------------------------------------------------------------------------
@@ -65,7 +63,7 @@ class Rollout:
 
 
 def episode_seed(seed: int, episode: int) -> int:
-    return seed * EPISODE_SEED_STRIDE + episode
+    return train_episode_seed(seed, episode)  # as the Trainer's episodes
 
 
 def rollout_episodes(

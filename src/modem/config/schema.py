@@ -53,6 +53,10 @@ class EvalConfig:
     # every action plus clipped Gaussian noise of this std (0 = none): what a training episode
     # with exploration noise achieves (seeding adds 0.05 to the BC policy's actions)
     noise: float = 0.0
+    # the episodes' layouts: eval (the run's evaluation seeds) | training (the seeds of the
+    # run's training episodes first, first + 1, ..: how the agent does where it was trained)
+    layouts: str = "eval"
+    first: int = 0  # the first episode of those seeds
 
 
 @dataclass
