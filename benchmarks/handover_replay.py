@@ -3,6 +3,7 @@ over finished runs (issue 11, docs/results.md section 5: "train on the clock, de
 evidence", ``handover_training=clock``).
 
     python benchmarks/handover_replay.py RUN_DIR... [--window 20] [--min-episodes 5] [--windowed]
+        [--threshold 0.5]
 
 For runs whose handover draws one controller per episode (``mix_unit=episode``, e.g.
 ``remedies=anchored``), feeds each run's phase-3 training episodes, in order, to
@@ -45,10 +46,11 @@ from run_logs import found_runs, log_parser
 
 class EvidenceRule:
     """The agent's rule (:class:`EvidenceHandover`) fed train.csv rows: the planner
-    evaluates where P(its mean return is the higher one) > 0.5."""
+    evaluates where P(its mean return is the higher one) > 0.5 (the agent's rule), or
+    > ``threshold`` (``--threshold``: a more cautious deployment, not built into the agent)."""
 
-    def __init__(self, rule: EvidenceHandover) -> None:
-        self.rule = rule
+    def __init__(self, rule: EvidenceHandover, threshold: float = 0.5) -> None:
+        self.rule, self.threshold = rule, threshold
 
     def record(self, row: dict) -> None:
         self.rule.record(bc=bool(bc_acted(row)), episode_return=float(row["episode_return"]))
@@ -56,7 +58,7 @@ class EvidenceRule:
     def decide(self) -> tuple[float | None, bool]:
         """(P, whether the planner evaluates)."""
         p = self.rule.p_better()
-        return p, p is not None and p > 0.5
+        return p, p is not None and p > self.threshold
 
 
 class BcLevelRule:
@@ -117,9 +119,17 @@ def main(argv: list[str] | None = None) -> int:
         action="store_true",
         help="rule: the planner's training success vs BC's evaluated level",
     )
+    parser.add_argument(
+        "--threshold",
+        type=float,
+        default=0.5,
+        help="the planner evaluates where P > this (0.5: the agent's rule)",
+    )
     args = parser.parse_args(argv)
     if args.window < 1 or args.min_episodes < 2:
         parser.error("use --window >= 1 and --min-episodes >= 2")
+    if not 0.0 <= args.threshold < 1.0:
+        parser.error("use --threshold in [0, 1)")
     found = found_runs(args.runs)
     if not found:
         return 2
@@ -131,7 +141,8 @@ def main(argv: list[str] | None = None) -> int:
                 return BcLevelRule(args.window, args.min_episodes, bc)
             return EvidenceRule(EvidenceHandover(window=args.window,
                                                  min_episodes=args.min_episodes,
-                                                 keep_all_bc=not args.windowed))  # fmt: skip
+                                                 keep_all_bc=not args.windowed),
+                                args.threshold)  # fmt: skip
 
         result = replay(run, make_rule)
         if result is None:
