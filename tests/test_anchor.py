@@ -292,6 +292,17 @@ def test_update_with_frozen_encoder_and_policy_trains_only_the_rest():
         ({"handover_gate": True}, "handover_gate=true gates the per-episode handover"),
         ({"handover_gate": True, "mix_steps": 100}, "it needs mix_steps > 0 and mix_unit=episode"),
         ({"handover_evidence": True, "mix_steps": 100}, "handover_evidence=true drives the"),
+        ({"handover_validation": -1}, "handover_validation=-1 is not allowed"),
+        ({"handover_validation": 5}, "handover_validation=5 chooses between the frozen BC"),
+        (
+            {
+                "handover_validation": 5,
+                "handover_gate": True,
+                "mix_steps": 100,
+                "mix_unit": "episode",
+            },
+            "handover_validation=5 and handover_gate=true are two rules",
+        ),
         (
             {
                 "handover_evidence": True,
@@ -503,6 +514,9 @@ def test_remedies_anchored_sets_the_bundle_under_your_own_settings():
     assert vetted == replace(cfg, remedies="vetted", handover_evidence=True,
                              handover_training="clock", handover_explore=0.0)  # fmt: skip
     check(vetted)
+    validated = apply_preset(TrainConfig(remedies="validated", steps=6000, seed_steps=1000), set())
+    assert validated == replace(cfg, remedies="validated", handover_validation=20)
+    check(validated)
     # one default for the explore share: the config's, the agent's and the rule's
     from modem.agent.handover import EvidenceHandover
 
@@ -800,6 +814,64 @@ def test_an_evidence_run_logs_its_probability_and_keeps_its_evidence(tmp_path, d
         agent = build_eval_agent(saved, d, env, torch.device("cpu"), state)
         assert agent.gate.planner_probability(0.0, eval_mode=True) == p_eval
     env.close()
+
+
+def test_validation_handover_deploys_the_better_controller_and_trains_on_the_clock():
+    from modem.agent.handover import ValidationHandover
+
+    rule = ValidationHandover(episodes=4)
+    assert rule.planner_probability(0.7, eval_mode=True) == 0.0  # nothing measured: BC
+    assert rule.planner_probability(0.7, eval_mode=False) == 0.7  # training: the clock
+    rule.bc, rule.planner = (0.5, -60.0), (0.5, -50.0)  # same success, higher return
+    assert rule.planner_probability(0.0, eval_mode=True) == 1.0
+    rule.planner = (0.5, -60.0)  # a tie: BC
+    assert rule.planner_probability(1.0, eval_mode=True) == 0.0
+    rule.planner = (0.25, -20.0)  # fewer successes: BC, whatever the return
+    assert rule.planner_probability(1.0, eval_mode=True) == 0.0
+    rule.forced = "planner"  # a validation of the planner acts with it
+    assert rule.planner_probability(0.0, eval_mode=True) == 1.0
+    rule.forced = None
+    copy = ValidationHandover(episodes=4)
+    copy.load_state_dict(rule.state_dict())
+    assert (copy.bc, copy.planner) == (rule.bc, rule.planner)
+    assert copy.eval_columns()["deployed_planner"] == 0.0
+    with pytest.raises(ValueError, match="episodes=0"):
+        ValidationHandover(episodes=0)
+
+
+def test_a_validated_run_validates_before_each_evaluation_and_acts_with_the_better(
+    tmp_path, demo_cache
+):
+    import csv
+
+    from modem.config.train import apply_preset
+    from modem.entry import train
+    from modem.runlog import load_checkpoint
+    from modem.runner import validation_episode_seed
+
+    keys = {"remedies", "handover_validation"}
+    cfg = TrainConfig(**TINY, remedies="validated", handover_validation=2,
+                      run_dir=str(tmp_path / "r"))  # fmt: skip
+    lines: list[str] = []
+    run = train(apply_preset(cfg, keys), frozenset(keys), log=lines.append)
+    with (run / "eval.csv").open() as f:
+        evals = list(csv.DictReader(f))
+    assert evals[0]["phase"] == "bc" and evals[0]["validation_bc"] == ""  # BC: no validation
+    later = evals[1:]
+    assert later and all(r["validation_planner"] != "" for r in later)
+    bc_level = float(evals[0]["success"])
+    for r in later:  # each evaluation acts with the controller its validation chose
+        val_bc = (float(r["validation_bc"]), float(r["validation_bc_return"]))
+        val_pl = (float(r["validation_planner"]), float(r["validation_planner_return"]))
+        assert float(r["deployed_planner"]) == float(val_pl > val_bc)
+        if not val_pl > val_bc:  # the frozen BC policy on the evaluation seeds: its level
+            assert float(r["success"]) == bc_level
+    assert len({r["validation_bc"] for r in later}) == 1  # the frozen BC policy: measured once
+    assert sum("validation at step" in line for line in lines) == len(later)
+    gate = load_checkpoint(run / "checkpoint.pt")["handover_gate"]
+    assert gate["bc"][0] == float(later[0]["validation_bc"])
+    assert gate["planner"][0] == float(later[-1]["validation_planner"])
+    assert validation_episode_seed(1, 0) not in (1_000_003, 10**9 + 1000)  # seeds of their own
 
 
 def test_a_gated_run_logs_the_gate_and_keeps_its_evidence_in_the_checkpoint(tmp_path, demo_cache):

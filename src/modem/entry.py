@@ -153,10 +153,11 @@ def evaluate_checkpoint(
         raise ModemUserError(f"noise={noise} is not allowed; use a std in [0, 1] (0 = none)")
     if layouts not in LAYOUTS:
         raise ModemUserError(
-            f"layouts={layouts!r} is not allowed; use eval (the run's evaluation seeds) or "
-            "training (the seeds of its training episodes, from first=N)"
+            f"layouts={layouts!r} is not allowed; use eval (the run's evaluation seeds), "
+            "training (the seeds of its training episodes, from first=N) or validation "
+            "(handover_validation's)"
         )
-    if first < 0 or (first and layouts == "eval"):
+    if first < 0 or (first and layouts != "training"):
         raise ModemUserError(
             f"first={first} is not allowed: it is the first training episode whose layout is "
             "used, >= 0, with layouts=training"
@@ -207,8 +208,9 @@ def evaluate_checkpoint(
         "episodes"
         + ("" if plan else ", policy only")
         + (f", action noise {noise}" if noise else "")
-        + (f", layouts of training episodes {first}-{first + episodes - 1}" if first or
-           layouts == "training" else "")
+        + (f", layouts of training episodes {first}-{first + episodes - 1}"
+           if layouts == "training" else "")
+        + (", validation layouts" if layouts == "validation" else "")
     )  # fmt: skip
     result["noise"] = noise
     result["layouts"] = layouts

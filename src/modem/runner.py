@@ -29,7 +29,9 @@ from modem.runlog import RunLog, mark_complete, save_checkpoint
 
 EVAL_SEED_BASE = 10**9
 TRAIN_SEED_STRIDE = 1_000_003
-LAYOUTS = ("eval", "training")  # modem eval layouts=: the evaluation's or the training's
+VALIDATION_SEED_BASE = 2 * 10**9  # handover_validation's layouts: neither eval's nor training's
+# modem eval layouts=: the evaluation's, the training episodes', or handover_validation's
+LAYOUTS = ("eval", "training", "validation")
 
 
 def train_episode_seed(seed: int, index: int) -> int:
@@ -40,6 +42,11 @@ def train_episode_seed(seed: int, index: int) -> int:
 def eval_episode_seed(seed: int, index: int) -> int:
     """The reset seed of a run's evaluation episode ``index`` (the same at every evaluation)."""
     return EVAL_SEED_BASE + seed * 1000 + index
+
+
+def validation_episode_seed(seed: int, index: int) -> int:
+    """The reset seed of ``handover_validation``'s episode ``index`` (the same at every one)."""
+    return VALIDATION_SEED_BASE + seed * 1000 + index
 
 
 EVAL_ATTEMPTS = 3  # tries of a group of evaluation episodes whose environment workers fail
@@ -174,7 +181,8 @@ def eval_episodes(
 ) -> tuple[list[float], list[float], list[np.ndarray]]:
     """Evaluation episodes on fixed seeds (episode j: ``EVAL_SEED_BASE + 1000 seed + j``;
     ``layouts="training"``: the seeds of the run's training episodes ``first``, ``first + 1``
-    .., to see how the agent does on layouts its training episodes had),
+    .., to see how the agent does on layouts its training episodes had; ``"validation"``:
+    ``handover_validation``'s),
     ``width`` (default ``len(envs)``) at a time side by side with batched planning without
     noise (``plan``) or the policy; ``envs`` are envs of this process or environment workers
     (``num_envs`` > 1), which give the same episodes. A group of episodes whose worker failed
@@ -188,7 +196,9 @@ def eval_episodes(
     frames: list[np.ndarray] = []
     for first_episode in range(0, episodes, width):
         last = min(first_episode + width, episodes)
-        seed_of = train_episode_seed if layouts == "training" else eval_episode_seed
+        seed_of = {"training": train_episode_seed, "validation": validation_episode_seed}.get(
+            layouts, eval_episode_seed
+        )
         seeds = [seed_of(cfg.seed, first + j) for j in range(first_episode, last)]
         for _ in range(EVAL_ATTEMPTS):
             result = _eval_group(
@@ -580,10 +590,16 @@ class Runner(ABC):
         self.runlog.log("train", {"step": episode.end_step, key: 1})
 
     def evaluate_agent(
-        self, agent: EvalAgent, step: int, phase: str, *, plan: bool = True
+        self,
+        agent: EvalAgent,
+        step: int,
+        phase: str,
+        *,
+        plan: bool = True,
+        columns: dict[str, float] | None = None,
     ) -> dict[str, float]:
         """``eval_episodes`` fixed-seed episodes with ``agent`` (in the environment workers
-        when there are some); one row of eval.csv."""
+        when there are some); one row of eval.csv (plus ``columns``)."""
         successes, returns, frames = eval_episodes(
             agent, self.eval_envs if self.workers is None else self.workers, self.cfg, step,
             self.cfg.eval_episodes,
@@ -600,6 +616,7 @@ class Runner(ABC):
             **summarize("return", returns),
             "episodes": len(successes),
             "wall_s": round(time.perf_counter() - self._start, 1),
+            **(columns or {}),
         }
         self.runlog.log("eval", row)
         self.last_eval = row

@@ -24,13 +24,14 @@ import torch
 
 from modem.agent.buffer import EpisodeBuffer, sample_mixed, stack_indices
 from modem.agent.build import buffer_spec, build_agent
+from modem.agent.handover import ValidationHandover
 from modem.agent.losses import Batch
 from modem.agent.planner import linear_schedule
 from modem.agent.pretrained import frozen_encoder_path
 from modem.config.train import TrainConfig, augment_images, derive, to_dict
 from modem.demos.training import add_demos, load_training_demos
 from modem.runlog import load_checkpoint
-from modem.runner import Progress, Runner, _write, policy_noise
+from modem.runner import Progress, Runner, _write, eval_episodes, eval_width, policy_noise
 
 SEED_POLICY_STD = 0.05  # phase 2: std of the BC policy's exploration noise (REFERENCE.md)
 
@@ -114,8 +115,40 @@ class Trainer(Runner):
 
     # -- evaluation ------------------------------------------------------------------------
     def evaluate(self, step: int, phase: str, *, plan: bool = True) -> dict[str, float]:
-        """``eval_episodes`` episodes planning without noise (``plan``) or with the policy."""
-        return self.evaluate_agent(self.agent, step, phase, plan=plan)
+        """``eval_episodes`` episodes planning without noise (``plan``) or with the policy;
+        with ``handover_validation``, after phase 1, the validation first (``validate``)."""
+        gate = self.agent.gate
+        if not (isinstance(gate, ValidationHandover) and plan and phase != "bc"):
+            return self.evaluate_agent(self.agent, step, phase, plan=plan)
+        self.validate(step, gate)
+        return self.evaluate_agent(self.agent, step, phase, plan=plan, columns=gate.eval_columns())
+
+    def validate(self, step: int, gate: ValidationHandover) -> None:
+        """``handover_validation``: the frozen BC policy (once: it does not change) and the
+        learned planner, each noise-free on the same validation layouts; the better one is
+        the controller the next evaluations act with (ValidationHandover)."""
+        envs = self.eval_envs if self.workers is None else self.workers
+        for controller in ("bc", "planner") if gate.bc is None else ("planner",):
+            gate.forced = controller
+            try:
+                successes, returns, _ = eval_episodes(
+                    self.agent, envs, self.cfg, step, gate.episodes, plan=True, log=self.print,
+                    width=eval_width(self.cfg), layouts="validation",
+                )  # fmt: skip
+            finally:
+                gate.forced = None
+            result = (float(np.mean(successes)), float(np.mean(returns)))
+            if controller == "bc":
+                gate.bc = result
+            else:
+                gate.planner = result
+        (bc, bc_ret), (pl, pl_ret) = gate.bc, gate.planner
+        chosen = "planner" if gate.planner_better() else "BC policy"
+        self.print(
+            f"validation at step {step}: planner {pl:.2f} (return {pl_ret:.1f}), BC policy "
+            f"{bc:.2f} ({bc_ret:.1f}) over {gate.episodes} episodes: evaluation acts with the "
+            f"{chosen}"
+        )
 
     # -- checkpoints -----------------------------------------------------------------------
     def state_dict(self) -> dict[str, Any]:

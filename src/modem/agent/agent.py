@@ -14,7 +14,12 @@ import torch
 
 from modem.agent.augment import random_shift, shift_pad
 from modem.agent.compiled import HotPaths, eager_notes, hot_paths
-from modem.agent.handover import EvidenceHandover, HandoverGate, SystematicDraws
+from modem.agent.handover import (
+    EvidenceHandover,
+    HandoverGate,
+    SystematicDraws,
+    ValidationHandover,
+)
 from modem.agent.losses import (
     Batch,
     LossWeights,
@@ -78,6 +83,9 @@ class AnchorConfig:
       keeps the schedule's share of planner episodes, in [0.2, 0.8].
       ``handover_explore``: that 0.2 (each controller's least share in training); 0 with
       ``handover_training="clock"`` is the schedule's share exactly.
+    - ``handover_validation`` = N > 0 (ours, :class:`modem.agent.handover.ValidationHandover`):
+      training keeps the schedule's share; evaluation acts with the controller that did better
+      on N noise-free validation episodes (the trainer runs them at each evaluation).
     """
 
     bc_weight: float = 0.0
@@ -98,6 +106,7 @@ class AnchorConfig:
     handover_bc_all: bool = False  # ours: the evidence's BC side is every BC episode (same)
     handover_training: str = "evidence"  # ours: training's split, evidence | clock (same)
     handover_explore: float = EvidenceHandover.explore  # ours: least share in training (same)
+    handover_validation: int = 0  # ours: deploy by N validation episodes (0 = off; same)
 
     @property
     def needs_bc_model(self) -> bool:
@@ -190,8 +199,10 @@ class TDMPCAgent:
             SystematicDraws.from_seed(seed) if config.anchor.mix_draw == "systematic" else None
         )
         # the rule that adjusts (gate) or replaces (evidence) the handover schedule, or None
-        self.gate: HandoverGate | EvidenceHandover | None = (
-            HandoverGate()
+        self.gate: HandoverGate | EvidenceHandover | ValidationHandover | None = (
+            ValidationHandover(episodes=config.anchor.handover_validation)
+            if config.anchor.handover_validation > 0
+            else HandoverGate()
             if config.anchor.handover_gate
             else EvidenceHandover(
                 keep_all_bc=config.anchor.handover_bc_all,

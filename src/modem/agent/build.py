@@ -118,6 +118,7 @@ def build_agent(
             handover_bc_all=cfg.handover_bc_all,
             handover_training=cfg.handover_training,
             handover_explore=cfg.handover_explore,
+            handover_validation=cfg.handover_validation,
         ),
     )
     agent = TDMPCAgent(
@@ -146,8 +147,9 @@ def build_eval_agent(
 ) -> TDMPCAgent:
     """The agent of a saved run (``state``: its checkpoint) as it evaluated: its model, its
     frozen BC model, its target network (IBRL's choice reads the target's Q) and its handover
-    rule's evidence (``handover_gate`` / ``handover_evidence`` choose from it the controller
-    that evaluation acts with; without it evaluation would act with the BC policy). What
+    rule's evidence (``handover_gate`` / ``handover_evidence`` / ``handover_validation``
+    choose from it the controller that evaluation acts with; without it evaluation would act
+    with the BC policy). What
     ``modem eval`` and ``modem diagnose`` load."""
     agent = build_agent(
         cfg, d, env, device, model_state=state["model"], bc_state=state.get("bc_model")

@@ -147,6 +147,70 @@ def _mean_var(values: deque) -> tuple[float, float]:
 
 
 @dataclass
+class ValidationHandover:
+    """Deploy by validation (ours, ``handover_validation=N``; docs/results.md section 5).
+
+    The rules above compare the two controllers on their training episodes, which are biased
+    evidence for deployment twice: each side's layouts are drawn separately (reach-wall seed 1:
+    the planner's last ten training episodes had low goals, the only ones it reaches) and each
+    side acts with exploration noise (soccer seed 1: the BC policy fails its noisy training
+    episodes, 0.19, and evaluates 0.40 without noise). Here the comparison is the deployment
+    itself: at each evaluation the trainer runs the learned planner (IBRL's choice included)
+    and the frozen BC policy noise-free on the same N validation layouts (seeds of their own,
+    neither the reported evaluation's nor training's), and evaluation acts with the planner
+    where its validation (success rate, then mean return) is the higher, else with the BC
+    policy (ties: BC). The BC policy is frozen, so its validation is measured once. Training
+    keeps the schedule's share of planner episodes (the clock, as ``remedies=vetted``). Costs N
+    planner episodes per evaluation (and N BC episodes once). Not a published rule."""
+
+    episodes: int = 20
+    bc: tuple[float, float] | None = None  # the BC policy's (success, return) on validation
+    planner: tuple[float, float] | None = None  # the planner's, at the last evaluation
+    forced: str | None = None  # "bc" | "planner": the controller a validation acts with
+
+    def __post_init__(self) -> None:
+        if self.episodes < 1:
+            raise ValueError(f"episodes={self.episodes} must be >= 1")
+
+    def planner_better(self) -> bool:
+        return self.bc is not None and self.planner is not None and self.planner > self.bc
+
+    def planner_probability(self, scheduled: float, *, eval_mode: bool) -> float:
+        """P(act with the learned planner): in evaluation the validation's choice (or the
+        controller being validated), in training the schedule's."""
+        if not eval_mode:
+            return min(max(scheduled, 0.0), 1.0)
+        if self.forced is not None:
+            return float(self.forced == "planner")
+        return float(self.planner_better())
+
+    def record(self, *, bc: bool, episode_return: float) -> None:
+        """Training episodes are not this rule's evidence."""
+
+    def log_values(self) -> dict[str, float]:
+        return {}
+
+    def eval_columns(self) -> dict[str, float]:
+        """What the eval.csv row of an evaluation after a validation holds."""
+        nan = float("nan")
+        bc, planner = self.bc or (nan, nan), self.planner or (nan, nan)
+        return {
+            "validation_bc": bc[0], "validation_planner": planner[0],
+            "validation_bc_return": bc[1], "validation_planner_return": planner[1],
+            "deployed_planner": float(self.planner_better()),
+        }  # fmt: skip
+
+    def state_dict(self) -> dict[str, Any]:
+        return {"bc": self.bc, "planner": self.planner}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        def pair(value) -> tuple[float, float] | None:
+            return None if value is None else (float(value[0]), float(value[1]))
+
+        self.bc, self.planner, self.forced = pair(state["bc"]), pair(state["planner"]), None
+
+
+@dataclass
 class SystematicDraws:
     """Which controller acts each training episode, drawn systematically (ours,
     ``mix_draw=systematic``): one uniform ``offset`` in [0, 1), then an episode goes to the

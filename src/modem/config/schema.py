@@ -55,6 +55,7 @@ class EvalConfig:
     noise: float = 0.0
     # the episodes' layouts: eval (the run's evaluation seeds) | training (the seeds of the
     # run's training episodes first, first + 1, ..: how the agent does where it was trained)
+    # | validation (handover_validation's seeds)
     layouts: str = "eval"
     first: int = 0  # the first episode of those seeds
 

@@ -97,8 +97,9 @@ class TrainConfig:
     # handover_bc_all, bc_noise=0.05) | guarded (evidence, but training keeps the clock and
     # the evidence picks only evaluation's controller: handover_training=clock) | vetted
     # (anchored's training exactly, the evidence picking only evaluation's controller:
-    # handover_evidence, handover_training=clock, handover_explore=0). Your own settings of
-    # those win.
+    # handover_evidence, handover_training=clock, handover_explore=0) | validated (anchored's
+    # training exactly, evaluation's controller chosen by 20 validation episodes:
+    # handover_validation=20). Your own settings of those win.
     remedies: str = "none"
     # observations
     obs: str = "rgb+state"  # rgb+state | rgb | state
@@ -205,6 +206,11 @@ class TrainConfig:
     # does without the evidence (remedies=vetted), and the evidence only picks evaluation's
     # controller
     handover_explore: float = 0.2
+    # ours (modem/agent/handover.py ValidationHandover): N > 0 deploys by validation: at each
+    # evaluation the learned planner and the frozen BC policy act noise-free on the same N
+    # validation layouts (seeds of their own), and evaluation acts with the better (success,
+    # then return; ties: BC); training keeps the clock. Costs N episodes per evaluation
+    handover_validation: int = 0
     # MoDem-V2's ensemble: q_pairs pairs of Q heads (each bootstraps from its own target pair;
     # the policy maximises their mean of pair minima); the planner scores a sequence by
     # value_min_w * min + value_mean_w * mean + value_std_w * std over every head's return
@@ -300,6 +306,8 @@ class Phases:
 # bundle's training exactly (the clock's own share, to 1; its BC noise; the evidence over the
 # last 20 episodes of each controller), and the evidence only picks evaluation's controller:
 # the planner evaluates once its training episodes are the more likely better ones.
+# remedies=validated: the bundle's training exactly, and evaluation acts with the controller
+# that did better on 20 noise-free validation episodes at that evaluation.
 # mix_steps, unless set, is the rest of the run after seeding.
 _ANCHORED: dict[str, Any] = dict(
     freeze_pretrain=True, plan_centre="policy", bc_weight=10.0, ibrl=True, bc_centre_std=0.0,
@@ -317,6 +325,7 @@ REMEDIES: dict[str, dict[str, Any]] = {
         **_ANCHORED, "handover_evidence": True, "handover_training": "clock",
         "handover_explore": 0.0,
     },
+    "validated": {**_ANCHORED, "handover_validation": 20},
 }  # fmt: skip
 
 
@@ -565,6 +574,24 @@ def check_anchor(cfg: TrainConfig) -> None:
         raise ModemUserError(
             "handover_gate and handover_evidence are two rules for the same handover: set one"
         )
+    if cfg.handover_validation < 0:
+        raise ModemUserError(
+            f"handover_validation={cfg.handover_validation} is not allowed: it is the number of "
+            "validation episodes per evaluation (0 = off, e.g. 20)"
+        )
+    if cfg.handover_validation > 0:
+        rival = [k for k in ("handover_gate", "handover_evidence") if getattr(cfg, k)]
+        if rival:
+            raise ModemUserError(
+                f"handover_validation={cfg.handover_validation} and {rival[0]}=true are two "
+                "rules for the same handover: set one"
+            )
+        if cfg.mix_steps <= 0:
+            raise ModemUserError(
+                f"handover_validation={cfg.handover_validation} chooses between the frozen BC "
+                f"policy and the planner of the handover: it needs mix_steps > 0; mix_steps="
+                f"{cfg.mix_steps}" + hint
+            )
     needs_demo_batches = [k for k in ("bc_weight", "bc_encoder") if getattr(cfg, k) > 0]
     if needs_demo_batches and not p.oversample:
         raise ModemUserError(
