@@ -149,8 +149,7 @@ def build_eval_agent(
     frozen BC model, its target network (IBRL's choice reads the target's Q) and its handover
     rule's evidence (``handover_gate`` / ``handover_evidence`` / ``handover_validation``
     choose from it the controller that evaluation acts with; without it evaluation would act
-    with the BC policy). What
-    ``modem eval`` and ``modem diagnose`` load."""
+    with the BC policy). What ``modem eval`` and ``modem diagnose`` load."""
     agent = build_agent(
         cfg, d, env, device, model_state=state["model"], bc_state=state.get("bc_model")
     )
