@@ -872,6 +872,16 @@ def test_a_validated_run_validates_before_each_evaluation_and_acts_with_the_bett
     assert gate["bc"][0] == float(later[0]["validation_bc"])
     assert gate["planner"][0] == float(later[-1]["validation_planner"])
     assert validation_episode_seed(1, 0) not in (1_000_003, 10**9 + 1000)  # seeds of their own
+    # modem eval repeats the validation: the frozen BC policy acts without noise or draws
+    from modem.entry import evaluate_checkpoint
+
+    quiet = {"log": lambda _: None, "layouts": "validation"}
+    bc = evaluate_checkpoint(run, episodes=2, controller="bc", **quiet)
+    assert (bc["success"], bc["return"]) == pytest.approx(tuple(gate["bc"]))
+    planner = evaluate_checkpoint(run, episodes=2, controller="planner", **quiet)
+    assert planner["controller"] == "planner" and 0.0 <= planner["success"] <= 1.0
+    with pytest.raises(ModemUserError, match="controller='both' is not allowed"):
+        evaluate_checkpoint(run, episodes=1, controller="both")
 
 
 def test_a_gated_run_logs_the_gate_and_keeps_its_evidence_in_the_checkpoint(tmp_path, demo_cache):

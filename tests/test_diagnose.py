@@ -169,6 +169,8 @@ def test_evaluation_on_the_layouts_of_training_episodes(run, capsys, monkeypatch
     assert main(["eval", f"checkpoint={run}", "first=3"]) == 2  # first without layouts=training
     assert main(["eval", f"checkpoint={run}", "layouts=training", "first=-1"]) == 2
     assert "first=-1 is not allowed" in capsys.readouterr().err
+    assert main(["eval", f"checkpoint={run}", "controller=bc"]) == 2  # no handover in this run
+    assert "controller=bc chooses a controller of the handover" in capsys.readouterr().err
 
 
 def test_cli_eval_policy_only_and_diagnose(run, capsys):

@@ -24,12 +24,13 @@ commands:
                            e.g. task=mw-assembly seed=1 demos=5 steps=100000 image_size=224
                                 preset=quick (CPU-sized) | paper (default), obs=state, device=auto
   eval checkpoint=PATH [episodes=30] [video=true] [video_format=gif] [plan=false] [noise=0]
-       [layouts=training first=N | layouts=validation]
+       [layouts=training first=N | layouts=validation] [controller=bc|planner]
                            evaluate a run's checkpoint: success and return with 95% CIs;
                            plan=false: the policy alone, without planning; noise: every
                            action plus clipped Gaussian noise of this std (as in training);
                            layouts=training: on the layouts of training episodes N, N+1, ..;
-                           validation: handover_validation's layouts
+                           validation: handover_validation's layouts; controller=bc|planner:
+                           the frozen BC policy or the planner of a run with the handover
   diagnose checkpoint=PATH [states=512] [episodes=2]
                            a MoDem / TD-MPC checkpoint on its demos: BC error, latent drift
                            since phase 1, planner statistics, Q of demo vs planned actions
@@ -211,6 +212,7 @@ def cmd_eval(args: list[str]) -> int:
         noise=cfg.noise,
         layouts=cfg.layouts,
         first=cfg.first,
+        controller=cfg.controller,
     )
     if "video" in result:
         print(f"video: {result['video']}")

@@ -124,6 +124,7 @@ def evaluate_checkpoint(
     noise: float = 0.0,
     layouts: str = "eval",
     first: int = 0,
+    controller: str = "run",
 ) -> dict:
     """Load a run's checkpoint and evaluate it for ``episodes`` episodes: planning, or with
     ``plan=False`` the policy alone (DAPG and FERM have no planner: the same either way).
@@ -135,8 +136,12 @@ def evaluate_checkpoint(
     to measure what noisy training episodes achieve. ``layouts="training"``: the episodes
     start from the layouts of the run's training episodes ``first``, ``first + 1``, .. instead
     of its evaluation seeds (did the agent do better where it trained, or were its training
-    episodes' layouts easier?)."""
+    episodes' layouts easier?); ``"validation"``: ``handover_validation``'s. ``controller``:
+    run (the controller the run's evaluation acts with), bc (the frozen BC policy) or planner
+    (the learned planner, IBRL's choice included), for runs with the handover (mix_steps > 0):
+    what ``handover_validation`` compares."""
     from modem.agent.build import build_eval_agent
+    from modem.agent.handover import ValidationHandover
     from modem.baselines import runner_class
     from modem.config.train import derive
 
@@ -162,6 +167,16 @@ def evaluate_checkpoint(
             f"first={first} is not allowed: it is the first training episode whose layout is "
             "used, >= 0, with layouts=training"
         )
+    if controller not in ("run", "bc", "planner"):
+        raise ModemUserError(
+            f"controller={controller!r} is not allowed; use run (as the run evaluated), bc "
+            "(the frozen BC policy) or planner (the learned planner)"
+        )
+    if controller != "run" and not (cfg.algo == "modem" and cfg.mix_steps > 0):
+        raise ModemUserError(
+            f"controller={controller} chooses a controller of the handover; {run_dir} has none "
+            f"(algo={cfg.algo}, mix_steps={cfg.mix_steps}): leave controller out"
+        )
     num_envs = cfg.num_envs if num_envs is None else num_envs
     if num_envs < 1:
         raise ModemUserError(f"num_envs={num_envs} is not allowed; it must be >= 1")
@@ -184,6 +199,8 @@ def evaluate_checkpoint(
             spec = spec_env.task_spec
             d = derive(cfg, spec.suite, spec.episode_length)
             agent = build_eval_agent(cfg, d, spec_env, device, state)
+            if controller != "run":  # handover_validation's rule, acting with that one only
+                agent.gate = ValidationHandover(forced=controller)
             plan = plan and not d.phases.bc_only  # BC runs have only their policy
         step = int(state["progress"]["step"])
         successes, returns, frames = eval_episodes(
@@ -211,7 +228,9 @@ def evaluate_checkpoint(
         + (f", layouts of training episodes {first}-{first + episodes - 1}"
            if layouts == "training" else "")
         + (", validation layouts" if layouts == "validation" else "")
+        + {"run": "", "bc": ", the frozen BC policy", "planner": ", the planner"}[controller]
     )  # fmt: skip
     result["noise"] = noise
     result["layouts"] = layouts
+    result["controller"] = controller
     return result

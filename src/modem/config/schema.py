@@ -58,6 +58,9 @@ class EvalConfig:
     # | validation (handover_validation's seeds)
     layouts: str = "eval"
     first: int = 0  # the first episode of those seeds
+    # run (the controller the run's evaluation acts with) | bc (the frozen BC policy) |
+    # planner (the learned planner, IBRL's choice included): runs with the handover only
+    controller: str = "run"
 
 
 @dataclass
