@@ -822,9 +822,9 @@ def test_validation_handover_deploys_the_better_controller_and_trains_on_the_clo
     rule = ValidationHandover(episodes=4)
     assert rule.planner_probability(0.7, eval_mode=True) == 0.0  # nothing measured: BC
     assert rule.planner_probability(0.7, eval_mode=False) == 0.7  # training: the clock
-    rule.bc, rule.planner = (0.5, -60.0), (0.5, -50.0)  # same success, higher return
+    rule.bc, rule.planner = (0.5, -60.0), (0.75, -70.0)  # more successes: the planner
     assert rule.planner_probability(0.0, eval_mode=True) == 1.0
-    rule.planner = (0.5, -60.0)  # a tie: BC
+    rule.planner = (0.5, -50.0)  # a tie in success: BC, whatever the return
     assert rule.planner_probability(1.0, eval_mode=True) == 0.0
     rule.planner = (0.25, -20.0)  # fewer successes: BC, whatever the return
     assert rule.planner_probability(1.0, eval_mode=True) == 0.0
@@ -861,8 +861,7 @@ def test_a_validated_run_validates_before_each_evaluation_and_acts_with_the_bett
     assert later and all(r["validation_planner"] != "" for r in later)
     bc_level = float(evals[0]["success"])
     for r in later:  # each evaluation acts with the controller its validation chose
-        val_bc = (float(r["validation_bc"]), float(r["validation_bc_return"]))
-        val_pl = (float(r["validation_planner"]), float(r["validation_planner_return"]))
+        val_bc, val_pl = float(r["validation_bc"]), float(r["validation_planner"])
         assert float(r["deployed_planner"]) == float(val_pl > val_bc)
         if not val_pl > val_bc:  # the frozen BC policy on the evaluation seeds: its level
             assert float(r["success"]) == bc_level

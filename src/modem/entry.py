@@ -172,11 +172,6 @@ def evaluate_checkpoint(
             f"controller={controller!r} is not allowed; use run (as the run evaluated), bc "
             "(the frozen BC policy) or planner (the learned planner)"
         )
-    if controller != "run" and not (cfg.algo == "modem" and cfg.mix_steps > 0):
-        raise ModemUserError(
-            f"controller={controller} chooses a controller of the handover; {run_dir} has none "
-            f"(algo={cfg.algo}, mix_steps={cfg.mix_steps}): leave controller out"
-        )
     num_envs = cfg.num_envs if num_envs is None else num_envs
     if num_envs < 1:
         raise ModemUserError(f"num_envs={num_envs} is not allowed; it must be >= 1")
@@ -199,6 +194,17 @@ def evaluate_checkpoint(
             spec = spec_env.task_spec
             d = derive(cfg, spec.suite, spec.episode_length)
             agent = build_eval_agent(cfg, d, spec_env, device, state)
+        # the controllers of the handover: a frozen BC policy beside the planner, consulted
+        has_handover = (
+            cls is None and agent.bc_model is not None and agent.cfg.anchor.needs_bc_model
+        )
+        if controller != "run" and not has_handover:
+            raise ModemUserError(
+                f"controller={controller} chooses a controller of the handover; {run_dir} has "
+                f"none (algo={cfg.algo}, mix_steps={cfg.mix_steps}, ibrl={cfg.ibrl}): leave "
+                "controller out"
+            )
+        if cls is None:
             if controller != "run":  # handover_validation's rule, acting with that one only
                 agent.gate = ValidationHandover(forced=controller)
             plan = plan and not d.phases.bc_only  # BC runs have only their policy

@@ -407,6 +407,11 @@ class Runner(ABC):
     def load_state_dict(self, state: dict[str, Any]) -> None: ...
 
     @property
+    def evaluation_envs(self) -> list | EnvWorkers:
+        """Where evaluation episodes run: the environment workers when there are some."""
+        return self.eval_envs if self.workers is None else self.workers
+
+    @property
     def complete(self) -> bool:
         """True when a resumed run has nothing left to do (``close_run`` marks it)."""
         return self.progress.phase == "interact"
@@ -601,8 +606,7 @@ class Runner(ABC):
         """``eval_episodes`` fixed-seed episodes with ``agent`` (in the environment workers
         when there are some); one row of eval.csv (plus ``columns``)."""
         successes, returns, frames = eval_episodes(
-            agent, self.eval_envs if self.workers is None else self.workers, self.cfg, step,
-            self.cfg.eval_episodes,
+            agent, self.evaluation_envs, self.cfg, step, self.cfg.eval_episodes,
             video=self.cfg.video, plan=plan, log=self.print, width=eval_width(self.cfg),
         )  # fmt: skip
         if frames:

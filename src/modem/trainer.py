@@ -127,13 +127,12 @@ class Trainer(Runner):
         """``handover_validation``: the frozen BC policy (once: it does not change) and the
         learned planner, each noise-free on the same validation layouts; the better one is
         the controller the next evaluations act with (ValidationHandover)."""
-        envs = self.eval_envs if self.workers is None else self.workers
         for controller in ("bc", "planner") if gate.bc is None else ("planner",):
             gate.forced = controller
             try:
                 successes, returns, _ = eval_episodes(
-                    self.agent, envs, self.cfg, step, gate.episodes, plan=True, log=self.print,
-                    width=eval_width(self.cfg), layouts="validation",
+                    self.agent, self.evaluation_envs, self.cfg, step, gate.episodes, plan=True,
+                    log=self.print, width=eval_width(self.cfg), layouts="validation",
                 )  # fmt: skip
             finally:
                 gate.forced = None

@@ -208,8 +208,9 @@ class TrainConfig:
     handover_explore: float = 0.2
     # ours (modem/agent/handover.py ValidationHandover): N > 0 deploys by validation: at each
     # evaluation the learned planner and the frozen BC policy act noise-free on the same N
-    # validation layouts (seeds of their own), and evaluation acts with the better (success,
-    # then return; ties: BC); training keeps the clock. Costs N episodes per evaluation
+    # validation layouts (seeds of their own), and evaluation acts with the planner where its
+    # validation success is higher (ties: BC); training keeps the clock. Costs N episodes per
+    # evaluation
     handover_validation: int = 0
     # MoDem-V2's ensemble: q_pairs pairs of Q heads (each bootstraps from its own target pair;
     # the policy maximises their mean of pair minima); the planner scores a sequence by
