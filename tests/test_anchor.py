@@ -295,6 +295,10 @@ def test_update_with_frozen_encoder_and_policy_trains_only_the_rest():
         ({"handover_validation": -1}, "handover_validation=-1 is not allowed"),
         ({"handover_validation": 5}, "handover_validation=5 chooses between the frozen BC"),
         (
+            {"handover_validation": 5, "mix_steps": 100, "bc_centre_std": 0.1},
+            "validates the BC controller once, which is right only for one that does not change",
+        ),
+        (
             {
                 "handover_validation": 5,
                 "handover_gate": True,

@@ -593,6 +593,13 @@ def check_anchor(cfg: TrainConfig) -> None:
                 f"policy and the planner of the handover: it needs mix_steps > 0; mix_steps="
                 f"{cfg.mix_steps}" + hint
             )
+        if cfg.bc_centre_std != 0:
+            raise ModemUserError(
+                f"handover_validation={cfg.handover_validation} validates the BC controller once, "
+                f"which is right only for one that does not change: bc_centre_std=0 (the frozen "
+                f"BC action; with bc_centre_std > 0 it is picked by the learned Q); bc_centre_std="
+                f"{cfg.bc_centre_std}" + hint
+            )
     needs_demo_batches = [k for k in ("bc_weight", "bc_encoder") if getattr(cfg, k) > 0]
     if needs_demo_batches and not p.oversample:
         raise ModemUserError(
