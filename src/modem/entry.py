@@ -138,8 +138,8 @@ def evaluate_checkpoint(
     of its evaluation seeds (did the agent do better where it trained, or were its training
     episodes' layouts easier?); ``"validation"``: ``handover_validation``'s. ``controller``:
     run (the controller the run's evaluation acts with), bc (the frozen BC policy) or planner
-    (the learned planner, IBRL's choice included), for runs with the handover (mix_steps > 0):
-    what ``handover_validation`` compares."""
+    (the learned planner, IBRL's choice included), for runs whose agent consults a frozen BC
+    policy beside the planner (mix_steps > 0 or IBRL): what ``handover_validation`` compares."""
     from modem.agent.build import build_eval_agent
     from modem.agent.handover import ValidationHandover
     from modem.baselines import runner_class
