@@ -295,6 +295,15 @@ def test_update_with_frozen_encoder_and_policy_trains_only_the_rest():
         ({"handover_validation": -1}, "handover_validation=-1 is not allowed"),
         ({"handover_validation": 5}, "handover_validation=5 chooses between the frozen BC"),
         (
+            {
+                "handover_validation": 5,
+                "mix_steps": 100,
+                "bc_centre_std": 0.0,
+                "handover_validation_alpha": 0.0,
+            },
+            "handover_validation_alpha=0.0 is not allowed: it is the level of the test",
+        ),
+        (
             {"handover_validation": 5, "mix_steps": 100, "bc_centre_std": 0.1},
             "validates the BC controller once, which is right only for one that does not change",
         ),
@@ -823,7 +832,7 @@ def test_an_evidence_run_logs_its_probability_and_keeps_its_evidence(tmp_path, d
 def test_validation_handover_deploys_the_better_controller_and_trains_on_the_clock():
     from modem.agent.handover import ValidationHandover
 
-    rule = ValidationHandover(episodes=4)
+    rule = ValidationHandover(episodes=4, alpha=1.0)  # alpha=1: more successes suffice
     assert rule.planner_probability(0.7, eval_mode=True) == 0.0  # nothing measured: BC
     assert rule.planner_probability(0.7, eval_mode=False) == 0.7  # training: the clock
     rule.bc, rule.planner = (0.5, -60.0), (0.75, -70.0)  # more successes: the planner
@@ -841,6 +850,38 @@ def test_validation_handover_deploys_the_better_controller_and_trains_on_the_clo
     assert copy.eval_columns()["deployed_planner"] == 0.0
     with pytest.raises(ValueError, match="episodes=0"):
         ValidationHandover(episodes=0)
+    with pytest.raises(ValueError, match="alpha=0"):
+        ValidationHandover(alpha=0.0)
+
+
+def test_validation_hands_over_only_where_the_planner_is_ahead_beyond_noise():
+    from math import comb
+
+    from modem.agent.handover import ValidationHandover, planner_p_value
+
+    def tail(k_planner: int, k_bc: int, n: int) -> float:  # P(planner count >= k | margins)
+        k = k_planner + k_bc
+        return sum(comb(n, x) * comb(n, k - x) for x in range(k_planner, min(n, k) + 1)) / comb(
+            2 * n, k
+        )
+
+    for k_planner, k_bc in ((9, 8), (10, 5), (13, 8), (15, 5), (20, 16), (3, 3), (2, 9)):
+        p = planner_p_value(k_planner / 20, k_bc / 20, 20)
+        assert p == pytest.approx(tail(k_planner, k_bc, 20))  # the planner's side of the test
+    assert planner_p_value(0.45, 0.40, 20) == pytest.approx(0.5)  # one success more: noise
+    rule = ValidationHandover(episodes=20)  # alpha 0.2
+    rule.bc = (0.40, -90.0)
+    for planner, deployed in ((0.45, 0.0), (0.55, 0.0), (0.65, 1.0), (0.90, 1.0), (0.40, 0.0)):
+        rule.planner = (planner, -80.0)
+        assert rule.planner_probability(0.0, eval_mode=True) == deployed, planner
+        assert rule.eval_columns()["deployed_planner"] == deployed
+        assert rule.eval_columns()["validation_p"] == pytest.approx(rule.p_value())
+    strict = ValidationHandover(episodes=20, alpha=0.05, bc=rule.bc, planner=(0.65, -80.0))
+    assert strict.p_value() == pytest.approx(0.10, abs=0.01)  # the planner at 0.2, BC at 0.05
+    assert not strict.planner_better()
+    plain = ValidationHandover(episodes=20, alpha=1.0, bc=rule.bc, planner=(0.45, -80.0))
+    assert plain.planner_better()  # alpha=1: one success more suffices
+    assert math.isnan(ValidationHandover().p_value())  # nothing measured yet
 
 
 def test_a_validated_run_validates_before_each_evaluation_and_acts_with_the_better(
@@ -848,6 +889,7 @@ def test_a_validated_run_validates_before_each_evaluation_and_acts_with_the_bett
 ):
     import csv
 
+    from modem.agent.handover import planner_p_value
     from modem.config.train import apply_preset
     from modem.entry import train
     from modem.runlog import load_checkpoint
@@ -866,8 +908,10 @@ def test_a_validated_run_validates_before_each_evaluation_and_acts_with_the_bett
     bc_level = float(evals[0]["success"])
     for r in later:  # each evaluation acts with the controller its validation chose
         val_bc, val_pl = float(r["validation_bc"]), float(r["validation_planner"])
-        assert float(r["deployed_planner"]) == float(val_pl > val_bc)
-        if not val_pl > val_bc:  # the frozen BC policy on the evaluation seeds: its level
+        ahead = val_pl > val_bc and planner_p_value(val_pl, val_bc, 2) <= 0.2  # 2/2 vs 0/2 only
+        assert float(r["deployed_planner"]) == float(ahead)
+        assert float(r["validation_p"]) == pytest.approx(planner_p_value(val_pl, val_bc, 2))
+        if not ahead:  # the frozen BC policy on the evaluation seeds: its level
             assert float(r["success"]) == bc_level
     assert len({r["validation_bc"] for r in later}) == 1  # the frozen BC policy: measured once
     assert sum("validation at step" in line for line in lines) == len(later)

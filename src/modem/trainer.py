@@ -145,8 +145,8 @@ class Trainer(Runner):
         chosen = "planner" if gate.planner_better() else "BC policy"
         self.print(
             f"validation at step {step}: planner {pl:.2f} (return {pl_ret:.1f}), BC policy "
-            f"{bc:.2f} ({bc_ret:.1f}) over {gate.episodes} episodes: evaluation acts with the "
-            f"{chosen}"
+            f"{bc:.2f} ({bc_ret:.1f}) over {gate.episodes} episodes, p = {gate.p_value():.3f} "
+            f"(alpha {gate.alpha:g}): evaluation acts with the {chosen}"
         )
 
     # -- checkpoints -----------------------------------------------------------------------

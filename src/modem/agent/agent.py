@@ -85,7 +85,8 @@ class AnchorConfig:
       ``handover_training="clock"`` is the schedule's share exactly.
     - ``handover_validation`` = N > 0 (ours, :class:`modem.agent.handover.ValidationHandover`):
       training keeps the schedule's share; evaluation acts with the controller that did better
-      on N noise-free validation episodes (the trainer runs them at each evaluation).
+      on N noise-free validation episodes (the trainer runs them at each evaluation), the
+      planner only where a one-sided test puts it ahead at level ``handover_validation_alpha``.
     """
 
     bc_weight: float = 0.0
@@ -107,6 +108,7 @@ class AnchorConfig:
     handover_training: str = "evidence"  # ours: training's split, evidence | clock (same)
     handover_explore: float = EvidenceHandover.explore  # ours: least share in training (same)
     handover_validation: int = 0  # ours: deploy by N validation episodes (0 = off; same)
+    handover_validation_alpha: float = ValidationHandover.alpha  # ours: its test's level (same)
 
     @property
     def needs_bc_model(self) -> bool:
@@ -200,7 +202,10 @@ class TDMPCAgent:
         )
         # the rule that adjusts (gate) or replaces (evidence) the handover schedule, or None
         self.gate: HandoverGate | EvidenceHandover | ValidationHandover | None = (
-            ValidationHandover(episodes=config.anchor.handover_validation)
+            ValidationHandover(
+                episodes=config.anchor.handover_validation,
+                alpha=config.anchor.handover_validation_alpha,
+            )
             if config.anchor.handover_validation > 0
             else HandoverGate()
             if config.anchor.handover_gate

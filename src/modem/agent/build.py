@@ -119,6 +119,7 @@ def build_agent(
             handover_training=cfg.handover_training,
             handover_explore=cfg.handover_explore,
             handover_validation=cfg.handover_validation,
+            handover_validation_alpha=cfg.handover_validation_alpha,
         ),
     )
     agent = TDMPCAgent(

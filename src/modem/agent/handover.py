@@ -146,6 +146,16 @@ def _mean_var(values: deque) -> tuple[float, float]:
     return mean, sum((v - mean) ** 2 for v in values) / (n - 1)
 
 
+def planner_p_value(planner_success: float, bc_success: float, episodes: int) -> float:
+    """One-sided p-value of "the planner's success rate is higher than the BC policy's", from
+    their success rates over ``episodes`` episodes each (Fisher's exact test)."""
+    from scipy.stats import fisher_exact  # here: scipy.stats takes ~0.5 s to import
+
+    k_planner, k_bc = round(planner_success * episodes), round(bc_success * episodes)
+    table = [[k_planner, episodes - k_planner], [k_bc, episodes - k_bc]]
+    return float(fisher_exact(table, alternative="greater").pvalue)
+
+
 @dataclass
 class ValidationHandover:
     """Deploy by validation (ours, ``handover_validation=N``; docs/results.md section 5).
@@ -163,9 +173,17 @@ class ValidationHandover:
     return, -82.6 against -83.0, picked the planner, and it evaluated 0.20 against BC's 0.40).
     The BC policy is frozen, so its validation is measured once. Training keeps the schedule's
     share of planner episodes (the clock, as ``remedies=vetted``). Costs N planner episodes
-    per evaluation (and N BC episodes once). Not a published rule."""
+    per evaluation (and N BC episodes once). Not a published rule.
+
+    "Higher" is a one-sided test (``alpha``; Fisher's exact test on the two success counts):
+    the planner acts only where its count is higher with p <= alpha, i.e. where the
+    validation is unlikely to be the same two controllers' noise. At 20 episodes a side, one
+    success more is p = 0.5: sweep-into seed 1's 6K validation (9 / 20 against 8 / 20) handed
+    over and evaluated 0.20 against BC's 0.35. ``alpha=1`` is the plain comparison (more
+    successes: the planner)."""
 
     episodes: int = 20
+    alpha: float = 0.2
     bc: tuple[float, float] | None = None  # the BC policy's (success, return) on validation
     planner: tuple[float, float] | None = None  # the planner's, at the last evaluation
     forced: str | None = None  # "bc" | "planner": the controller a validation acts with
@@ -173,9 +191,20 @@ class ValidationHandover:
     def __post_init__(self) -> None:
         if self.episodes < 1:
             raise ValueError(f"episodes={self.episodes} must be >= 1")
+        if not 0.0 < self.alpha <= 1.0:
+            raise ValueError(f"alpha={self.alpha} must be in (0, 1]")
+
+    def p_value(self) -> float:
+        """One-sided p of "the planner succeeds more often" (Fisher's exact test on the two
+        validations' success counts); nan before both are measured."""
+        if self.bc is None or self.planner is None:
+            return float("nan")
+        return planner_p_value(self.planner[0], self.bc[0], self.episodes)
 
     def planner_better(self) -> bool:
-        return self.bc is not None and self.planner is not None and self.planner[0] > self.bc[0]
+        if self.bc is None or self.planner is None or self.planner[0] <= self.bc[0]:
+            return False  # a tie keeps the BC policy
+        return self.p_value() <= self.alpha
 
     def planner_probability(self, scheduled: float, *, eval_mode: bool) -> float:
         """P(act with the learned planner): in evaluation the validation's choice (or the
@@ -199,7 +228,7 @@ class ValidationHandover:
         return {
             "validation_bc": bc[0], "validation_planner": planner[0],
             "validation_bc_return": bc[1], "validation_planner_return": planner[1],
-            "deployed_planner": float(self.planner_better()),
+            "validation_p": self.p_value(), "deployed_planner": float(self.planner_better()),
         }  # fmt: skip
 
     def state_dict(self) -> dict[str, Any]:

@@ -212,6 +212,10 @@ class TrainConfig:
     # validation success is higher (ties: BC); training keeps the clock. Costs N episodes per
     # evaluation
     handover_validation: int = 0
+    # "higher" is a one-sided test at this level: Fisher's exact test on the two success
+    # counts, the planner only where p <= alpha (at 20 episodes a side one success more is
+    # p = 0.5, five more p ~ 0.1); 1 = a plain comparison (more successes: the planner)
+    handover_validation_alpha: float = 0.2
     # MoDem-V2's ensemble: q_pairs pairs of Q heads (each bootstraps from its own target pair;
     # the policy maximises their mean of pair minima); the planner scores a sequence by
     # value_min_w * min + value_mean_w * mean + value_std_w * std over every head's return
@@ -592,6 +596,12 @@ def check_anchor(cfg: TrainConfig) -> None:
                 f"handover_validation={cfg.handover_validation} chooses between the frozen BC "
                 f"policy and the planner of the handover: it needs mix_steps > 0; mix_steps="
                 f"{cfg.mix_steps}" + hint
+            )
+        if not 0.0 < cfg.handover_validation_alpha <= 1.0:
+            raise ModemUserError(
+                f"handover_validation_alpha={cfg.handover_validation_alpha} is not allowed: it is "
+                "the level of the test that hands evaluation to the planner, in (0, 1] (0.2 by "
+                "default; 1 = more validation successes suffice)"
             )
         if cfg.bc_centre_std != 0:
             raise ModemUserError(

@@ -1,0 +1,103 @@
+"""What evaluation would have acted with under another level of deploy-by-validation's test,
+replayed over finished ``handover_validation`` runs (issue 11, docs/results.md section 5).
+
+    python benchmarks/validation_replay.py RUN_DIR... [--alpha 1 0.3 0.2 0.1 0.05]
+
+Each evaluation after phase 1 of a validated run (``remedies=validated``) holds its validation:
+the planner's and the frozen BC policy's success over the same N layouts
+(``validation_planner``, ``validation_bc``). For each ``--alpha`` the replay applies
+:class:`modem.agent.handover.ValidationHandover`'s rule at that level to those two numbers.
+Where the rule keeps the BC policy, the replayed evaluation is the run's BC level, exactly (the
+frozen BC policy on the same evaluation seeds, noise-free: the value it has at every step, as
+the run's own BC evaluations show); where it deploys the planner and the run did too, the
+run's own evaluation; where it deploys the planner and the run kept BC (a rule looser than the
+run's), the value is unknown and shown as ``?``. Training does not depend on the rule (it
+keeps the clock), so nothing else changes. Prints each run, then per level: evaluations below
+the BC level, more than 0.10 below, the mean and lowest of (replayed - BC), and the mean at
+each run's last evaluation.
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import numpy as np
+
+from modem.agent.handover import ValidationHandover
+from modem.runlog import CsvLog, read_config
+from run_logs import found_runs
+
+
+def replay(run: Path, alphas: list[float]) -> tuple[float, list[dict]] | None:
+    """(BC level, one dict per validated evaluation: step, the two validations, p, the run's
+    own evaluation and deployment, and the replayed evaluation per level, None = unknown)."""
+    rows = CsvLog(run / "eval.csv").rows()
+    bc_rows = [r for r in rows if r.get("phase") == "bc"]
+    validated = [r for r in rows if r.get("validation_planner") not in (None, "")]
+    if not bc_rows or not validated:
+        return None
+    bc_level = float(bc_rows[0]["success"])
+    episodes = read_config(run).handover_validation
+    out = []
+    for r in validated:
+        val = (float(r["validation_planner"]), float(r["validation_bc"]))
+        own, own_planner = float(r["success"]), float(r["deployed_planner"]) == 1.0
+        cell = {"step": int(float(r["step"])), "val": val, "own": own, "own_planner": own_planner}
+        for alpha in alphas:
+            rule = ValidationHandover(episodes=episodes, alpha=alpha)
+            rule.planner, rule.bc = (val[0], 0.0), (val[1], 0.0)
+            cell["p"] = rule.p_value()
+            if not rule.planner_better():
+                cell[alpha] = bc_level
+            else:
+                cell[alpha] = own if own_planner else None
+        out.append(cell)
+    return bc_level, out
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("runs", nargs="+", type=Path, help="run directories or folders of them")
+    parser.add_argument("--alpha", type=float, nargs="+", default=[1.0, 0.3, 0.2, 0.1, 0.05],
+                        help="levels of the test (1: more successes suffice)")  # fmt: skip
+    args = parser.parse_args(argv)
+    if not all(0.0 < a <= 1.0 for a in args.alpha):
+        parser.error("use --alpha values in (0, 1]")
+    found = found_runs(args.runs)
+    if not found:
+        return 2
+    results = []
+    for run in found:
+        result = replay(run, args.alpha)
+        if result is None:
+            print(f"{run}: no validation columns in eval.csv (handover_validation runs only)")
+            continue
+        bc, cells = result
+        results.append(result)
+        print(f"{run.parent.name}/{run.name}: BC {bc:.2f}")
+        for c in cells:
+            replayed = " ".join(
+                f"{a:g}:{'?' if c[a] is None else f'{c[a]:.2f}'}" for a in args.alpha
+            )
+            print(f"  {c['step']:>6} validation planner {c['val'][0]:.2f} / BC {c['val'][1]:.2f} "
+                  f"p {c['p']:.3f} | own {c['own']:.2f} ({'planner' if c['own_planner'] else 'BC'})"
+                  f" | replayed at alpha {replayed}")  # fmt: skip
+    if not results:
+        return 2
+    print(f"\n{len(results)} runs, {sum(len(c) for _, c in results)} validated evaluations")
+    print("alpha: below BC / more than 0.10 below / unknown | mean, lowest (replayed - BC) | "
+          "mean at the last evaluation (replayed / BC)")  # fmt: skip
+    for alpha in args.alpha:
+        gaps = [c[alpha] - bc for bc, cells in results for c in cells if c[alpha] is not None]
+        unknown = sum(c[alpha] is None for _, cells in results for c in cells)
+        last = [(cells[-1][alpha], bc) for bc, cells in results if cells[-1][alpha] is not None]
+        print(f"{alpha:g}: {sum(g < -1e-9 for g in gaps)} / {sum(g < -0.10 - 1e-9 for g in gaps)}"
+              f" / {unknown} | {np.mean(gaps):+.3f}, {min(gaps):+.2f} | "
+              f"{np.mean([v for v, _ in last]):.3f} / {np.mean([b for _, b in last]):.3f}"
+              f" over {len(last)} runs")  # fmt: skip
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
