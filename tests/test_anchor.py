@@ -929,6 +929,50 @@ def test_a_validated_run_validates_before_each_evaluation_and_acts_with_the_bett
     assert planner["controller"] == "planner" and 0.0 <= planner["success"] <= 1.0
     with pytest.raises(ModemUserError, match="controller='both' is not allowed"):
         evaluate_checkpoint(run, episodes=1, controller="both")
+    with pytest.raises(ModemUserError, match="controller=bc and plan=false are two choices"):
+        evaluate_checkpoint(run, episodes=1, controller="bc", plan=False)
+
+
+def test_eval_controller_bc_is_the_frozen_bc_policy_in_an_ibrl_run(tmp_path, demo_cache):
+    """An IBRL run without the handover (mix_steps=0, bc_centre_std 0.1): controller=bc
+    acts with the frozen BC policy's own actions, so on the evaluation seeds it gives the
+    phase-1 evaluation exactly (the BC policy it froze), not IBRL's choice or BC-centred
+    candidates; controller=planner is the learned planner with IBRL's choice."""
+    import csv
+
+    from modem.entry import evaluate_checkpoint, train
+
+    cfg = TrainConfig(**TINY, ibrl=True, run_dir=str(tmp_path / "r"))
+    assert cfg.mix_steps == 0 and cfg.bc_centre_std > 0
+    run = train(cfg)
+    with (run / "eval.csv").open() as f:
+        bc_row = next(csv.DictReader(f))
+    assert bc_row["phase"] == "bc"
+    quiet = {"log": lambda _: None}
+    bc = evaluate_checkpoint(run, episodes=cfg.eval_episodes, controller="bc", **quiet)
+    assert (bc["success"], bc["return"]) == pytest.approx(
+        (float(bc_row["success"]), float(bc_row["return"]))
+    )
+    # the agent modem eval builds: with act_frozen_bc its action is the frozen BC policy's
+    from modem.agent.build import build_eval_agent
+    from modem.config.train import derive
+    from modem.runlog import load_checkpoint, read_config
+    from modem.runner import make_eval_envs
+
+    saved = read_config(run)
+    env = make_eval_envs(replace(saved, eval_episodes=1))[0]
+    d = derive(saved, env.task_spec.suite, env.task_spec.episode_length)
+    state_dict = load_checkpoint(run / "checkpoint.pt")
+    agent = build_eval_agent(saved, d, env, torch.device("cpu"), state_dict)
+    obs, _ = env.reset(seed=0)
+    agent.act_frozen_bc = True
+    acted = agent.act(obs, step=300, first=True, eval_mode=True)
+    rgb, state = agent._obs_tensors(obs)
+    frozen = agent.bc_model.pi(agent.bc_model.encode(rgb, state))[0].detach().numpy()
+    np.testing.assert_array_equal(acted, frozen)
+    learned = agent.model.pi(agent.model.encode(rgb, state))[0].detach().numpy()
+    assert not np.array_equal(learned, frozen)  # the learned policy moved on: a real check
+    env.close()
 
 
 def test_a_gated_run_logs_the_gate_and_keeps_its_evidence_in_the_checkpoint(tmp_path, demo_cache):

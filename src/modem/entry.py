@@ -137,9 +137,11 @@ def evaluate_checkpoint(
     start from the layouts of the run's training episodes ``first``, ``first + 1``, .. instead
     of its evaluation seeds (did the agent do better where it trained, or were its training
     episodes' layouts easier?); ``"validation"``: ``handover_validation``'s. ``controller``:
-    run (the controller the run's evaluation acts with), bc (the frozen BC policy) or planner
-    (the learned planner, IBRL's choice included), for runs whose agent consults a frozen BC
-    policy beside the planner (mix_steps > 0 or IBRL): what ``handover_validation`` compares."""
+    run (the controller the run's evaluation acts with), bc (the frozen BC policy's own
+    actions, noise-free: with ``bc_centre_std=0`` the handover's BC controller, else not, as
+    that one picks among candidates by the learned Q) or planner (the learned planner, IBRL's
+    choice included), for runs whose agent consults a frozen BC policy beside the planner
+    (mix_steps > 0 or IBRL): what ``handover_validation`` compares."""
     from modem.agent.build import build_eval_agent
     from modem.agent.handover import ValidationHandover
     from modem.baselines import runner_class
@@ -171,6 +173,11 @@ def evaluate_checkpoint(
         raise ModemUserError(
             f"controller={controller!r} is not allowed; use run (as the run evaluated), bc "
             "(the frozen BC policy) or planner (the learned planner)"
+        )
+    if controller != "run" and not plan:
+        raise ModemUserError(
+            f"controller={controller} and plan=false are two choices of what acts: plan=false "
+            "is the learned policy alone, controller= one of the handover's controllers; set one"
         )
     num_envs = cfg.num_envs if num_envs is None else num_envs
     if num_envs < 1:
@@ -205,8 +212,9 @@ def evaluate_checkpoint(
                 "controller out"
             )
         if cls is None:
-            if controller != "run":  # handover_validation's rule, acting with that one only
-                agent.gate = ValidationHandover(forced=controller)
+            if controller == "planner":  # handover_validation's planner side, IBRL included
+                agent.gate = ValidationHandover(forced="planner")
+            agent.act_frozen_bc = controller == "bc"  # the frozen BC policy's own actions
             plan = plan and not d.phases.bc_only  # BC runs have only their policy
         step = int(state["progress"]["step"])
         successes, returns, frames = eval_episodes(

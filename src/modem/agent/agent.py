@@ -195,6 +195,10 @@ class TDMPCAgent:
         # and of the diagnosis; None before phase 1 or without one
         self.bc_model: WorldModel | None = None
         self.last_decision: dict[str, float] = {}  # share of BC actions in the last act call
+        # evaluation only (modem eval controller=bc): every action is the frozen BC policy's own,
+        # noise-free, whatever the handover's BC controller would do (BC-centred candidates
+        # scored by Q with bc_centre_std > 0, IBRL's choice)
+        self.act_frozen_bc = False
         self._episode_bc: torch.Tensor | None = None  # mix_unit=episode: this episode's draw
         # mix_draw=systematic: the training episodes' controllers, spread along the clock
         self.episode_draws: SystematicDraws | None = (
@@ -314,6 +318,8 @@ class TDMPCAgent:
         remedies (:class:`AnchorConfig`), the BC-centred planner's (handover schedule) and then
         IBRL's choice between that and the frozen BC policy's action."""
         anchor = self.cfg.anchor
+        if self.act_frozen_bc and self.bc_model is not None:
+            return self.bc_model.pi(self.bc_model.encode(rgb, state))
         if self.bc_model is None or not anchor.needs_bc_model:
             return self.planner.plan_batch(z, step=step, first=first, eval_mode=eval_mode)
         n = z.shape[0]
