@@ -293,6 +293,7 @@ def test_update_with_frozen_encoder_and_policy_trains_only_the_rest():
         ({"handover_gate": True, "mix_steps": 100}, "it needs mix_steps > 0 and mix_unit=episode"),
         ({"handover_evidence": True, "mix_steps": 100}, "handover_evidence=true drives the"),
         ({"handover_validation": -1}, "handover_validation=-1 is not allowed"),
+        ({"handover_validation_alpha": 0.1}, "the level of handover_validation's test: set"),
         ({"handover_validation": 5}, "handover_validation=5 chooses between the frozen BC"),
         (
             {

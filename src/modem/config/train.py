@@ -584,6 +584,14 @@ def check_anchor(cfg: TrainConfig) -> None:
             f"handover_validation={cfg.handover_validation} is not allowed: it is the number of "
             "validation episodes per evaluation (0 = off, e.g. 20)"
         )
+    if cfg.handover_validation == 0 and (
+        cfg.handover_validation_alpha != TrainConfig.handover_validation_alpha
+    ):
+        raise ModemUserError(
+            f"handover_validation_alpha={cfg.handover_validation_alpha} is the level of "
+            "handover_validation's test: set handover_validation=N too (or remedies=validated), "
+            "or leave handover_validation_alpha out"
+        )
     if cfg.handover_validation > 0:
         rival = [k for k in ("handover_gate", "handover_evidence") if getattr(cfg, k)]
         if rival:
