@@ -143,6 +143,31 @@ def test_handover_replay_keeps_the_bc_level_until_the_planner_is_the_better_one(
     assert "1K 0.00 0.10->0.50" in level.stdout and "2K 1.00 0.90->0.90" in level.stdout
 
 
+def test_validation_replay_keeps_bc_where_the_test_does_not_put_the_planner_ahead(tmp_path):
+    run = tmp_path / "sweep" / "seed=1,task=mw-reach"
+    run.mkdir(parents=True)
+    (run / "config.yaml").write_text("task: mw-reach\nhandover_validation: 20\n")
+    (run / "eval.csv").write_text(
+        "step,phase,success,validation_bc,validation_planner,deployed_planner\n"
+        "0,bc,0.35,,,\n"
+        "1000,interact,0.20,0.40,0.45,1.0\n"  # one success more: p = 0.5, BC at 0.2
+        "2000,interact,0.80,0.40,0.90,1.0\n"  # p = 0.001: the planner at any level
+        "3000,interact,0.35,0.40,0.30,0.0\n"  # the run kept BC: its level at every one
+    )
+    script = str(BENCH / "validation_replay.py")
+    proc = subprocess.run([sys.executable, script, str(tmp_path / "sweep"), "--alpha", "1", "0.2"],
+                          capture_output=True, text=True, timeout=120)  # fmt: skip
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert "1000 validation planner 0.45 / BC 0.40 p 0.500" in proc.stdout
+    assert "replayed at alpha 1:0.20 0.2:0.35" in proc.stdout  # the test keeps BC's 0.35
+    assert "replayed at alpha 1:0.80 0.2:0.80" in proc.stdout
+    assert "1: 1 / 1 / 0 | +0.100, -0.15" in proc.stdout  # 1K fell 0.15 below BC
+    assert "0.2: 0 / 0 / 0 | +0.150, +0.00" in proc.stdout
+    bad = subprocess.run([sys.executable, script, str(run), "--alpha", "0"],
+                         capture_output=True, text=True, timeout=120)  # fmt: skip
+    assert bad.returncode == 2 and "--alpha values in (0, 1]" in bad.stderr
+
+
 @pytest.mark.parametrize("reference", [None, "."], ids=["missing", "not-a-checkout"])
 def test_reference_speed_without_reference_exits_2(reference, tmp_path):
     args = [] if reference is None else ["--reference", str(tmp_path / reference)]
