@@ -855,6 +855,17 @@ def test_validation_handover_deploys_the_better_controller_and_trains_on_the_clo
         ValidationHandover(alpha=0.0)
 
 
+def test_a_validated_run_saved_before_the_test_reads_as_the_plain_comparison():
+    from modem.config.train import from_dict, to_dict
+
+    saved = to_dict(TrainConfig(handover_validation=20, mix_steps=100, bc_centre_std=0.0))
+    assert saved["handover_validation_alpha"] == 0.2  # saved now: the test at 0.2
+    assert from_dict(saved).handover_validation_alpha == 0.2
+    del saved["handover_validation_alpha"]  # saved before the setting: the plain comparison
+    assert from_dict(saved).handover_validation_alpha == 1.0
+    assert from_dict(to_dict(TrainConfig())).handover_validation_alpha == 0.2  # not validated
+
+
 def test_validation_hands_over_only_where_the_planner_is_ahead_beyond_noise():
     from math import comb
 

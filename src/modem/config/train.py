@@ -708,7 +708,9 @@ def from_dict(values: dict[str, Any]) -> TrainConfig:
     """A config from saved or composed values: a group as a nested dict (``{"dapg": {...}}``)
     or as ``<group>.<key>`` entries (``flat_dict``); the flat ``dapg_<key>`` / ``ferm_<key>``
     of run directories from before the groups are mapped to them; a missing group takes its
-    defaults."""
+    defaults. A validated run saved before ``handover_validation_alpha`` ran the plain
+    comparison: it reads as ``handover_validation_alpha=1`` (resumed, evaluated and continued
+    in a sweep as the method it was)."""
     values = dict(values)
     names = {f.name for f in fields(TrainConfig)}
     groups: dict[str, dict[str, Any]] = {}
@@ -727,6 +729,8 @@ def from_dict(values: dict[str, Any]) -> TrainConfig:
     unknown = set(values) - names
     if unknown:
         raise ModemUserError(f"unknown settings in the saved config: {', '.join(sorted(unknown))}")
+    if (values.get("handover_validation") or 0) > 0 and "handover_validation_alpha" not in values:
+        values["handover_validation_alpha"] = 1.0  # saved before the test: the plain comparison
     return TrainConfig(**values, **{group: GROUPS[group](**groups[group]) for group in GROUPS})
 
 
