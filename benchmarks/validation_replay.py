@@ -20,6 +20,7 @@ each run's last evaluation.
 from __future__ import annotations
 
 import argparse
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -43,12 +44,11 @@ def replay(run: Path, alphas: list[float]) -> tuple[float, list[dict]] | None:
     for r in validated:
         val = (float(r["validation_planner"]), float(r["validation_bc"]))
         own, own_planner = float(r["success"]), float(r["deployed_planner"]) == 1.0
-        cell = {"step": int(float(r["step"])), "val": val, "own": own, "own_planner": own_planner}
+        measured = ValidationHandover(episodes=episodes, planner=(val[0], 0.0), bc=(val[1], 0.0))
+        cell = {"step": int(float(r["step"])), "val": val, "own": own, "own_planner": own_planner,
+                "p": measured.p_value()}  # fmt: skip
         for alpha in alphas:
-            rule = ValidationHandover(episodes=episodes, alpha=alpha)
-            rule.planner, rule.bc = (val[0], 0.0), (val[1], 0.0)
-            cell["p"] = rule.p_value()
-            if not rule.planner_better():
+            if not replace(measured, alpha=alpha).planner_better():
                 cell[alpha] = bc_level
             else:
                 cell[alpha] = own if own_planner else None
