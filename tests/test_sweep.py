@@ -152,6 +152,30 @@ def test_a_new_seed_of_another_method_than_its_siblings_is_refused(tmp_path):
     check_same_method(sweep / "algo=modem,seed=2,task=mw-reach", quick(task="mw-reach"))
     check_same_method(sweep / "seed=2,task=mw-push", quick(task="mw-push"))
     check_same_method(sweep / "run", quick(task="mw-reach"))  # a sweep of no grid
+    # a sibling's config.yaml cut off mid-write (empty) reads as no run, not as the defaults
+    (sweep / "seed=3,task=mw-push").mkdir()
+    (sweep / "seed=3,task=mw-push" / "config.yaml").write_text("")
+    check_same_method(sweep / "seed=2,task=mw-push", quick(task="mw-push", algo="tdmpc"))
+
+
+def test_the_config_is_written_atomically(tmp_path, monkeypatch):
+    """A sweep's seeds start at once and read each other's config.yaml: it never exists half
+    written (CI saw seed 2 read seed 1's as the defaults)."""
+    from omegaconf import OmegaConf as Conf
+
+    from modem.config.train import TrainConfig
+    from modem.runlog import read_config, save_config
+
+    real_save = Conf.save
+
+    def save(config, path):
+        assert not (tmp_path / "config.yaml").exists()  # written under another name first
+        real_save(config, path)
+
+    monkeypatch.setattr(Conf, "save", save)
+    save_config(TrainConfig(task="mw-push", algo="tdmpc"), tmp_path)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["config.yaml"]
+    assert read_config(tmp_path).algo == "tdmpc"
 
 
 def tiny(*changes: str) -> list[str]:

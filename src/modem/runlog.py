@@ -143,13 +143,17 @@ def default_run_dir(task: str, algo: str, seed: int) -> Path:
 
 
 def save_config(cfg: TrainConfig, run_dir: Path) -> None:
-    """The run's resolved config as ``run_dir/config.yaml``."""
+    """The run's resolved config as ``run_dir/config.yaml``, written atomically: a sweep's
+    other seeds read it (``modem.sweep.check_same_method``) while this run may be starting, and
+    a half-written file would read as the defaults."""
     from omegaconf import OmegaConf
 
     from modem.config.train import to_dict
 
     run_dir.mkdir(parents=True, exist_ok=True)
-    OmegaConf.save(OmegaConf.create(to_dict(cfg)), run_dir / "config.yaml")
+    tmp = run_dir / "config.yaml.tmp"
+    OmegaConf.save(OmegaConf.create(to_dict(cfg)), tmp)
+    tmp.replace(run_dir / "config.yaml")
 
 
 def run_reward_type(cfg: TrainConfig) -> str:

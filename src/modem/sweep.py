@@ -168,8 +168,10 @@ def check_same_method(run_dir: Path, resolved: TrainConfig) -> None:
         if sibling == run_dir or _grid_point(sibling) != point:
             continue
         try:
+            if not (sibling / "config.yaml").read_text().strip():
+                continue  # empty: cut off mid-write (written atomically since 2026-12-21)
             saved = read_config(sibling)
-        except (ModemUserError, TypeError, ValueError):  # no config.yaml, or one we cannot read
+        except (OSError, ModemUserError, TypeError, ValueError):  # none, or one we cannot read
             continue
         saved = _as_bundle(flat_dict(saved))
         differ = [k for k in sorted(saved.keys() & mine.keys() - ignored) if saved[k] != mine[k]]
