@@ -4,6 +4,7 @@ JSON. (The benchmarks themselves are measurements and never run in the test suit
 from __future__ import annotations
 
 import json
+import math
 import os
 import subprocess
 import sys
@@ -166,6 +167,28 @@ def test_validation_replay_keeps_bc_where_the_test_does_not_put_the_planner_ahea
     bad = subprocess.run([sys.executable, script, str(run), "--alpha", "0"],
                          capture_output=True, text=True, timeout=120)  # fmt: skip
     assert bad.returncode == 2 and "--alpha values in (0, 1]" in bad.stderr
+
+
+def test_validation_power_is_the_rule_applied_to_binomial_counts(tmp_path):
+    sys.path.insert(0, str(BENCH))
+    try:
+        from validation_power import deploy_probability
+    finally:
+        sys.path.remove(str(BENCH))
+    # the plain rule with equal rates: P(more successes) = (1 - P(tie)) / 2; one episode a side
+    # at 0.5: the planner succeeds and BC does not, 1/4
+    assert deploy_probability(0.5, 0.5, 1, 1.0) == pytest.approx(0.25)
+    tie = sum(math.comb(4, k) ** 2 for k in range(5)) / 2**8
+    assert deploy_probability(0.5, 0.5, 4, 1.0) == pytest.approx((1 - tie) / 2)
+    # 4 episodes a side: Fisher's one-sided p <= 0.2 only for 4 against 0 (p = 1/70), 4
+    # against 1 and 3 against 0 (5/70 each); 3 against 1 is 17/70, 2 against 0 is 15/70
+    assert deploy_probability(0.5, 0.5, 4, 0.2) == pytest.approx((1 + 4 + 4) / 256)
+    assert deploy_probability(0.3, 0.0, 4, 1.0) == 0.0  # a planner that never succeeds
+    proc = subprocess.run([sys.executable, str(BENCH / "validation_power.py"), "--episodes", "4",
+                           "--alpha", "1", "0.2", "--pairs", "0.5:0.5"],
+                          capture_output=True, text=True, timeout=120)  # fmt: skip
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert f"| 4 | 0.50 | 0.50 | {(1 - tie) / 2:.2f} / +0.000 | 0.04 / +0.000 |" in proc.stdout
 
 
 @pytest.mark.parametrize("reference", [None, "."], ids=["missing", "not-a-checkout"])
