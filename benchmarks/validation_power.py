@@ -1,12 +1,13 @@
 """How often deploy-by-validation's rule hands over, for controllers of known success rates
 (issue 11, docs/results.md section 5, "Deploying by validation"). Exact, no simulation.
 
-    python benchmarks/validation_power.py [--episodes 20 40] [--alpha 1 0.2]
+    python benchmarks/validation_power.py [--episodes 20 40] [--bc-episodes 100] [--alpha 1 0.2]
         [--pairs 0.4:0.3 0.4:0.4 0.3:0.45 0.3:0.5 0.4:0.6 0.3:0.6]
 
 A pair ``b:p`` is a BC policy that succeeds with probability b per validation episode and a
 planner with p. Each side's success count over ``episodes`` validation layouts is binomial
-(independent episodes; the real validation draws both on the same layouts, which correlates
+(``--bc-episodes``: the BC side over that many instead, ``handover_validation_bc``; independent
+episodes; the real validation draws both on the same layouts, which correlates
 them, so this is the case without that help); the rule is
 :class:`modem.agent.handover.ValidationHandover`'s, at each ``--alpha``. Prints, per episodes
 and pair, P(deploy the planner) and the expected success of what evaluation acts with minus
@@ -22,16 +23,22 @@ from scipy.stats import binom
 from modem.agent.handover import ValidationHandover
 
 
-def deploy_probability(bc_rate: float, planner_rate: float, episodes: int, alpha: float) -> float:
-    """P(the rule deploys the planner) when both sides run ``episodes`` validation episodes."""
-    rule = ValidationHandover(episodes=episodes, alpha=alpha)
+def deploy_probability(
+    bc_rate: float, planner_rate: float, episodes: int, alpha: float, bc_episodes: int | None = None
+) -> float:
+    """P(the rule deploys the planner) when the planner runs ``episodes`` validation episodes
+    and the BC policy ``bc_episodes`` (default the same)."""
+    n_bc = episodes if bc_episodes is None else bc_episodes
+    rule = ValidationHandover(episodes=episodes, alpha=alpha, bc_episodes=bc_episodes)
     total = 0.0
     for k_planner in range(episodes + 1):
-        for k_bc in range(k_planner):  # the planner needs more successes
-            rule.bc, rule.planner = (k_bc / episodes, 0.0), (k_planner / episodes, 0.0)
+        for k_bc in range(n_bc + 1):
+            if k_bc / n_bc >= k_planner / episodes:
+                break  # the planner needs the higher rate
+            rule.bc, rule.planner = (k_bc / n_bc, 0.0), (k_planner / episodes, 0.0)
             if rule.planner_better():
                 total += binom.pmf(k_planner, episodes, planner_rate) * binom.pmf(
-                    k_bc, episodes, bc_rate
+                    k_bc, n_bc, bc_rate
                 )
     return float(total)
 
@@ -39,21 +46,26 @@ def deploy_probability(bc_rate: float, planner_rate: float, episodes: int, alpha
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--episodes", type=int, nargs="+", default=[20, 40])
+    parser.add_argument("--bc-episodes", type=int, nargs="+", default=[0],
+                        help="the BC side's episodes (0: the same as the planner's)")  # fmt: skip
     parser.add_argument("--alpha", type=float, nargs="+", default=[1.0, 0.2])
     pairs = ["0.4:0.3", "0.4:0.4", "0.3:0.45", "0.3:0.5", "0.4:0.6", "0.3:0.6"]
     parser.add_argument("--pairs", nargs="+", default=pairs, help="BC:planner success rates")
     args = parser.parse_args()
     pairs = [tuple(float(x) for x in pair.split(":")) for pair in args.pairs]
     head = " | ".join(f"alpha {a:g}: P(planner) / gain" for a in args.alpha)
-    print(f"| episodes a side | BC | planner | {head} |")
+    print(f"| episodes: planner / BC | BC | planner | {head} |")
     print("|---|---|---|" + "---|" * len(args.alpha))
     for episodes in args.episodes:
-        for bc_rate, planner_rate in pairs:
-            cells = []
-            for alpha in args.alpha:
-                p = deploy_probability(bc_rate, planner_rate, episodes, alpha)
-                cells.append(f"{p:.2f} / {p * (planner_rate - bc_rate):+.3f}")
-            print(f"| {episodes} | {bc_rate:.2f} | {planner_rate:.2f} | {' | '.join(cells)} |")
+        for bc_episodes in args.bc_episodes:
+            n_bc = bc_episodes or episodes
+            for bc_rate, planner_rate in pairs:
+                cells = []
+                for alpha in args.alpha:
+                    p = deploy_probability(bc_rate, planner_rate, episodes, alpha, n_bc)
+                    cells.append(f"{p:.2f} / {p * (planner_rate - bc_rate):+.3f}")
+                row = f"| {episodes} / {n_bc} | {bc_rate:.2f} | {planner_rate:.2f} |"
+                print(f"{row} {' | '.join(cells)} |")
 
 
 if __name__ == "__main__":

@@ -2,6 +2,7 @@
 replayed over finished ``handover_validation`` runs (issue 11, docs/results.md section 5).
 
     python benchmarks/validation_replay.py RUN_DIR... [--alpha 1 0.3 0.2 0.1 0.05]
+        [--bc-episodes M]
 
 Each evaluation after phase 1 of a validated run (``remedies=validated``) holds its validation:
 the planner's and the frozen BC policy's success over the same N layouts
@@ -15,11 +16,18 @@ run's), the value is unknown and shown as ``?``. Training does not depend on the
 keeps the clock), so nothing else changes. Prints each run, then per level: evaluations below
 the BC level, more than 0.10 below, the mean and lowest of (replayed - BC), and the mean at
 each run's last evaluation.
+
+``--bc-episodes M`` replays ``handover_validation_bc=M``: the frozen BC policy's one validation
+on M layouts (the first N of them the run's own) instead of N. It is read from
+``<run>/validation-bc-<M>.json``, or measured from the run's checkpoint (``modem eval
+layouts=validation controller=bc episodes=M``: the frozen BC policy is the same at every
+checkpoint) and written there. The planner's side stays the run's N.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 from dataclasses import replace
 from pathlib import Path
 
@@ -30,7 +38,27 @@ from modem.runlog import CsvLog, read_config
 from run_logs import found_runs
 
 
-def replay(run: Path, alphas: list[float]) -> tuple[float, list[dict]] | None:
+def bc_validation(run: Path, episodes: int) -> tuple[float, float] | None:
+    """The frozen BC policy's (success, return) over ``episodes`` validation layouts: from
+    ``validation-bc-<episodes>.json`` in the run, else measured on its checkpoint and saved
+    there; None for a run with neither."""
+    saved = run / f"validation-bc-{episodes}.json"
+    if not saved.is_file():
+        if not (run / "checkpoint.pt").is_file():
+            return None
+        from modem.entry import evaluate_checkpoint
+
+        result = evaluate_checkpoint(run, episodes, layouts="validation", controller="bc")
+        saved.write_text(json.dumps(result, indent=1) + "\n")
+    result = json.loads(saved.read_text())
+    if int(result["episodes"]) != episodes or result.get("layouts") != "validation":
+        raise SystemExit(f"{saved} is not {episodes} validation episodes of the BC policy")
+    return float(result["success"]), float(result["return"])
+
+
+def replay(
+    run: Path, alphas: list[float], bc_episodes: int | None = None
+) -> tuple[float, list[dict]] | None:
     """(BC level, one dict per validated evaluation: step, the two validations, p, the run's
     own evaluation and deployment, and the replayed evaluation per level, None = unknown)."""
     rows = CsvLog(run / "eval.csv").rows()
@@ -40,11 +68,20 @@ def replay(run: Path, alphas: list[float]) -> tuple[float, list[dict]] | None:
         return None
     bc_level = float(bc_rows[0]["success"])
     episodes = read_config(run).handover_validation
+    bc_side = None
+    if bc_episodes is not None:
+        bc_side = bc_validation(run, bc_episodes)
+        if bc_side is None:
+            print(f"{run}: no validation-bc-{bc_episodes}.json and no checkpoint to measure it")
+            return None
     out = []
     for r in validated:
         val = (float(r["validation_planner"]), float(r["validation_bc"]))
+        if bc_side is not None:
+            val = (val[0], bc_side[0])
         own, own_planner = float(r["success"]), float(r["deployed_planner"]) == 1.0
-        measured = ValidationHandover(episodes=episodes, planner=(val[0], 0.0), bc=(val[1], 0.0))
+        measured = ValidationHandover(episodes=episodes, planner=(val[0], 0.0), bc=(val[1], 0.0),
+                                      bc_episodes=bc_episodes)  # fmt: skip
         cell = {"step": int(float(r["step"])), "val": val, "own": own, "own_planner": own_planner,
                 "p": measured.p_value()}  # fmt: skip
         for alpha in alphas:
@@ -61,15 +98,19 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("runs", nargs="+", type=Path, help="run directories or folders of them")
     parser.add_argument("--alpha", type=float, nargs="+", default=[1.0, 0.3, 0.2, 0.1, 0.05],
                         help="levels of the test (1: more successes suffice)")  # fmt: skip
+    bc_help = "the BC policy's validation on M layouts (handover_validation_bc)"
+    parser.add_argument("--bc-episodes", type=int, default=None, metavar="M", help=bc_help)
     args = parser.parse_args(argv)
     if not all(0.0 < a <= 1.0 for a in args.alpha):
         parser.error("use --alpha values in (0, 1]")
+    if args.bc_episodes is not None and args.bc_episodes < 1:
+        parser.error("use --bc-episodes >= 1")
     found = found_runs(args.runs)
     if not found:
         return 2
     results = []
     for run in found:
-        result = replay(run, args.alpha)
+        result = replay(run, args.alpha, args.bc_episodes)
         if result is None:
             print(f"{run}: no validation columns in eval.csv (handover_validation runs only)")
             continue

@@ -294,6 +294,8 @@ def test_update_with_frozen_encoder_and_policy_trains_only_the_rest():
         ({"handover_evidence": True, "mix_steps": 100}, "handover_evidence=true drives the"),
         ({"handover_validation": -1}, "handover_validation=-1 is not allowed"),
         ({"handover_validation_alpha": 0.1}, "the level of handover_validation's test: set"),
+        ({"handover_validation_bc": 100}, "sizes the BC side of handover_validation: set"),
+        ({"handover_validation_bc": -1}, "handover_validation_bc=-1 is not allowed"),
         ({"handover_validation": 5}, "handover_validation=5 chooses between the frozen BC"),
         (
             {
@@ -853,6 +855,8 @@ def test_validation_handover_deploys_the_better_controller_and_trains_on_the_clo
         ValidationHandover(episodes=0)
     with pytest.raises(ValueError, match="alpha=0"):
         ValidationHandover(alpha=0.0)
+    with pytest.raises(ValueError, match="bc_episodes=0"):
+        ValidationHandover(bc_episodes=0)
 
 
 def test_a_validated_run_saved_before_the_test_reads_as_the_plain_comparison():
@@ -871,15 +875,25 @@ def test_validation_hands_over_only_where_the_planner_is_ahead_beyond_noise():
 
     from modem.agent.handover import ValidationHandover, planner_p_value
 
-    def tail(k_planner: int, k_bc: int, n: int) -> float:  # P(planner count >= k | margins)
+    def tail(k_planner: int, k_bc: int, n: int, m: int | None = None) -> float:
+        """P(planner count >= k_planner | both margins): n planner, m BC episodes."""
+        m = n if m is None else m
         k = k_planner + k_bc
-        return sum(comb(n, x) * comb(n, k - x) for x in range(k_planner, min(n, k) + 1)) / comb(
-            2 * n, k
-        )
+        top = min(n, k) + 1
+        return sum(comb(n, x) * comb(m, k - x) for x in range(k_planner, top)) / comb(n + m, k)
 
     for k_planner, k_bc in ((9, 8), (10, 5), (13, 8), (15, 5), (20, 16), (3, 3), (2, 9)):
         p = planner_p_value(k_planner / 20, k_bc / 20, 20)
         assert p == pytest.approx(tail(k_planner, k_bc, 20))  # the planner's side of the test
+    for k_planner, k_bc in ((9, 30), (11, 45), (13, 45), (4, 60)):  # BC on 100 layouts
+        p = planner_p_value(k_planner / 20, k_bc / 100, 20, 100)
+        assert p == pytest.approx(tail(k_planner, k_bc, 20, 100))
+    # coffee-push seed 3's 3K: the planner 0.55, the BC policy 0.45 on 20 layouts (p 0.38: BC);
+    # were BC's 0.30 (its evaluated level) measured on 100, the same planner is ahead
+    wide = ValidationHandover(episodes=20, bc_episodes=100, bc=(0.30, 0.0), planner=(0.55, 0.0))
+    assert wide.n_bc == 100 and wide.p_value() == pytest.approx(tail(11, 30, 20, 100))
+    assert wide.planner_better() and wide.p_value() < 0.05
+    assert not ValidationHandover(episodes=20, bc=(0.45, 0.0), planner=(0.55, 0.0)).planner_better()
     assert planner_p_value(0.45, 0.40, 20) == pytest.approx(0.5)  # one success more: noise
     rule = ValidationHandover(episodes=20)  # alpha 0.2
     rule.bc = (0.40, -90.0)
@@ -907,9 +921,9 @@ def test_a_validated_run_validates_before_each_evaluation_and_acts_with_the_bett
     from modem.runlog import load_checkpoint
     from modem.runner import validation_episode_seed
 
-    keys = {"remedies", "handover_validation"}
+    keys = {"remedies", "handover_validation", "handover_validation_bc"}
     cfg = TrainConfig(**TINY, remedies="validated", handover_validation=2,
-                      run_dir=str(tmp_path / "r"))  # fmt: skip
+                      handover_validation_bc=3, run_dir=str(tmp_path / "r"))  # fmt: skip
     lines: list[str] = []
     run = train(apply_preset(cfg, keys), frozenset(keys), log=lines.append)
     with (run / "eval.csv").open() as f:
@@ -920,13 +934,16 @@ def test_a_validated_run_validates_before_each_evaluation_and_acts_with_the_bett
     bc_level = float(evals[0]["success"])
     for r in later:  # each evaluation acts with the controller its validation chose
         val_bc, val_pl = float(r["validation_bc"]), float(r["validation_planner"])
-        ahead = val_pl > val_bc and planner_p_value(val_pl, val_bc, 2) <= 0.2  # 2/2 vs 0/2 only
+        p = planner_p_value(val_pl, val_bc, 2, 3)  # the BC policy on 3 layouts, the planner on 2
+        assert float(r["validation_p"]) == pytest.approx(p)
+        ahead = val_pl > val_bc and p <= 0.2
         assert float(r["deployed_planner"]) == float(ahead)
-        assert float(r["validation_p"]) == pytest.approx(planner_p_value(val_pl, val_bc, 2))
+        assert round(val_bc * 3, 6).is_integer()
         if not ahead:  # the frozen BC policy on the evaluation seeds: its level
             assert float(r["success"]) == bc_level
     assert len({r["validation_bc"] for r in later}) == 1  # the frozen BC policy: measured once
     assert sum("validation at step" in line for line in lines) == len(later)
+    assert all("over 2 / 3 episodes" in line for line in lines if "validation at step" in line)
     gate = load_checkpoint(run / "checkpoint.pt")["handover_gate"]
     assert gate["bc"][0] == float(later[0]["validation_bc"])
     assert gate["planner"][0] == float(later[-1]["validation_planner"])
@@ -935,7 +952,7 @@ def test_a_validated_run_validates_before_each_evaluation_and_acts_with_the_bett
     from modem.entry import evaluate_checkpoint
 
     quiet = {"log": lambda _: None, "layouts": "validation"}
-    bc = evaluate_checkpoint(run, episodes=2, controller="bc", **quiet)
+    bc = evaluate_checkpoint(run, episodes=3, controller="bc", **quiet)
     assert (bc["success"], bc["return"]) == pytest.approx(tuple(gate["bc"]))
     planner = evaluate_checkpoint(run, episodes=2, controller="planner", **quiet)
     assert planner["controller"] == "planner" and 0.0 <= planner["success"] <= 1.0

@@ -167,6 +167,21 @@ def test_validation_replay_keeps_bc_where_the_test_does_not_put_the_planner_ahea
     bad = subprocess.run([sys.executable, script, str(run), "--alpha", "0"],
                          capture_output=True, text=True, timeout=120)  # fmt: skip
     assert bad.returncode == 2 and "--alpha values in (0, 1]" in bad.stderr
+    # --bc-episodes: the BC policy's validation on 100 layouts, here 0.10 (its 20 said 0.40):
+    # 1K's planner (0.45) is now ahead at 0.2 (p 0.0007), 3K's (0.30, p 0.03) too, where the
+    # run kept BC: unknown
+    wide = {"episodes": 100, "layouts": "validation", "success": 0.10, "return": -95.0}
+    (run / "validation-bc-100.json").write_text(json.dumps(wide))
+    proc = subprocess.run([sys.executable, script, str(run), "--alpha", "0.2", "--bc-episodes",
+                           "100"], capture_output=True, text=True, timeout=120)  # fmt: skip
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert "1000 validation planner 0.45 / BC 0.10 p 0.001" in proc.stdout
+    assert "replayed at alpha 0.2:0.20" in proc.stdout and "alpha 0.2:?" in proc.stdout
+    assert "0.2: 1 / 1 / 1 | +0.150, -0.15" in proc.stdout  # 1K, 2K known; 3K unknown
+    (run / "validation-bc-100.json").unlink()  # and no checkpoint to measure it on
+    proc = subprocess.run([sys.executable, script, str(run), "--bc-episodes", "100"],
+                          capture_output=True, text=True, timeout=120)  # fmt: skip
+    assert proc.returncode == 2 and "no validation-bc-100.json and no checkpoint" in proc.stdout
 
 
 def test_validation_power_is_the_rule_applied_to_binomial_counts(tmp_path):
@@ -184,11 +199,13 @@ def test_validation_power_is_the_rule_applied_to_binomial_counts(tmp_path):
     # against 1 and 3 against 0 (5/70 each); 3 against 1 is 17/70, 2 against 0 is 15/70
     assert deploy_probability(0.5, 0.5, 4, 0.2) == pytest.approx((1 + 4 + 4) / 256)
     assert deploy_probability(0.3, 0.0, 4, 1.0) == 0.0  # a planner that never succeeds
+    # one planner episode, two BC episodes: the planner's success against BC's 0 or 1 of 2
+    assert deploy_probability(0.5, 0.5, 1, 1.0, bc_episodes=2) == pytest.approx(0.5 * 0.75)
     proc = subprocess.run([sys.executable, str(BENCH / "validation_power.py"), "--episodes", "4",
                            "--alpha", "1", "0.2", "--pairs", "0.5:0.5"],
                           capture_output=True, text=True, timeout=120)  # fmt: skip
     assert proc.returncode == 0, proc.stderr[-3000:]
-    assert f"| 4 | 0.50 | 0.50 | {(1 - tie) / 2:.2f} / +0.000 | 0.04 / +0.000 |" in proc.stdout
+    assert f"| 4 / 4 | 0.50 | 0.50 | {(1 - tie) / 2:.2f} / +0.000 | 0.04 / +0.000 |" in proc.stdout
 
 
 @pytest.mark.parametrize("reference", [None, "."], ids=["missing", "not-a-checkout"])

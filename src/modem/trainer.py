@@ -130,8 +130,9 @@ class Trainer(Runner):
         for controller in ("bc", "planner") if gate.bc is None else ("planner",):
             gate.forced = controller
             try:
+                episodes = gate.n_bc if controller == "bc" else gate.episodes
                 successes, returns, _ = eval_episodes(
-                    self.agent, self.evaluation_envs, self.cfg, step, gate.episodes, plan=True,
+                    self.agent, self.evaluation_envs, self.cfg, step, episodes, plan=True,
                     log=self.print, width=eval_width(self.cfg), layouts="validation",
                 )  # fmt: skip
             finally:
@@ -143,9 +144,10 @@ class Trainer(Runner):
                 gate.planner = result
         (bc, bc_ret), (pl, pl_ret) = gate.bc, gate.planner
         chosen = "planner" if gate.planner_better() else "BC policy"
+        sides = gate.episodes if gate.n_bc == gate.episodes else f"{gate.episodes} / {gate.n_bc}"
         self.print(
             f"validation at step {step}: planner {pl:.2f} (return {pl_ret:.1f}), BC policy "
-            f"{bc:.2f} ({bc_ret:.1f}) over {gate.episodes} episodes, p = {gate.p_value():.3f} "
+            f"{bc:.2f} ({bc_ret:.1f}) over {sides} episodes, p = {gate.p_value():.3f} "
             f"(alpha {gate.alpha:g}): evaluation acts with the {chosen}"
         )
 

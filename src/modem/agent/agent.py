@@ -86,7 +86,9 @@ class AnchorConfig:
     - ``handover_validation`` = N > 0 (ours, :class:`modem.agent.handover.ValidationHandover`):
       training keeps the schedule's share; evaluation acts with the controller that did better
       on N noise-free validation episodes (the trainer runs them at each evaluation), the
-      planner only where a one-sided test puts it ahead at level ``handover_validation_alpha``.
+      planner only where a one-sided test puts it ahead at level ``handover_validation_alpha``;
+      the frozen BC policy's side is measured once, on ``handover_validation_bc`` episodes
+      (0 = N).
     """
 
     bc_weight: float = 0.0
@@ -109,6 +111,7 @@ class AnchorConfig:
     handover_explore: float = EvidenceHandover.explore  # ours: least share in training (same)
     handover_validation: int = 0  # ours: deploy by N validation episodes (0 = off; same)
     handover_validation_alpha: float = ValidationHandover.alpha  # ours: its test's level (same)
+    handover_validation_bc: int = 0  # ours: the BC side's episodes (0 = the same N; same)
 
     @property
     def needs_bc_model(self) -> bool:
@@ -209,6 +212,7 @@ class TDMPCAgent:
             ValidationHandover(
                 episodes=config.anchor.handover_validation,
                 alpha=config.anchor.handover_validation_alpha,
+                bc_episodes=config.anchor.handover_validation_bc or None,
             )
             if config.anchor.handover_validation > 0
             else HandoverGate()

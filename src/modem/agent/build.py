@@ -120,6 +120,7 @@ def build_agent(
             handover_explore=cfg.handover_explore,
             handover_validation=cfg.handover_validation,
             handover_validation_alpha=cfg.handover_validation_alpha,
+            handover_validation_bc=cfg.handover_validation_bc,
         ),
     )
     agent = TDMPCAgent(

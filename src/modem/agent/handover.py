@@ -146,13 +146,17 @@ def _mean_var(values: deque) -> tuple[float, float]:
     return mean, sum((v - mean) ** 2 for v in values) / (n - 1)
 
 
-def planner_p_value(planner_success: float, bc_success: float, episodes: int) -> float:
+def planner_p_value(
+    planner_success: float, bc_success: float, episodes: int, bc_episodes: int | None = None
+) -> float:
     """One-sided p-value of "the planner's success rate is higher than the BC policy's", from
-    their success rates over ``episodes`` episodes each (Fisher's exact test)."""
+    their success rates over ``episodes`` episodes of the planner and ``bc_episodes`` (default
+    the same) of the BC policy (Fisher's exact test)."""
     from scipy.stats import fisher_exact  # here: scipy.stats takes ~0.5 s to import
 
-    k_planner, k_bc = round(planner_success * episodes), round(bc_success * episodes)
-    table = [[k_planner, episodes - k_planner], [k_bc, episodes - k_bc]]
+    n_bc = episodes if bc_episodes is None else bc_episodes
+    k_planner, k_bc = round(planner_success * episodes), round(bc_success * n_bc)
+    table = [[k_planner, episodes - k_planner], [k_bc, n_bc - k_bc]]
     return float(fisher_exact(table, alternative="greater").pvalue)
 
 
@@ -180,10 +184,17 @@ class ValidationHandover:
     validation is unlikely to be the same two controllers' noise. At 20 episodes a side, one
     success more is p = 0.5: sweep-into seed 1's 6K validation (9 / 20 against 8 / 20) handed
     over and evaluated 0.20 against BC's 0.35. ``alpha=1`` is the plain comparison (more
-    successes: the planner)."""
+    successes: the planner).
+
+    The BC policy's validation holds for every evaluation of a run, so its noise is shared by
+    all of them: coffee-push seed 3's BC policy validated 0.45 on 20 layouts and evaluates 0.30,
+    which kept the planner (0.50-0.60) at BC at four of six evaluations. ``bc_episodes`` (None =
+    ``episodes``) measures it on more layouts (the first ``episodes`` of them the planner's);
+    its episodes are cheap (no planning) and run once."""
 
     episodes: int = 20
     alpha: float = 0.2
+    bc_episodes: int | None = None  # the BC policy's validation episodes (None: ``episodes``)
     bc: tuple[float, float] | None = None  # the BC policy's (success, return) on validation
     planner: tuple[float, float] | None = None  # the planner's, at the last evaluation
     forced: str | None = None  # "bc" | "planner": the controller a validation acts with
@@ -193,13 +204,20 @@ class ValidationHandover:
             raise ValueError(f"episodes={self.episodes} must be >= 1")
         if not 0.0 < self.alpha <= 1.0:
             raise ValueError(f"alpha={self.alpha} must be in (0, 1]")
+        if self.bc_episodes is not None and self.bc_episodes < 1:
+            raise ValueError(f"bc_episodes={self.bc_episodes} must be >= 1 (or None)")
+
+    @property
+    def n_bc(self) -> int:
+        """The BC policy's validation episodes."""
+        return self.episodes if self.bc_episodes is None else self.bc_episodes
 
     def p_value(self) -> float:
         """One-sided p of "the planner succeeds more often" (Fisher's exact test on the two
         validations' success counts); nan before both are measured."""
         if self.bc is None or self.planner is None:
             return float("nan")
-        return planner_p_value(self.planner[0], self.bc[0], self.episodes)
+        return planner_p_value(self.planner[0], self.bc[0], self.episodes, self.n_bc)
 
     def planner_better(self) -> bool:
         if self.bc is None or self.planner is None or self.planner[0] <= self.bc[0]:

@@ -216,6 +216,10 @@ class TrainConfig:
     # counts, the planner only where p <= alpha (at 20 episodes a side one success more is
     # p = 0.5, five more p ~ 0.1); 1 = a plain comparison (more successes: the planner)
     handover_validation_alpha: float = 0.2
+    # the frozen BC policy's one validation, in episodes (0 = handover_validation's N): it is
+    # measured once per run and holds for every evaluation, so more of its cheap episodes (no
+    # planning) cut the noise of every comparison; the planner's side stays N per evaluation
+    handover_validation_bc: int = 0
     # MoDem-V2's ensemble: q_pairs pairs of Q heads (each bootstraps from its own target pair;
     # the policy maximises their mean of pair minima); the planner scores a sequence by
     # value_min_w * min + value_mean_w * mean + value_std_w * std over every head's return
@@ -583,6 +587,17 @@ def check_anchor(cfg: TrainConfig) -> None:
         raise ModemUserError(
             f"handover_validation={cfg.handover_validation} is not allowed: it is the number of "
             "validation episodes per evaluation (0 = off, e.g. 20)"
+        )
+    if cfg.handover_validation_bc < 0:
+        raise ModemUserError(
+            f"handover_validation_bc={cfg.handover_validation_bc} is not allowed: it is the "
+            "number of the BC policy's validation episodes (0 = handover_validation's, e.g. 100)"
+        )
+    if cfg.handover_validation == 0 and cfg.handover_validation_bc > 0:
+        raise ModemUserError(
+            f"handover_validation_bc={cfg.handover_validation_bc} sizes the BC side of "
+            "handover_validation: set handover_validation=N too (or remedies=validated), or "
+            "leave handover_validation_bc out"
         )
     if cfg.handover_validation == 0 and (
         cfg.handover_validation_alpha != TrainConfig.handover_validation_alpha
