@@ -187,10 +187,10 @@ class ValidationHandover:
     successes: the planner).
 
     The BC policy's validation holds for every evaluation of a run, so its noise is shared by
-    all of them: coffee-push seed 3's BC policy validated 0.45 on 20 layouts and evaluates 0.30,
-    which kept the planner (0.50-0.60) at BC at four of six evaluations. ``bc_episodes`` (None =
-    ``episodes``) measures it on more layouts (the first ``episodes`` of them the planner's);
-    its episodes are cheap (no planning) and run once."""
+    all of them. ``bc_episodes`` (None = ``episodes``) measures it on more layouts (the first
+    ``episodes`` of them the planner's); its episodes are cheap (no planning) and run once.
+    Replayed over 7 real runs with 100 (results.md section 5) it was no better: at equal
+    safety the same mean gain, so it is off in ``remedies=validated``."""
 
     episodes: int = 20
     alpha: float = 0.2

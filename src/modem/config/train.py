@@ -217,8 +217,8 @@ class TrainConfig:
     # p = 0.5, five more p ~ 0.1); 1 = a plain comparison (more successes: the planner)
     handover_validation_alpha: float = 0.2
     # the frozen BC policy's one validation, in episodes (0 = handover_validation's N): it is
-    # measured once per run and holds for every evaluation, so more of its cheap episodes (no
-    # planning) cut the noise of every comparison; the planner's side stays N per evaluation
+    # measured once per run and holds for every evaluation, and its episodes need no planning;
+    # the planner's side stays N per evaluation. 100 was no better over 7 runs (results.md)
     handover_validation_bc: int = 0
     # MoDem-V2's ensemble: q_pairs pairs of Q heads (each bootstraps from its own target pair;
     # the policy maximises their mean of pair minima); the planner scores a sequence by
