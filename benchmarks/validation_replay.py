@@ -56,24 +56,29 @@ def bc_validation(run: Path, episodes: int) -> tuple[float, float] | None:
     return float(result["success"]), float(result["return"])
 
 
+class NotReplayable(Exception):
+    """A run the replay cannot read (the reason is the message)."""
+
+
 def replay(
     run: Path, alphas: list[float], bc_episodes: int | None = None
-) -> tuple[float, list[dict]] | None:
+) -> tuple[float, list[dict]]:
     """(BC level, one dict per validated evaluation: step, the two validations, p, the run's
-    own evaluation and deployment, and the replayed evaluation per level, None = unknown)."""
+    own evaluation and deployment, and the replayed evaluation per level, None = unknown).
+    Raises NotReplayable for a run without validations (or without the BC side asked for)."""
     rows = CsvLog(run / "eval.csv").rows()
     bc_rows = [r for r in rows if r.get("phase") == "bc"]
     validated = [r for r in rows if r.get("validation_planner") not in (None, "")]
     if not bc_rows or not validated:
-        return None
+        raise NotReplayable("no validation columns in eval.csv (handover_validation runs only)")
     bc_level = float(bc_rows[0]["success"])
     episodes = read_config(run).handover_validation
     bc_side = None
     if bc_episodes is not None:
         bc_side = bc_validation(run, bc_episodes)
         if bc_side is None:
-            print(f"{run}: no validation-bc-{bc_episodes}.json and no checkpoint to measure it")
-            return None
+            missing = f"validation-bc-{bc_episodes}.json"
+            raise NotReplayable(f"no {missing} and no checkpoint to measure it")
     out = []
     for r in validated:
         val = (float(r["validation_planner"]), float(r["validation_bc"]))
@@ -110,9 +115,10 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     results = []
     for run in found:
-        result = replay(run, args.alpha, args.bc_episodes)
-        if result is None:
-            print(f"{run}: no validation columns in eval.csv (handover_validation runs only)")
+        try:
+            result = replay(run, args.alpha, args.bc_episodes)
+        except NotReplayable as why:
+            print(f"{run}: {why}")
             continue
         bc, cells = result
         results.append(result)

@@ -182,6 +182,7 @@ def test_validation_replay_keeps_bc_where_the_test_does_not_put_the_planner_ahea
     proc = subprocess.run([sys.executable, script, str(run), "--bc-episodes", "100"],
                           capture_output=True, text=True, timeout=120)  # fmt: skip
     assert proc.returncode == 2 and "no validation-bc-100.json and no checkpoint" in proc.stdout
+    assert "no validation columns" not in proc.stdout  # one reason, the right one
 
 
 def test_validation_power_is_the_rule_applied_to_binomial_counts(tmp_path):
