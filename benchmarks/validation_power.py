@@ -28,8 +28,8 @@ def deploy_probability(
 ) -> float:
     """P(the rule deploys the planner) when the planner runs ``episodes`` validation episodes
     and the BC policy ``bc_episodes`` (default the same)."""
-    n_bc = episodes if bc_episodes is None else bc_episodes
     rule = ValidationHandover(episodes=episodes, alpha=alpha, bc_episodes=bc_episodes)
+    n_bc = rule.n_bc
     total = 0.0
     for k_planner in range(episodes + 1):
         for k_bc in range(n_bc + 1):
