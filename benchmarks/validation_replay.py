@@ -22,6 +22,12 @@ on M layouts (the first N of them the run's own) instead of N. It is read from
 ``<run>/validation-bc-<M>.json``, or measured from the run's checkpoint (``modem eval
 layouts=validation controller=bc episodes=M``: the frozen BC policy is the same at every
 checkpoint) and written there. The planner's side stays the run's N.
+
+``--by-task ALPHA`` then prints, for the level ALPHA, ``modem report``'s per-task tables over
+the replayed curves (mean over seeds with 95% bootstrap CIs per step, and the head-start
+table: the BC level, right after phase 2, the lowest mean against BC, the end): the runs as
+they would read had they run at that level. A run with an unknown replayed evaluation at that
+level is left out, and named.
 """
 
 from __future__ import annotations
@@ -34,6 +40,13 @@ from pathlib import Path
 import numpy as np
 
 from modem.agent.handover import ValidationHandover
+from modem.report import (
+    HEAD_START_COLUMNS,
+    head_start_table,
+    markdown,
+    read_run,
+    task_table,
+)
 from modem.runlog import CsvLog, read_config
 from run_logs import found_runs
 
@@ -98,6 +111,40 @@ def replay(
     return bc_level, out
 
 
+def replayed_run(run: Path, cells: list[dict], alpha: float):
+    """``modem report``'s view of ``run`` with each validated evaluation replaced by its value
+    replayed at ``alpha`` (None when one of them is unknown at that level)."""
+    read = read_run(run)
+    by_step = {c["step"]: c[alpha] for c in cells}
+    if read is None or any(v is None for v in by_step.values()):
+        return None
+    values = [by_step.get(int(s), float(v)) for s, v in zip(read.steps, read.values, strict=True)]
+    return replace(read, values=np.array(values, dtype=np.float64))
+
+
+def by_task(found: list[tuple[Path, list[dict]]], alpha: float) -> str:
+    """The per-task tables of ``modem report`` over the runs replayed at ``alpha``."""
+    runs, left_out = [], []
+    for run, cells in found:
+        replayed = replayed_run(run, cells, alpha)
+        if replayed is None:
+            left_out.append(run)
+        else:
+            runs.append(replayed)
+    named = ", ".join(f"{r.parent.name}/{r.name}" for r in left_out)
+    if not runs:
+        return f"\nalpha {alpha:g}: no run is known at this level (unknown evaluations: {named})"
+    steps = sorted({int(s) for r in runs for s in r.steps})
+    columns = ["task", "method", "step", "n", "mean", "ci_low", "ci_high"]
+    text = [f"\nreplayed at alpha {alpha:g}, {len(runs)} runs, mean over seeds [95% bootstrap "
+            f"CI over seeds]", markdown(task_table(runs, steps), columns),
+            "head start (each group against its own seeds' BC level)",
+            markdown(head_start_table(runs), HEAD_START_COLUMNS)]  # fmt: skip
+    if left_out:
+        text.append(f"left out (a replayed evaluation unknown at this level): {named}")
+    return "\n".join(text)
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("runs", nargs="+", type=Path, help="run directories or folders of them")
@@ -105,15 +152,19 @@ def main(argv: list[str] | None = None) -> int:
                         help="levels of the test (1: more successes suffice)")  # fmt: skip
     bc_help = "the BC policy's validation on M layouts (handover_validation_bc)"
     parser.add_argument("--bc-episodes", type=int, default=None, metavar="M", help=bc_help)
+    parser.add_argument("--by-task", type=float, default=None, metavar="ALPHA",
+                        help="per-task tables of the curves replayed at this level")  # fmt: skip
     args = parser.parse_args(argv)
     if not all(0.0 < a <= 1.0 for a in args.alpha):
         parser.error("use --alpha values in (0, 1]")
     if args.bc_episodes is not None and args.bc_episodes < 1:
         parser.error("use --bc-episodes >= 1")
+    if args.by_task is not None and args.by_task not in args.alpha:
+        args.alpha.append(args.by_task)
     found = found_runs(args.runs)
     if not found:
         return 2
-    results = []
+    results, curves = [], []
     for run in found:
         try:
             result = replay(run, args.alpha, args.bc_episodes)
@@ -122,6 +173,7 @@ def main(argv: list[str] | None = None) -> int:
             continue
         bc, cells = result
         results.append(result)
+        curves.append((run, cells))
         print(f"{run.parent.name}/{run.name}: BC {bc:.2f}")
         for c in cells:
             replayed = " ".join(
@@ -143,6 +195,8 @@ def main(argv: list[str] | None = None) -> int:
               f" / {unknown} | {np.mean(gaps):+.3f}, {min(gaps):+.2f} | "
               f"{np.mean([v for v, _ in last]):.3f} / {np.mean([b for _, b in last]):.3f}"
               f" over {len(last)} runs")  # fmt: skip
+    if args.by_task is not None:
+        print(by_task(curves, args.by_task))
     return 0
 
 

@@ -164,6 +164,16 @@ def test_validation_replay_keeps_bc_where_the_test_does_not_put_the_planner_ahea
     assert "replayed at alpha 1:0.80 0.2:0.80" in proc.stdout
     assert "1: 1 / 1 / 0 | +0.100, -0.15" in proc.stdout  # 1K fell 0.15 below BC
     assert "0.2: 0 / 0 / 0 | +0.150, +0.00" in proc.stdout
+    # --by-task: modem report's tables over the curves replayed at that level
+    proc = subprocess.run([sys.executable, script, str(run), "--alpha", "1", "--by-task", "0.2"],
+                          capture_output=True, text=True, timeout=120)  # fmt: skip
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    by_task = proc.stdout.split("replayed at alpha 0.2, 1 runs")[1]
+    assert "| mw-reach | modem | 1000 | 1 | 0.35 |" in by_task  # the plain rule's 0.20 kept BC
+    assert "| mw-reach | modem | 2000 | 1 | 0.8 |" in by_task
+    # head start: BC 0.35, right after phase 2 0.35, lowest 0 below BC (at 1K), end 0.35
+    head_start = "| mw-reach | modem | 1 | 0.35 | 0.35 | 0.35 | 0.35 | 0 | 1000 | 3000 | 0.35 |"
+    assert head_start in by_task
     bad = subprocess.run([sys.executable, script, str(run), "--alpha", "0"],
                          capture_output=True, text=True, timeout=120)  # fmt: skip
     assert bad.returncode == 2 and "--alpha values in (0, 1]" in bad.stderr
@@ -178,6 +188,10 @@ def test_validation_replay_keeps_bc_where_the_test_does_not_put_the_planner_ahea
     assert "1000 validation planner 0.45 / BC 0.10 p 0.001" in proc.stdout
     assert "replayed at alpha 0.2:0.20" in proc.stdout and "alpha 0.2:?" in proc.stdout
     assert "0.2: 1 / 1 / 1 | +0.150, -0.15" in proc.stdout  # 1K, 2K known; 3K unknown
+    args = [str(run), "--alpha", "0.2", "--bc-episodes", "100", "--by-task", "0.2"]
+    proc = subprocess.run([sys.executable, script, *args], capture_output=True, text=True,
+                          timeout=120)  # fmt: skip
+    assert "alpha 0.2: no run is known at this level" in proc.stdout  # 3K is unknown there
     (run / "validation-bc-100.json").unlink()  # and no checkpoint to measure it on
     proc = subprocess.run([sys.executable, script, str(run), "--bc-episodes", "100"],
                           capture_output=True, text=True, timeout=120)  # fmt: skip
