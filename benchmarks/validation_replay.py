@@ -13,9 +13,12 @@ frozen BC policy on the same evaluation seeds, noise-free: the value it has at e
 the run's own BC evaluations show); where it deploys the planner and the run did too, the
 run's own evaluation; where it deploys the planner and the run kept BC (a rule looser than the
 run's), the value is unknown and shown as ``?``. Training does not depend on the rule (it
-keeps the clock), so nothing else changes. Prints each run, then per level: evaluations below
-the BC level, more than 0.10 below, the mean and lowest of (replayed - BC), and the mean at
-each run's last evaluation.
+keeps the clock), and evaluation draws from random streams of its own, so nothing else
+changes (runs made before 2026-12-21, whose evaluation's planner episodes drew from training's
+stream, would have trained alike in distribution at another level, not draw for draw: there a
+replayed evaluation is a fair draw of what the level gives). Prints each run, then per
+level: evaluations below the BC level, more than 0.10 below, the mean and lowest of (replayed
+- BC), and the mean at each run's last evaluation.
 
 ``--bc-episodes M`` replays ``handover_validation_bc=M``: the frozen BC policy's one validation
 on M layouts (the first N of them the run's own) instead of N. It is read from

@@ -567,10 +567,13 @@ def test_an_anchored_run_trains_logs_and_resumes(tmp_path, demo_cache):
     from modem.config.train import apply_preset
     from modem.entry import evaluate_checkpoint, resume_run, train
 
-    cfg = apply_preset(TrainConfig(**TINY, remedies="anchored", run_dir=str(tmp_path / "r")),
-                       {"remedies"})  # fmt: skip
+    # the handover drawn per decision (the bundle draws per episode): its two phase-3 episodes
+    # then show the clock in their shares of BC actions (~0.75, ~0.25), not one draw each
+    keys = {"remedies", "mix_unit"}
+    cfg = TrainConfig(**TINY, remedies="anchored", mix_unit="step", run_dir=str(tmp_path / "r"))
+    cfg = apply_preset(cfg, keys)
     assert cfg.mix_steps == 200
-    run = train(cfg, frozenset({"remedies"}))
+    run = train(cfg, frozenset(keys))
     with (run / "eval.csv").open() as f:
         evals = list(csv.DictReader(f))
     # right after phase 2 the BC policy itself acts: the same episodes as its own evaluation
@@ -960,6 +963,30 @@ def test_a_validated_run_validates_before_each_evaluation_and_acts_with_the_bett
         evaluate_checkpoint(run, episodes=1, controller="both")
     with pytest.raises(ModemUserError, match="controller=bc and plan=false are two choices"):
         evaluate_checkpoint(run, episodes=1, controller="bc", plan=False)
+
+
+def test_evaluating_never_changes_training(tmp_path, demo_cache):
+    """Validation runs the planner on episodes of its own, and evaluation draws from streams
+    of its own: a validated run trains exactly as the bundle without validation does (the
+    same episodes and losses, row for row), as does one that evaluates more often."""
+    import csv
+
+    from modem.config.train import apply_preset
+    from modem.entry import train
+
+    def training(name: str, **settings) -> list[dict]:
+        settings = {"remedies": "anchored", **settings}
+        cfg = TrainConfig(**{**TINY, **settings}, run_dir=str(tmp_path / name))
+        keys = set(settings)
+        run = train(apply_preset(cfg, keys), frozenset(keys), log=lambda _: None)
+        with (run / "train.csv").open() as f:
+            rows = list(csv.DictReader(f))
+        return [{k: v for k, v in r.items() if k != "steps_per_s"} for r in rows]
+
+    anchored = training("anchored")
+    assert any(r["phase"] == "interact" and r["value_loss"] for r in anchored)
+    assert training("validated", remedies="validated", handover_validation=2) == anchored
+    assert training("evaluates-often", eval_every=TINY["eval_every"] // 2) == anchored
 
 
 def test_eval_controller_bc_is_the_frozen_bc_policy_in_an_ibrl_run(tmp_path, demo_cache):

@@ -12,10 +12,15 @@ The baselines TD-MPC, TD-MPC with demos and BC are configurations of the same lo
 (:mod:`modem.baselines`) on the same :class:`~modem.runner.Runner` base. Every episode
 ``i`` is reset with seed ``seed * 1_000_003 + i`` and evaluation episode ``j`` with
 ``10**9 + seed * 1000 + j``, so a resumed run replays the same layouts without env RNG state.
+Evaluation (and validation) draws from random streams of its own, seeded by the run's seed and
+the step, and leaves training's streams as it found them (``evaluation_streams``): how often
+and how much a run evaluates never changes its training.
 """
 
 from __future__ import annotations
 
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
@@ -34,6 +39,7 @@ from modem.runlog import load_checkpoint
 from modem.runner import Progress, Runner, _write, eval_episodes, eval_width, policy_noise
 
 SEED_POLICY_STD = 0.05  # phase 2: std of the BC policy's exploration noise (REFERENCE.md)
+EVAL_STREAM = 7  # the evaluation streams' key in their seed sequence (seed, step, EVAL_STREAM)
 
 
 # -- the run ---------------------------------------------------------------------------------
@@ -118,10 +124,33 @@ class Trainer(Runner):
         """``eval_episodes`` episodes planning without noise (``plan``) or with the policy;
         with ``handover_validation``, after phase 1, the validation first (``validate``)."""
         gate = self.agent.gate
-        if not (isinstance(gate, ValidationHandover) and plan and phase != "bc"):
-            return self.evaluate_agent(self.agent, step, phase, plan=plan)
-        self.validate(step, gate)
-        return self.evaluate_agent(self.agent, step, phase, plan=plan, columns=gate.eval_columns())
+        with self.evaluation_streams(step):
+            if not (isinstance(gate, ValidationHandover) and plan and phase != "bc"):
+                return self.evaluate_agent(self.agent, step, phase, plan=plan)
+            self.validate(step, gate)
+            columns = gate.eval_columns()
+            return self.evaluate_agent(self.agent, step, phase, plan=plan, columns=columns)
+
+    @contextmanager
+    def evaluation_streams(self, step: int) -> Iterator[None]:
+        """Evaluation's own random streams: the agent's generator (the planner's samples, the
+        handover's draws) and torch's global one (policy noise) are seeded from (seed, step)
+        for the evaluation and set back to training's state afterwards, so that evaluating
+        (``eval_every``, ``eval_episodes``, ``handover_validation``) never changes what
+        training draws. Ours: the reference's evaluation draws from training's streams."""
+        generator = self.agent.generator
+        saved = generator.get_state()
+        cuda = [generator.device.index or 0] if generator.device.type == "cuda" else []
+        seed = int(np.random.SeedSequence([self.cfg.seed, step, EVAL_STREAM]).generate_state(1)[0])
+        with torch.random.fork_rng(devices=cuda):
+            torch.default_generator.manual_seed(seed)
+            if cuda:
+                torch.cuda.manual_seed(seed)
+            generator.manual_seed(seed)
+            try:
+                yield
+            finally:
+                generator.set_state(saved)
 
     def validate(self, step: int, gate: ValidationHandover) -> None:
         """``handover_validation``: the frozen BC policy (once: it does not change) and the
