@@ -274,20 +274,18 @@ class TrainConfig:
 
 # The reduced-compute preset: state input, smaller planner and networks, short seeding, so a
 # 2-core CPU finishes a run in minutes; its task (unless you name one) is Meta-World coffee-push,
-# where 5 scripted demos give a BC policy of about 35% success that the preset lifts to 0.70
-# in 6000 steps (3 seeds) while the paper's MoDem falls to 0 (docs/results.md section 5). It
-# uses remedies=validated (for algo=modem: the anchored bundle's training, with evaluation
-# acting with the planner only where validation's test puts it ahead of the frozen BC policy;
-# since 2026-12-21, before that remedies=anchored), with two model updates per interaction
-# step; remedies=none gives the paper's algorithm (one update per step). Every other value
-# stays the paper's.
+# where 5 scripted demos give a BC policy of about 35% success that the anchored MoDem lifts
+# to 0.75 in 6000 steps (3 seeds) while the paper's MoDem falls to 0 (docs/training.md). It
+# uses remedies=anchored (for algo=modem), which keeps the BC policy's level at this budget
+# (docs/results.md section 5), with two model updates per interaction step; remedies=none
+# gives the paper's algorithm (one update per step). Every other value stays the paper's.
 PRESETS: dict[str, dict[str, Any]] = {
     "paper": {},
     "quick": dict(
         task="mw-coffee-push", obs="state", steps=6000, seed_steps=1000, pretrain_updates=500,
         samples=128, elites=16, iterations=2, batch_size=128, mlp_dim=256, enc_dim=128,
         eval_every=1000, eval_episodes=20, demo_fraction_steps=5000, horizon_warmup=2000,
-        checkpoint_every=1000, remedies="validated",
+        checkpoint_every=1000, remedies="anchored",
     ),
 }  # fmt: skip
 # What a preset sets for MoDem with a remedies bundle only, after the bundle, so that
