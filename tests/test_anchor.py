@@ -296,6 +296,16 @@ def test_update_with_frozen_encoder_and_policy_trains_only_the_rest():
         ({"handover_validation_alpha": 0.1}, "the level of handover_validation's test: set"),
         ({"handover_validation_bc": 100}, "sizes the BC side of handover_validation: set"),
         ({"handover_validation_bc": -1}, "handover_validation_bc=-1 is not allowed"),
+        ({"handover_validation_keep": "best"}, "picks the planner that handover_validation"),
+        (
+            {
+                "handover_validation": 5,
+                "mix_steps": 100,
+                "bc_centre_std": 0.0,
+                "handover_validation_keep": "first",
+            },
+            "handover_validation_keep='first' is not allowed: use last",
+        ),
         ({"handover_validation": 5}, "handover_validation=5 chooses between the frozen BC"),
         (
             {
@@ -862,6 +872,60 @@ def test_validation_handover_deploys_the_better_controller_and_trains_on_the_clo
         ValidationHandover(bc_episodes=0)
 
 
+def test_keep_best_deploys_the_best_validated_planner_so_far():
+    from modem.agent.handover import ValidationHandover
+
+    rule = ValidationHandover(episodes=20, keep="best", bc=(0.40, -90.0))
+    assert rule.planner_probability(0.0, eval_mode=True) == 0.0  # nothing kept yet: BC
+    deployed = []
+    for step, planner in ((1000, 0.45), (2000, 0.85), (3000, 0.25), (4000, 0.70), (5000, 0.85)):
+        rule.planner = (planner, -80.0)
+        deployed.append((rule.consider(step), rule.best_step))
+        assert rule.planner_probability(0.0, eval_mode=True) == float(step >= 2000)
+    # 0.45: not ahead beyond noise; 0.85 kept; 0.25 and 0.70 (ahead of BC, p 0.03) below it;
+    # 0.85 again: as high, and newer, so it replaces the kept one
+    assert deployed == [(False, None), (True, 2000), (False, 2000), (False, 2000), (True, 5000)]
+    columns = rule.eval_columns()
+    assert columns["deployed_planner"] == 1.0 and columns["deployed_step"] == 5000.0
+    assert columns["deployed_validation"] == 0.85
+    copy = ValidationHandover(episodes=20, keep="best")
+    copy.load_state_dict(rule.state_dict())
+    assert (copy.best, copy.best_step) == ((0.85, -80.0), 5000)
+    last = ValidationHandover(episodes=20, bc=(0.40, -90.0), planner=(0.25, -80.0))
+    assert not last.consider(3000) and "deployed_step" not in last.eval_columns()
+    assert last.planner_probability(0.0, eval_mode=True) == 0.0  # keep=last: the current one
+    old = {"bc": (0.4, -90.0), "planner": (0.5, -80.0)}  # a checkpoint from before the setting
+    copy.load_state_dict(old)
+    assert copy.best is None and copy.best_step is None
+    with pytest.raises(ValueError, match="keep='first'"):
+        ValidationHandover(keep="first")
+
+
+def test_keep_best_evaluates_with_the_kept_weights_and_trains_with_its_own(tmp_path, demo_cache):
+    import torch
+
+    from modem.agent.handover import ValidationHandover
+    from modem.trainer import Trainer
+
+    cfg = TrainConfig(**TINY, handover_validation=2, handover_validation_keep="best",
+                      mix_steps=200, bc_centre_std=0.0)  # fmt: skip
+    trainer = Trainer(cfg, tmp_path / "r")
+    gate, model = trainer.agent.gate, trainer.agent.model
+    assert isinstance(gate, ValidationHandover) and gate.keep == "best"
+    own = {k: v.clone() for k, v in model.state_dict().items()}
+    kept = {k: v + 1.0 if v.is_floating_point() else v for k, v in own.items()}
+    target = {k: v.clone() for k, v in trainer.agent.target.state_dict().items()}
+    trainer.deployed_weights = {"model": kept, "target": target}
+    with trainer.deployed_planner(gate):  # no planner kept yet: the agent's own weights
+        assert all(torch.equal(v, own[k]) for k, v in model.state_dict().items())
+    gate.best, gate.best_step = (0.5, -80.0), 100
+    with trainer.deployed_planner(gate):
+        assert all(torch.equal(v, kept[k]) for k, v in model.state_dict().items())
+    assert all(torch.equal(v, own[k]) for k, v in model.state_dict().items())  # back
+    saved = trainer.state_dict()
+    assert saved["deployed_weights"] is trainer.deployed_weights
+
+
 def test_a_validated_run_saved_before_the_test_reads_as_the_plain_comparison():
     from modem.config.train import from_dict, to_dict
 
@@ -986,6 +1050,19 @@ def test_evaluating_never_changes_training(tmp_path, demo_cache):
     anchored = training("anchored")
     assert any(r["phase"] == "interact" and r["value_loss"] for r in anchored)
     assert training("validated", remedies="validated", handover_validation=2) == anchored
+    kept = training("kept", remedies="validated", handover_validation=2,
+                    handover_validation_keep="best")  # fmt: skip
+    assert kept == anchored
+    from modem.runlog import load_checkpoint
+
+    with (tmp_path / "kept" / "eval.csv").open() as f:
+        evals = [r for r in csv.DictReader(f) if r["phase"] != "bc"]
+    assert evals and all("deployed_step" in r for r in evals)
+    saved = load_checkpoint(tmp_path / "kept" / "checkpoint.pt")
+    deployed = [r for r in evals if float(r["deployed_planner"]) == 1.0]
+    assert (saved["deployed_weights"] is not None) == bool(deployed)
+    for r in deployed:  # the kept planner is one whose validation the test put ahead
+        assert float(r["deployed_validation"]) > float(r["validation_bc"])
     assert training("evaluates-often", eval_every=TINY["eval_every"] // 2) == anchored
 
 

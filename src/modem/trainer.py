@@ -42,6 +42,11 @@ SEED_POLICY_STD = 0.05  # phase 2: std of the BC policy's exploration noise (REF
 EVAL_STREAM = 7  # the evaluation streams' key in their seed sequence (seed, step, EVAL_STREAM)
 
 
+def _copy(state: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    """A state dict's tensors, cloned (a snapshot that later updates do not change)."""
+    return {k: v.detach().clone() for k, v in state.items()}
+
+
 # -- the run ---------------------------------------------------------------------------------
 class Trainer(Runner):
     """MoDem, TD-MPC (with or without demos) and end-to-end BC: the three phases."""
@@ -56,6 +61,8 @@ class Trainer(Runner):
         self.agent = build_agent(cfg, self.d, self.env, self.device, model_state, log)
         self.demos = load_training_demos(cfg, log) if cfg.algo != "tdmpc" else None
         self.demo_buffer: EpisodeBuffer | None = None
+        # handover_validation_keep=best: the deployed planner's weights ("model", "target")
+        self.deployed_weights: dict[str, dict[str, torch.Tensor]] | None = None
         if self.demos is not None and (self.d.phases.oversample or self.d.phases.bc_pretrain):
             self.demo_buffer = EpisodeBuffer(
                 buffer_spec(cfg, self.env, cfg.demos * spec.episode_length)
@@ -129,7 +136,25 @@ class Trainer(Runner):
                 return self.evaluate_agent(self.agent, step, phase, plan=plan)
             self.validate(step, gate)
             columns = gate.eval_columns()
-            return self.evaluate_agent(self.agent, step, phase, plan=plan, columns=columns)
+            with self.deployed_planner(gate):
+                return self.evaluate_agent(self.agent, step, phase, plan=plan, columns=columns)
+
+    @contextmanager
+    def deployed_planner(self, gate: ValidationHandover) -> Iterator[None]:
+        """``handover_validation_keep=best``: the agent acts with the kept snapshot's weights
+        (model and target) inside, and with training's own again afterwards."""
+        if gate.keep != "best" or self.deployed_weights is None or not gate.deploys_planner():
+            yield
+            return
+        a = self.agent
+        current = {"model": _copy(a.model.state_dict()), "target": _copy(a.target.state_dict())}
+        a.model.load_state_dict(self.deployed_weights["model"])
+        a.target.load_state_dict(self.deployed_weights["target"])
+        try:
+            yield
+        finally:
+            a.model.load_state_dict(current["model"])
+            a.target.load_state_dict(current["target"])
 
     @contextmanager
     def evaluation_streams(self, step: int) -> Iterator[None]:
@@ -173,6 +198,13 @@ class Trainer(Runner):
                 gate.planner = result
         (bc, bc_ret), (pl, pl_ret) = gate.bc, gate.planner
         chosen = "planner" if gate.planner_better() else "BC policy"
+        if gate.consider(step):  # keep=best: this planner is the one to deploy from now on
+            a = self.agent
+            self.deployed_weights = {"model": _copy(a.model.state_dict()),
+                                     "target": _copy(a.target.state_dict())}  # fmt: skip
+        if gate.keep == "best":
+            chosen = (f"planner of step {gate.best_step} (validated {gate.best[0]:.2f})"
+                      if gate.best is not None else "BC policy")  # fmt: skip
         sides = gate.episodes if gate.n_bc == gate.episodes else f"{gate.episodes} / {gate.n_bc}"
         self.print(
             f"validation at step {step}: planner {pl:.2f} (return {pl_ret:.1f}), BC policy "
@@ -199,6 +231,7 @@ class Trainer(Runner):
             "demo_buffer": None if self.demo_buffer is None else self.demo_buffer.state_dict(),
             "bc_model": None if a.bc_model is None else a.bc_model.state_dict(),
             "handover_gate": None if a.gate is None else a.gate.state_dict(),
+            "deployed_weights": self.deployed_weights,
             "episode_draws": None if a.episode_draws is None else a.episode_draws.state_dict(),
         }
 
@@ -213,6 +246,7 @@ class Trainer(Runner):
             a.snapshot_bc().load_state_dict(state["bc_model"])
         if a.gate is not None and state.get("handover_gate") is not None:
             a.gate.load_state_dict(state["handover_gate"])
+        self.deployed_weights = state.get("deployed_weights")
         if a.episode_draws is not None and state.get("episode_draws") is not None:
             a.episode_draws.load_state_dict(state["episode_draws"])
         a.updates = int(state["agent_updates"])

@@ -112,6 +112,7 @@ class AnchorConfig:
     handover_validation: int = 0  # ours: deploy by N validation episodes (0 = off; same)
     handover_validation_alpha: float = ValidationHandover.alpha  # ours: its test's level (same)
     handover_validation_bc: int = 0  # ours: the BC side's episodes (0 = the same N; same)
+    handover_validation_keep: str = "last"  # ours: last | best, the planner deployed (same)
 
     @property
     def needs_bc_model(self) -> bool:
@@ -213,6 +214,7 @@ class TDMPCAgent:
                 episodes=config.anchor.handover_validation,
                 alpha=config.anchor.handover_validation_alpha,
                 bc_episodes=config.anchor.handover_validation_bc or None,
+                keep=config.anchor.handover_validation_keep,
             )
             if config.anchor.handover_validation > 0
             else HandoverGate()

@@ -121,6 +121,7 @@ def build_agent(
             handover_validation=cfg.handover_validation,
             handover_validation_alpha=cfg.handover_validation_alpha,
             handover_validation_bc=cfg.handover_validation_bc,
+            handover_validation_keep=cfg.handover_validation_keep,
         ),
     )
     agent = TDMPCAgent(

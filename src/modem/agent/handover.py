@@ -190,7 +190,15 @@ class ValidationHandover:
     all of them. ``bc_episodes`` (None = ``episodes``) measures it on more layouts (the first
     ``episodes`` of them the planner's); its episodes are cheap (no planning) and run once.
     Replayed over 7 real runs with 100 (results.md section 5) it was no better: at equal
-    safety the same mean gain, so it is off in ``remedies=validated``."""
+    safety the same mean gain, so it is off in ``remedies=validated``.
+
+    ``keep="best"`` deploys not the current planner but the best-validated one so far: the
+    snapshot of the planner (its weights, kept by the trainer) from the evaluation whose
+    validation was the highest among those the test put ahead of the BC policy; a newer
+    planner replaces it when the test puts it ahead and its validation is at least as high
+    (``consider``). The planner's validation swings from one evaluation to the next by more
+    than its noise (door-unlock seed 1: 0.50, 0.85, 0.25, 0.80, 0.30, 0.75 at 1-6K), and
+    ``keep="last"`` deploys whichever the last one was."""
 
     episodes: int = 20
     alpha: float = 0.2
@@ -198,8 +206,13 @@ class ValidationHandover:
     bc: tuple[float, float] | None = None  # the BC policy's (success, return) on validation
     planner: tuple[float, float] | None = None  # the planner's, at the last evaluation
     forced: str | None = None  # "bc" | "planner": the controller a validation acts with
+    keep: str = "last"  # last | best: the planner evaluation deploys
+    best: tuple[float, float] | None = None  # keep=best: the deployed snapshot's validation
+    best_step: int | None = None  # keep=best: the step its snapshot was taken at
 
     def __post_init__(self) -> None:
+        if self.keep not in ("last", "best"):
+            raise ValueError(f"keep={self.keep!r} must be last or best")
         if self.episodes < 1:
             raise ValueError(f"episodes={self.episodes} must be >= 1")
         if not 0.0 < self.alpha <= 1.0:
@@ -224,6 +237,22 @@ class ValidationHandover:
             return False  # a tie keeps the BC policy
         return self.p_value() <= self.alpha
 
+    def consider(self, step: int) -> bool:
+        """keep=best, after the current planner's validation at ``step``: True (and it becomes
+        the deployed one) where the test puts it ahead of the BC policy and its validation is
+        at least the deployed snapshot's; the trainer then keeps its weights."""
+        if self.keep != "best" or not self.planner_better():
+            return False
+        assert self.planner is not None
+        if self.best is not None and self.planner[0] < self.best[0]:
+            return False
+        self.best, self.best_step = self.planner, step
+        return True
+
+    def deploys_planner(self) -> bool:
+        """Whether evaluation acts with a planner (keep=best: the snapshot, once there is one)."""
+        return self.best is not None if self.keep == "best" else self.planner_better()
+
     def planner_probability(self, scheduled: float, *, eval_mode: bool) -> float:
         """P(act with the learned planner): in evaluation the validation's choice (or the
         controller being validated), in training the schedule's."""
@@ -231,7 +260,7 @@ class ValidationHandover:
             return min(max(scheduled, 0.0), 1.0)
         if self.forced is not None:
             return float(self.forced == "planner")
-        return float(self.planner_better())
+        return float(self.deploys_planner())
 
     def record(self, *, bc: bool, episode_return: float) -> None:
         """Training episodes are not this rule's evidence."""
@@ -246,17 +275,22 @@ class ValidationHandover:
         return {
             "validation_bc": bc[0], "validation_planner": planner[0],
             "validation_bc_return": bc[1], "validation_planner_return": planner[1],
-            "validation_p": self.p_value(), "deployed_planner": float(self.planner_better()),
+            "validation_p": self.p_value(), "deployed_planner": float(self.deploys_planner()),
+            **({"deployed_step": nan if self.best_step is None else float(self.best_step),
+                "deployed_validation": nan if self.best is None else self.best[0]}
+               if self.keep == "best" else {}),
         }  # fmt: skip
 
     def state_dict(self) -> dict[str, Any]:
-        return {"bc": self.bc, "planner": self.planner}
+        return {"bc": self.bc, "planner": self.planner, "best": self.best,
+                "best_step": self.best_step}  # fmt: skip
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         def pair(value) -> tuple[float, float] | None:
             return None if value is None else (float(value[0]), float(value[1]))
 
         self.bc, self.planner, self.forced = pair(state["bc"]), pair(state["planner"]), None
+        self.best, self.best_step = pair(state.get("best")), state.get("best_step")
 
 
 @dataclass

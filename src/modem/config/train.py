@@ -220,6 +220,13 @@ class TrainConfig:
     # measured once per run and holds for every evaluation, and its episodes need no planning;
     # the planner's side stays N per evaluation. 100 was no better over 7 runs (results.md)
     handover_validation_bc: int = 0
+    # which planner evaluation deploys (ours): last = the current one, where validation puts it
+    # ahead of the BC policy | best = the snapshot of the planner with the best validation so
+    # far among those the test put ahead (a newer one replaces it when its validation is at
+    # least as high), so that an evaluation never deploys a planner worse in validation than
+    # one already found (the planner's validation swings from one evaluation to the next:
+    # door-unlock 0.85, 0.25, 0.80, 0.30 at 2-5K, results.md section 5)
+    handover_validation_keep: str = "last"
     # MoDem-V2's ensemble: q_pairs pairs of Q heads (each bootstraps from its own target pair;
     # the policy maximises their mean of pair minima); the planner scores a sequence by
     # value_min_w * min + value_mean_w * mean + value_std_w * std over every head's return
@@ -598,6 +605,17 @@ def check_anchor(cfg: TrainConfig) -> None:
             f"handover_validation_bc={cfg.handover_validation_bc} sizes the BC side of "
             "handover_validation: set handover_validation=N too (or remedies=validated), or "
             "leave handover_validation_bc out"
+        )
+    if cfg.handover_validation_keep not in ("last", "best"):
+        raise ModemUserError(
+            f"handover_validation_keep={cfg.handover_validation_keep!r} is not allowed: use last "
+            "(the current planner) or best (the best-validated planner so far)"
+        )
+    if cfg.handover_validation == 0 and cfg.handover_validation_keep != "last":
+        raise ModemUserError(
+            f"handover_validation_keep={cfg.handover_validation_keep} picks the planner that "
+            "handover_validation deploys: set handover_validation=N too (or remedies=validated), "
+            "or leave handover_validation_keep out"
         )
     if cfg.handover_validation == 0 and (
         cfg.handover_validation_alpha != TrainConfig.handover_validation_alpha
