@@ -2,7 +2,7 @@
 replayed over finished ``handover_validation`` runs (issue 11, docs/results.md section 5).
 
     python benchmarks/validation_replay.py RUN_DIR... [--alpha 1 0.3 0.2 0.1 0.05]
-        [--bc-episodes M]
+        [--bc-episodes M] [--keep best] [--by-task ALPHA]
 
 Each evaluation after phase 1 of a validated run (``remedies=validated``) holds its validation:
 the planner's and the frozen BC policy's success over the same N layouts
@@ -25,6 +25,13 @@ on M layouts (the first N of them the run's own) instead of N. It is read from
 ``<run>/validation-bc-<M>.json``, or measured from the run's checkpoint (``modem eval
 layouts=validation controller=bc episodes=M``: the frozen BC policy is the same at every
 checkpoint) and written there. The planner's side stays the run's N.
+
+``--keep best`` replays ``handover_validation_keep=best`` over runs made with ``last``: at
+each evaluation the kept planner is the one of the evaluation with the best validation so far
+among those the test puts ahead (a newer one at least as high replaces it), and its value is
+the run's own evaluation at the step it was kept (unknown where the run kept BC there). That
+is an approximation: the kept planner evaluated later on the same seeds is the same planner,
+but another draw of its planning noise.
 
 ``--by-task ALPHA`` then prints, for the level ALPHA, ``modem report``'s per-task tables over
 the replayed curves (mean over seeds with 95% bootstrap CIs per step, and the head-start
@@ -77,7 +84,7 @@ class NotReplayable(Exception):
 
 
 def replay(
-    run: Path, alphas: list[float], bc_episodes: int | None = None
+    run: Path, alphas: list[float], bc_episodes: int | None = None, keep: str = "last"
 ) -> tuple[float, list[dict]]:
     """(BC level, one dict per validated evaluation: step, the two validations, p, the run's
     own evaluation and deployment, and the replayed evaluation per level, None = unknown).
@@ -88,7 +95,10 @@ def replay(
     if not bc_rows or not validated:
         raise NotReplayable("no validation columns in eval.csv (handover_validation runs only)")
     bc_level = float(bc_rows[0]["success"])
-    episodes = read_config(run).handover_validation
+    saved = read_config(run)
+    episodes = saved.handover_validation
+    if saved.handover_validation_keep != "last":
+        raise NotReplayable("a keep=best run: its evaluations are the kept planner's")
     bc_side = None
     if bc_episodes is not None:
         bc_side = bc_validation(run, bc_episodes)
@@ -111,6 +121,16 @@ def replay(
             else:
                 cell[alpha] = own if own_planner else None
         out.append(cell)
+    if keep == "best":
+        for alpha in alphas:
+            rule = ValidationHandover(episodes=episodes, alpha=alpha, keep="best",
+                                      bc_episodes=bc_episodes)  # fmt: skip
+            kept = None  # the kept planner's value (None: unknown)
+            for cell in out:
+                rule.bc, rule.planner = (cell["val"][1], 0.0), (cell["val"][0], 0.0)
+                if rule.consider(cell["step"]):
+                    kept = cell["own"] if cell["own_planner"] else None
+                cell[alpha] = bc_level if rule.best is None else kept
     return bc_level, out
 
 
@@ -155,6 +175,8 @@ def main(argv: list[str] | None = None) -> int:
                         help="levels of the test (1: more successes suffice)")  # fmt: skip
     bc_help = "the BC policy's validation on M layouts (handover_validation_bc)"
     parser.add_argument("--bc-episodes", type=int, default=None, metavar="M", help=bc_help)
+    parser.add_argument("--keep", choices=["last", "best"], default="last",
+                        help="the planner deployed (handover_validation_keep)")  # fmt: skip
     parser.add_argument("--by-task", type=float, default=None, metavar="ALPHA",
                         help="per-task tables of the curves replayed at this level")  # fmt: skip
     args = parser.parse_args(argv)
@@ -170,7 +192,7 @@ def main(argv: list[str] | None = None) -> int:
     results, curves = [], []
     for run in found:
         try:
-            result = replay(run, args.alpha, args.bc_episodes)
+            result = replay(run, args.alpha, args.bc_episodes, args.keep)
         except NotReplayable as why:
             print(f"{run}: {why}")
             continue

@@ -164,6 +164,12 @@ def test_validation_replay_keeps_bc_where_the_test_does_not_put_the_planner_ahea
     assert "replayed at alpha 1:0.80 0.2:0.80" in proc.stdout
     assert "1: 1 / 1 / 0 | +0.100, -0.15" in proc.stdout  # 1K fell 0.15 below BC
     assert "0.2: 0 / 0 / 0 | +0.150, +0.00" in proc.stdout
+    # --keep best: 2K's planner (0.90 in validation) stays deployed at 3K, with 2K's value
+    proc = subprocess.run([sys.executable, script, str(run), "--alpha", "0.2", "--keep", "best"],
+                          capture_output=True, text=True, timeout=120)  # fmt: skip
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert "own 0.35 (BC) | replayed at alpha 0.2:0.80" in proc.stdout  # 3K
+    assert "0.2: 0 / 0 / 0 | +0.300, +0.00 | 0.800 / 0.350" in proc.stdout
     # --by-task: modem report's tables over the curves replayed at that level
     proc = subprocess.run([sys.executable, script, str(run), "--alpha", "1", "--by-task", "0.2"],
                           capture_output=True, text=True, timeout=120)  # fmt: skip
