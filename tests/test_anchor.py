@@ -1053,6 +1053,7 @@ def test_evaluating_never_changes_training(tmp_path, demo_cache):
     kept = training("kept", remedies="validated", handover_validation=2,
                     handover_validation_keep="best")  # fmt: skip
     assert kept == anchored
+    assert training("evaluates-often", eval_every=TINY["eval_every"] // 2) == anchored
     from modem.runlog import load_checkpoint
 
     with (tmp_path / "kept" / "eval.csv").open() as f:
@@ -1063,7 +1064,40 @@ def test_evaluating_never_changes_training(tmp_path, demo_cache):
     assert (saved["deployed_weights"] is not None) == bool(deployed)
     for r in deployed:  # the kept planner is one whose validation the test put ahead
         assert float(r["deployed_validation"]) > float(r["validation_bc"])
-    assert training("evaluates-often", eval_every=TINY["eval_every"] // 2) == anchored
+
+
+def test_modem_eval_of_a_keep_best_run_acts_with_the_kept_planner(tmp_path, demo_cache,
+                                                                  monkeypatch):  # fmt: skip
+    """controller=run: the kept planner's weights, as the run's evaluation; controller=planner:
+    the current ones, as its validation."""
+    import torch
+
+    import modem.entry
+    from modem.config.train import apply_preset
+    from modem.entry import evaluate_checkpoint, train
+    from modem.runlog import load_checkpoint
+
+    keys = {"remedies", "handover_validation", "handover_validation_keep"}
+    cfg = TrainConfig(**TINY, remedies="validated", handover_validation=1,
+                      handover_validation_keep="best", run_dir=str(tmp_path / "r"))  # fmt: skip
+    run = train(apply_preset(cfg, keys), frozenset(keys), log=lambda _: None)
+    state = load_checkpoint(run / "checkpoint.pt")
+    kept = {k: v + 1.0 if v.is_floating_point() else v for k, v in state["model"].items()}
+    state["deployed_weights"] = {"model": kept, "target": state["target"]}
+    state["handover_gate"] = {**state["handover_gate"], "best": (1.0, 0.0), "best_step": 100}
+    torch.save(state, run / "checkpoint.pt")
+    seen = []
+
+    def recorded(agent, *args, **kwargs):
+        seen.append({k: v.clone() for k, v in agent.model.state_dict().items()})
+        return [0.0], [0.0], []
+
+    monkeypatch.setattr(modem.entry, "eval_episodes", recorded)
+    quiet = {"log": lambda _: None}
+    evaluate_checkpoint(run, episodes=1, **quiet)
+    evaluate_checkpoint(run, episodes=1, controller="planner", **quiet)
+    assert all(torch.equal(v, kept[k]) for k, v in seen[0].items())
+    assert all(torch.equal(v, state["model"][k]) for k, v in seen[1].items())
 
 
 def test_eval_controller_bc_is_the_frozen_bc_policy_in_an_ibrl_run(tmp_path, demo_cache):

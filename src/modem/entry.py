@@ -141,7 +141,9 @@ def evaluate_checkpoint(
     actions, noise-free: with ``bc_centre_std=0`` the handover's BC controller, else not, as
     that one picks among candidates by the learned Q) or planner (the learned planner, IBRL's
     choice included), for runs whose agent consults a frozen BC policy beside the planner
-    (mix_steps > 0 or IBRL): what ``handover_validation`` compares."""
+    (mix_steps > 0 or IBRL): what ``handover_validation`` compares. With
+    ``handover_validation_keep=best``, run acts with the kept planner (as the run's evaluation
+    did) and planner with the current one (as its validation did)."""
     from modem.agent.build import build_eval_agent
     from modem.agent.handover import ValidationHandover
     from modem.baselines import runner_class
@@ -214,6 +216,10 @@ def evaluate_checkpoint(
         if cls is None:
             if controller == "planner":  # handover_validation's planner side, IBRL included
                 agent.gate = ValidationHandover(forced="planner")
+            kept = state.get("deployed_weights")
+            if controller == "run" and kept is not None:  # handover_validation_keep=best:
+                agent.model.load_state_dict(kept["model"])  # the run evaluated the kept
+                agent.target.load_state_dict(kept["target"])  # planner, not the current one
             agent.act_frozen_bc = controller == "bc"  # the frozen BC policy's own actions
             plan = plan and not d.phases.bc_only  # BC runs have only their policy
         step = int(state["progress"]["step"])
