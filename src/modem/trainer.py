@@ -42,9 +42,16 @@ SEED_POLICY_STD = 0.05  # phase 2: std of the BC policy's exploration noise (REF
 EVAL_STREAM = 7  # the evaluation streams' key in their seed sequence (seed, step, EVAL_STREAM)
 
 
-def _copy(state: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
-    """A state dict's tensors, cloned (a snapshot that later updates do not change)."""
-    return {k: v.detach().clone() for k, v in state.items()}
+def _weights(agent: Any) -> dict[str, dict[str, torch.Tensor]]:
+    """The agent's acting weights (model and target), cloned: a snapshot that later updates do
+    not change, which ``_load_weights`` puts back."""
+    return {name: {k: v.detach().clone() for k, v in getattr(agent, name).state_dict().items()}
+            for name in ("model", "target")}  # fmt: skip
+
+
+def _load_weights(agent: Any, weights: dict[str, dict[str, torch.Tensor]]) -> None:
+    agent.model.load_state_dict(weights["model"])
+    agent.target.load_state_dict(weights["target"])
 
 
 # -- the run ---------------------------------------------------------------------------------
@@ -146,15 +153,12 @@ class Trainer(Runner):
         if gate.keep != "best" or self.deployed_weights is None or not gate.deploys_planner():
             yield
             return
-        a = self.agent
-        current = {"model": _copy(a.model.state_dict()), "target": _copy(a.target.state_dict())}
-        a.model.load_state_dict(self.deployed_weights["model"])
-        a.target.load_state_dict(self.deployed_weights["target"])
+        current = _weights(self.agent)
+        _load_weights(self.agent, self.deployed_weights)
         try:
             yield
         finally:
-            a.model.load_state_dict(current["model"])
-            a.target.load_state_dict(current["target"])
+            _load_weights(self.agent, current)
 
     @contextmanager
     def evaluation_streams(self, step: int) -> Iterator[None]:
@@ -197,14 +201,15 @@ class Trainer(Runner):
             else:
                 gate.planner = result
         (bc, bc_ret), (pl, pl_ret) = gate.bc, gate.planner
-        chosen = "planner" if gate.planner_better() else "BC policy"
         if gate.consider(step):  # keep=best: this planner is the one to deploy from now on
-            a = self.agent
-            self.deployed_weights = {"model": _copy(a.model.state_dict()),
-                                     "target": _copy(a.target.state_dict())}  # fmt: skip
-        if gate.keep == "best":
-            chosen = (f"planner of step {gate.best_step} (validated {gate.best[0]:.2f})"
-                      if gate.best is not None else "BC policy")  # fmt: skip
+            self.deployed_weights = _weights(self.agent)
+        if not gate.deploys_planner():
+            chosen = "BC policy"
+        elif gate.keep == "best":
+            assert gate.best is not None
+            chosen = f"planner of step {gate.best_step} (validated {gate.best[0]:.2f})"
+        else:
+            chosen = "planner"
         sides = gate.episodes if gate.n_bc == gate.episodes else f"{gate.episodes} / {gate.n_bc}"
         self.print(
             f"validation at step {step}: planner {pl:.2f} (return {pl_ret:.1f}), BC policy "
