@@ -543,6 +543,9 @@ def test_remedies_anchored_sets_the_bundle_under_your_own_settings():
     validated = apply_preset(TrainConfig(remedies="validated", steps=6000, seed_steps=1000), set())
     assert validated == replace(cfg, remedies="validated", handover_validation=20)
     check(validated)
+    best = apply_preset(TrainConfig(remedies="validated-best", steps=6000, seed_steps=1000), set())
+    assert best == replace(validated, remedies="validated-best", handover_validation_keep="best")
+    check(best)
     # one default for the explore share: the config's, the agent's and the rule's
     from modem.agent.handover import EvidenceHandover
 

@@ -220,10 +220,17 @@ def test_a_remedies_bundle_is_named_once_in_labels(tmp_path):
     make_run(tmp_path, "guard", [(1000, 0.5)], remedies="evidence", **guarded)  # by hand too
     vetted = {**bundle, **REMEDIES["vetted"]}
     make_run(tmp_path, "vet", [(1000, 0.5)], remedies="anchored", **vetted)  # by hand
+    # (a validated run's config.yaml holds its test's level: one saved without it predates it)
+    best = {**bundle, **REMEDIES["validated-best"], "handover_validation_alpha": 0.2}
+    make_run(tmp_path, "best", [(1000, 0.5)], remedies="validated", **best, seed=3)  # by hand
+    validated = {**bundle, **REMEDIES["validated"], "handover_validation_alpha": 0.2}
+    make_run(tmp_path, "val", [(1000, 0.5)], remedies="validated", **validated, seed=3)
     runs = find_runs([tmp_path])
     labels = {r.path.name: lab for r, lab in zip(runs, method_labels(runs), strict=True)}
     assert "evid-again" not in labels
     assert labels["vet"] == "modem remedies=vetted"
+    assert labels["best"] == "modem remedies=validated-best"  # not handover_validation_keep=...
+    assert labels["val"] == "modem remedies=validated"
     assert labels["guard"] == "modem remedies=guarded"  # not handover_training=... on the rest
     assert labels["paper"] == "modem remedies=none"
     assert labels["anch"] == "modem remedies=anchored"

@@ -324,6 +324,8 @@ class Phases:
 # the planner evaluates once its training episodes are the more likely better ones.
 # remedies=validated: the bundle's training exactly, and evaluation acts with the controller
 # that did better on 20 noise-free validation episodes at that evaluation.
+# remedies=validated-best: validated's training and test, and evaluation deploys the
+# best-validated planner so far instead of the last one (handover_validation_keep=best).
 # mix_steps, unless set, is the rest of the run after seeding.
 _ANCHORED: dict[str, Any] = dict(
     freeze_pretrain=True, plan_centre="policy", bc_weight=10.0, ibrl=True, bc_centre_std=0.0,
@@ -342,6 +344,9 @@ REMEDIES: dict[str, dict[str, Any]] = {
         "handover_explore": 0.0,
     },
     "validated": {**_ANCHORED, "handover_validation": 20},
+    "validated-best": {
+        **_ANCHORED, "handover_validation": 20, "handover_validation_keep": "best",
+    },
 }  # fmt: skip
 
 
