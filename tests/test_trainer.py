@@ -142,7 +142,8 @@ def test_cli_config_errors_exit_2(capsys):
 def test_quick_preset_keeps_explicit_overrides():
     cfg = apply_preset(TrainConfig(preset="quick", steps=123), {"steps", "preset"})
     assert cfg.steps == 123 and cfg.obs == "state" and cfg.samples == 128
-    assert cfg.task == "mw-coffee-push" and cfg.remedies == "anchored"  # the README main job
+    assert cfg.task == "mw-coffee-push" and cfg.remedies == "validated-best"  # the README job
+    assert cfg.handover_validation == 20 and cfg.handover_validation_keep == "best"
     assert cfg.updates_per_step == 2
 
 
@@ -152,7 +153,8 @@ def test_quick_preset_updates_twice_per_step_only_with_a_remedies_bundle():
         return cfg.updates_per_step
 
     assert quick() == quick(remedies="guarded") == quick(remedies="evidence") == 2
-    assert quick(remedies="vetted") == 2
+    assert quick(remedies="vetted") == quick(remedies="anchored") == 2
+    assert quick(remedies="validated") == 2
     assert quick(remedies="none") == 1  # the paper's algorithm at the preset's sizes
     for algo in ("tdmpc", "tdmpc-demos", "bc"):  # the baselines stay the baselines
         assert quick(algo=algo) == 1
