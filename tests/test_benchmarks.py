@@ -16,7 +16,8 @@ BENCH = Path(__file__).resolve().parents[1] / "benchmarks"
 TINY_TRAIN = ["task=mw-reach", "steps=150", "seed_steps=100", "pretrain_updates=5", "demos=1",
               "bc_updates=5", "batch_size=16", "samples=16", "elites=4", "iterations=1",
               "mlp_dim=32", "enc_dim=16", "latent_dim=8", "eval_every=100", "eval_episodes=1",
-              "checkpoint_every=100"]  # fmt: skip
+              "checkpoint_every=100", "handover_validation=2"]  # fmt: skip
+# (handover_validation=2: the quick preset's validation, on 2 episodes instead of its 20)
 
 AGENT_ARGS = ["--sizes", "0", "--repeats", "1", "--batch", "16", "--precision", "fp32"]
 # conftest's numpy-rendered env (20-step episodes), imported by the workers as a user's module
