@@ -303,6 +303,16 @@ PRESETS: dict[str, dict[str, Any]] = {
 # interaction step, which gained on the held-out tasks (docs/results.md section 5, "Two model
 # updates per interaction step"). updates_per_step=1 gives the quick runs archived before it.
 PRESET_WITH_REMEDIES: dict[str, dict[str, Any]] = {"paper": {}, "quick": {"updates_per_step": 2}}
+# A preset's remedies bundle on a task that is not judged by success (DMControl, whose
+# episodes never succeed, and gym: tasks, which may not report it): validation compares
+# success counts, so there the quick preset keeps the clock's bundle.
+PRESET_REMEDIES_BY_RETURN: dict[str, str] = {"quick": "anchored"}
+
+
+def judged_by_success(task: str) -> bool:
+    """Whether the task's episodes report success (Meta-World, Adroit), so that a run is
+    judged by it; DMControl tasks never succeed, and a gym: task may not report it."""
+    return task.startswith(("mw-", "adroit-"))
 
 
 @dataclass(frozen=True)
@@ -355,13 +365,16 @@ REMEDIES: dict[str, dict[str, Any]] = {
 def apply_preset(cfg: TrainConfig, overrides: set[str]) -> TrainConfig:
     """The preset's values, then the ``remedies`` bundle's and, with a bundle, the preset's
     PRESET_WITH_REMEDIES, except for keys the user set explicitly. A preset's ``remedies``
-    applies to algo=modem only (the baselines of a quick sweep stay the baselines);
-    ``remedies`` set by hand is checked like any setting."""
+    applies to algo=modem only (the baselines of a quick sweep stay the baselines), and on a
+    task not judged by success it is PRESET_REMEDIES_BY_RETURN's; ``remedies`` set by hand is
+    checked like any setting."""
     if cfg.preset not in PRESETS:
         raise ModemUserError(f"preset={cfg.preset!r} is not allowed; use {', '.join(PRESETS)}")
     values = {k: v for k, v in PRESETS[cfg.preset].items() if k not in overrides}
     if "remedies" in values and cfg.algo != "modem":
         del values["remedies"]
+    if "remedies" in values and not judged_by_success(values.get("task", cfg.task)):
+        values["remedies"] = PRESET_REMEDIES_BY_RETURN.get(cfg.preset, values["remedies"])
     cfg = replace(cfg, **values)
     if cfg.remedies not in REMEDIES:
         raise ModemUserError(f"remedies={cfg.remedies!r} is not allowed; use {', '.join(REMEDIES)}")
@@ -633,6 +646,12 @@ def check_anchor(cfg: TrainConfig) -> None:
             "or leave handover_validation_alpha out"
         )
     if cfg.handover_validation > 0:
+        if not judged_by_success(cfg.task) and not cfg.task.startswith("gym:"):
+            raise ModemUserError(
+                f"handover_validation={cfg.handover_validation} compares the planner's and the "
+                f"BC policy's success counts, and task={cfg.task} (DMControl) has no success: "
+                "use remedies=anchored (or leave handover_validation out)"
+            )
         rival = [k for k in ("handover_gate", "handover_evidence") if getattr(cfg, k)]
         if rival:
             raise ModemUserError(
