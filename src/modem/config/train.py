@@ -285,7 +285,7 @@ class TrainConfig:
 # remedies lifts to 0.52 in 6000 steps (3 seeds; 0.75 with remedies=anchored) while the
 # paper's MoDem falls to 0 (docs/training.md). It uses remedies=validated-best (for
 # algo=modem; remedies=anchored before 2026-12-21), which stays within 0.08 of the BC
-# policy's level at this budget on the 7 tasks measured with 3 seeds (docs/results.md
+# policy's level at this budget on the 9 tasks measured with 3 seeds (docs/results.md
 # section 5), with two model updates per interaction step; remedies=none
 # gives the paper's algorithm (one update per step). Every other value stays the paper's.
 PRESETS: dict[str, dict[str, Any]] = {
