@@ -218,8 +218,9 @@ def evaluate_checkpoint(
                 agent.gate = ValidationHandover(forced="planner")
             kept = state.get("deployed_weights")
             if controller == "run" and kept is not None:  # handover_validation_keep=best:
-                agent.model.load_state_dict(kept["model"])  # the run evaluated the kept
-                agent.target.load_state_dict(kept["target"])  # planner, not the current one
+                from modem.trainer import load_acting_weights
+
+                load_acting_weights(agent, kept)  # the run evaluated the kept planner
             agent.act_frozen_bc = controller == "bc"  # the frozen BC policy's own actions
             plan = plan and not d.phases.bc_only  # BC runs have only their policy
         step = int(state["progress"]["step"])

@@ -42,14 +42,15 @@ SEED_POLICY_STD = 0.05  # phase 2: std of the BC policy's exploration noise (REF
 EVAL_STREAM = 7  # the evaluation streams' key in their seed sequence (seed, step, EVAL_STREAM)
 
 
-def _weights(agent: Any) -> dict[str, dict[str, torch.Tensor]]:
+def acting_weights(agent: Any) -> dict[str, dict[str, torch.Tensor]]:
     """The agent's acting weights (model and target), cloned: a snapshot that later updates do
-    not change, which ``_load_weights`` puts back."""
+    not change, which ``load_acting_weights`` puts back."""
     return {name: {k: v.detach().clone() for k, v in getattr(agent, name).state_dict().items()}
             for name in ("model", "target")}  # fmt: skip
 
 
-def _load_weights(agent: Any, weights: dict[str, dict[str, torch.Tensor]]) -> None:
+def load_acting_weights(agent: Any, weights: dict[str, dict[str, torch.Tensor]]) -> None:
+    """Put ``acting_weights``' snapshot (e.g. a checkpoint's ``deployed_weights``) back."""
     agent.model.load_state_dict(weights["model"])
     agent.target.load_state_dict(weights["target"])
 
@@ -153,12 +154,12 @@ class Trainer(Runner):
         if gate.keep != "best" or self.deployed_weights is None or not gate.deploys_planner():
             yield
             return
-        current = _weights(self.agent)
-        _load_weights(self.agent, self.deployed_weights)
+        current = acting_weights(self.agent)
+        load_acting_weights(self.agent, self.deployed_weights)
         try:
             yield
         finally:
-            _load_weights(self.agent, current)
+            load_acting_weights(self.agent, current)
 
     @contextmanager
     def evaluation_streams(self, step: int) -> Iterator[None]:
@@ -202,7 +203,7 @@ class Trainer(Runner):
                 gate.planner = result
         (bc, bc_ret), (pl, pl_ret) = gate.bc, gate.planner
         if gate.consider(step):  # keep=best: this planner is the one to deploy from now on
-            self.deployed_weights = _weights(self.agent)
+            self.deployed_weights = acting_weights(self.agent)
         if not gate.deploys_planner():
             chosen = "BC policy"
         elif gate.keep == "best":
