@@ -156,17 +156,11 @@ def parse_task(task: str) -> ParsedTask:
     raise _unknown(name)
 
 
-def scored_by_success(task: str) -> bool:
-    """Whether ``task``'s episodes report success (Meta-World, Adroit), from its name alone;
-    DMControl tasks never succeed, and a gym: task may not report it."""
-    return task.strip().lower().startswith(SPARSE_PREFIXES)
-
-
 def suite_reward_type(task: str) -> str:
     """The reward ``task`` gets when ``reward`` is not set, from its name alone (no suite is
     imported): ``"sparse"`` (success - 1 per step) for Meta-World and Adroit, ``"dense"`` for
     DMControl and gym: tasks."""
-    return "sparse" if scored_by_success(task) else "dense"
+    return "sparse" if task.strip().lower().startswith(SPARSE_PREFIXES) else "dense"
 
 
 def default_episode_length(parsed: ParsedTask) -> int | None:
