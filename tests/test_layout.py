@@ -14,6 +14,7 @@ SRC = Path(__file__).resolve().parents[1] / "src" / "modem"
 # each module's layer: a module may import its own layer and the layers below it
 LAYERS = {
     "modem.errors": 0,
+    "modem.suites": 0,
     "modem.config": 1,
     "modem.envs": 2,
     "modem.demos": 3,

@@ -20,6 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from modem.errors import ModemUserError
+from modem.suites import scored_by_success, suite_of
 
 # config keys that never tell methods apart (every other key that varies between runs of one
 # algo on one task becomes part of the method's name)
@@ -43,16 +44,6 @@ class Run:
     values: np.ndarray  # metric at those steps
     bc_value: float | None  # the BC policy after phase 1, when evaluated
     constant: bool = False  # the "bc-policy" pseudo-run: one value, valid at every step
-
-
-def suite_of(task: str) -> str:
-    if task.startswith("mw-"):
-        return "metaworld"
-    if task.startswith("adroit-"):
-        return "adroit"
-    if task.startswith("gym:"):
-        return "gym"
-    return "dmcontrol"
 
 
 def read_run(path: Path) -> Run | None:
@@ -82,7 +73,7 @@ def read_run(path: Path) -> Run | None:
         length = _episode_length(task)
         if length is not None:
             config["bc_updates"] = 2 * int(config["demos"]) * length
-    metric = "success" if suite_of(task) in ("metaworld", "adroit") else "return"
+    metric = "success" if scored_by_success(task) else "return"
     bc = [float(r[metric]) for r in rows if r["phase"] == "bc"]
     curve = sorted(  # by step; at equal steps the later row (e.g. "final") wins in value_at
         ((int(float(r["step"])), float(r[metric])) for r in rows if r["phase"] != "bc"),

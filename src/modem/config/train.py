@@ -7,6 +7,7 @@ from dataclasses import asdict, dataclass, field, fields, replace
 from typing import Any
 
 from modem.errors import ModemUserError
+from modem.suites import scored_by_success
 
 ALGOS = ("modem", "tdmpc", "tdmpc-demos", "bc", "bc-frozen", "dapg", "ferm")
 TDMPC_ALGOS = ("modem", "tdmpc", "tdmpc-demos")  # the algos that train the TD-MPC agent
@@ -309,12 +310,6 @@ PRESET_WITH_REMEDIES: dict[str, dict[str, Any]] = {"paper": {}, "quick": {"updat
 PRESET_REMEDIES_BY_RETURN: dict[str, str] = {"quick": "anchored"}
 
 
-def judged_by_success(task: str) -> bool:
-    """Whether the task's episodes report success (Meta-World, Adroit), so that a run is
-    judged by it; DMControl tasks never succeed, and a gym: task may not report it."""
-    return task.startswith(("mw-", "adroit-"))
-
-
 @dataclass(frozen=True)
 class Phases:
     bc_pretrain: bool  # phase 1 runs (a BC policy is trained: for the init, seeding, or both)
@@ -373,7 +368,7 @@ def apply_preset(cfg: TrainConfig, overrides: set[str]) -> TrainConfig:
     values = {k: v for k, v in PRESETS[cfg.preset].items() if k not in overrides}
     if "remedies" in values and cfg.algo != "modem":
         del values["remedies"]
-    if "remedies" in values and not judged_by_success(values.get("task", cfg.task)):
+    if "remedies" in values and not scored_by_success(values.get("task", cfg.task)):
         values["remedies"] = PRESET_REMEDIES_BY_RETURN.get(cfg.preset, values["remedies"])
     cfg = replace(cfg, **values)
     if cfg.remedies not in REMEDIES:
@@ -646,7 +641,7 @@ def check_anchor(cfg: TrainConfig) -> None:
             "or leave handover_validation_alpha out"
         )
     if cfg.handover_validation > 0:
-        if not judged_by_success(cfg.task) and not cfg.task.startswith("gym:"):
+        if not scored_by_success(cfg.task) and not cfg.task.startswith("gym:"):
             raise ModemUserError(
                 f"handover_validation={cfg.handover_validation} compares the planner's and the "
                 f"BC policy's success counts, and task={cfg.task} (DMControl) has no success: "

@@ -21,6 +21,7 @@ from modem.demos.recording import RecordedEpisode, proprio_from_state, replay_re
 from modem.demos.safety import check_memory, check_zip_sizes, checked_dataset
 from modem.envs import parse_task
 from modem.errors import ModemUserError
+from modem.suites import SCORED_BY_SUCCESS
 
 # re-exported: proprio_from_state lived here before modem.demos.recording (issue 12)
 __all__ = ["proprio_from_state", "read_minari", "read_reference_folder"]
@@ -95,7 +96,7 @@ def _reference_episode(path: Path, frames_dir: Path, suite: str) -> _ReferenceEp
     from PIL import Image
 
     data = _load_pt(path)
-    needed = REFERENCE_KEYS + (() if suite in ("metaworld", "adroit") else ("rewards",))
+    needed = REFERENCE_KEYS + (() if suite in SCORED_BY_SUCCESS else ("rewards",))
     missing = [k for k in needed if k not in data]
     if missing:
         raise ModemUserError(f"{path}: missing keys {', '.join(missing)}")

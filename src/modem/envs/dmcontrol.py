@@ -22,7 +22,7 @@ def _suite():
 
 
 def _task_name(domain: str, task: str) -> str:
-    return f"{DOMAIN_ALIASES.get(domain, domain)}-{task}".replace("_", "-")
+    return f"{DOMAIN_ALIASES.get(domain, domain)}-{task}".replace("_", "-").lower()
 
 
 def task_table() -> dict[str, tuple[str, str]]:

@@ -6,14 +6,13 @@ import difflib
 from dataclasses import dataclass
 
 from modem.errors import ModemUserError, SuiteNotInstalledError
+from modem.suites import scored_by_success
 
 SUITES: tuple[str, ...] = ("metaworld", "adroit", "dmcontrol", "gym")
 
 # Episode length in interaction steps (REFERENCE.md, Units).
 EPISODE_LENGTH = {"metaworld": 100, "dmcontrol": 500}
 ADROIT_EPISODE_LENGTH = {"door": 100, "hammer": 125, "pen": 50}
-# the suites whose tasks are scored by success, with sparse rewards by default
-SPARSE_PREFIXES = ("mw-", "adroit-")
 
 # The tasks the paper reports. REFERENCE.md names no Meta-World list; these are the 15 tasks of
 # the paper's medium / hard / very hard groups (difficulty split of Seo et al. 2022), see
@@ -160,7 +159,7 @@ def suite_reward_type(task: str) -> str:
     """The reward ``task`` gets when ``reward`` is not set, from its name alone (no suite is
     imported): ``"sparse"`` (success - 1 per step) for Meta-World and Adroit, ``"dense"`` for
     DMControl and gym: tasks."""
-    return "sparse" if task.strip().lower().startswith(SPARSE_PREFIXES) else "dense"
+    return "sparse" if scored_by_success(task) else "dense"
 
 
 def default_episode_length(parsed: ParsedTask) -> int | None:
