@@ -11,15 +11,16 @@ SCORED_BY_SUCCESS: tuple[str, ...] = ("metaworld", "adroit")
 
 def suite_of(task: str) -> str:
     """``"metaworld"`` (``mw-``), ``"adroit"`` (``adroit-``), ``"gym"`` (``gym:``), else
-    ``"dmcontrol"``; case and surrounding spaces do not matter. It does not check that the
-    task exists (``envs.registry.parse_task`` does)."""
-    name = task.strip().lower()
+    ``"dmcontrol"``; surrounding spaces do not matter, nor does case outside a ``gym:`` id
+    (as ``envs.registry.parse_task`` reads names; it also checks that the task exists)."""
+    raw = task.strip()
+    if raw.startswith("gym:"):
+        return "gym"
+    name = raw.lower()
     if name.startswith("mw-"):
         return "metaworld"
     if name.startswith("adroit-"):
         return "adroit"
-    if name.startswith("gym:"):
-        return "gym"
     return "dmcontrol"
 
 

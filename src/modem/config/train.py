@@ -7,7 +7,7 @@ from dataclasses import asdict, dataclass, field, fields, replace
 from typing import Any
 
 from modem.errors import ModemUserError
-from modem.suites import scored_by_success
+from modem.suites import scored_by_success, suite_of
 
 ALGOS = ("modem", "tdmpc", "tdmpc-demos", "bc", "bc-frozen", "dapg", "ferm")
 TDMPC_ALGOS = ("modem", "tdmpc", "tdmpc-demos")  # the algos that train the TD-MPC agent
@@ -641,7 +641,7 @@ def check_anchor(cfg: TrainConfig) -> None:
             "or leave handover_validation_alpha out"
         )
     if cfg.handover_validation > 0:
-        if not scored_by_success(cfg.task) and not cfg.task.startswith("gym:"):
+        if suite_of(cfg.task) == "dmcontrol":
             raise ModemUserError(
                 f"handover_validation={cfg.handover_validation} compares the planner's and the "
                 f"BC policy's success counts, and task={cfg.task} (DMControl) has no success: "
