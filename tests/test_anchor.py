@@ -297,6 +297,7 @@ def test_update_with_frozen_encoder_and_policy_trains_only_the_rest():
         ({"handover_validation_bc": 100}, "sizes the BC side of handover_validation: set"),
         ({"handover_validation_bc": -1}, "handover_validation_bc=-1 is not allowed"),
         ({"handover_validation_keep": "best"}, "picks the planner that handover_validation"),
+        ({"handover_validation_retest": True}, "validates the kept planner again: it needs"),
         (
             {
                 "handover_validation": 5,
@@ -904,6 +905,52 @@ def test_keep_best_deploys_the_best_validated_planner_so_far():
         ValidationHandover(keep="first")
 
 
+def test_retest_pools_the_kept_planners_validations_on_fresh_layouts():
+    """keep=best with retest: each round validates on layouts of its own; the kept snapshot's
+    record pools its validations, a newer planner replaces it where it does at least as well
+    on this round's layouts, and the snapshot is deployed only while its pooled record passes
+    the test against the BC policy."""
+    from modem.agent.handover import ValidationHandover
+
+    rule = ValidationHandover(episodes=20, keep="best", retest=True, bc=(0.40, -90.0))
+    seen = []
+
+    def round_(step: int, planner: float, kept: float | None) -> None:
+        seen.append(rule.layouts_first())  # the trainer validates on these layouts
+        rule.planner = (planner, -80.0)
+        rule.kept_now = None if kept is None else (kept, -85.0)
+        kept_new = rule.consider(step)
+        assert rule.best is not None
+        seen.append((kept_new, rule.best_step, round(rule.best[0], 3), rule.best_episodes,
+                     rule.planner_probability(0.0, eval_mode=True)))  # fmt: skip
+
+    round_(1000, 0.85, None)  # ahead of BC (17 / 20 against 8 / 20): kept and deployed
+    round_(2000, 0.50, 0.45)  # not ahead; the kept one pools 0.85 and 0.45: 0.65 over 40
+    round_(3000, 0.70, 0.35)  # ahead (p 0.055) and above the kept one's 0.35 this round
+    round_(4000, 0.45, 0.30)  # pooled 0.50 over 40 against BC's 0.40: p 0.32, BC again
+    round_(5000, 0.70, 0.75)  # pooled 35 / 60 (p 0.12) is deployed again; 0.70 < 0.75 stays
+    assert seen == [
+        0, (True, 1000, 0.85, 20, 1.0),
+        20, (False, 1000, 0.65, 40, 1.0),
+        40, (True, 3000, 0.70, 20, 1.0),
+        60, (False, 3000, 0.50, 40, 0.0),
+        80, (False, 3000, 0.583, 60, 1.0),
+    ]  # fmt: skip
+    columns = rule.eval_columns()
+    assert columns["deployed_episodes"] == 60.0 and columns["retest_kept"] == 0.75
+    copy = ValidationHandover(episodes=20, keep="best", retest=True)
+    copy.load_state_dict(rule.state_dict())
+    assert (copy.best, copy.best_episodes, copy.rounds) == (rule.best, 60, 5)
+    assert copy.layouts_first() == 100
+    plain = ValidationHandover(episodes=20, keep="best")  # without retest: the same layouts
+    plain.load_state_dict({"bc": (0.4, -90.0), "planner": (0.85, -80.0), "best": (0.85, -80.0),
+                           "best_step": 1000})  # fmt: skip
+    assert plain.best_episodes == 20 and plain.layouts_first() == 0
+    assert "retest_kept" not in plain.eval_columns()
+    with pytest.raises(ValueError, match="needs keep='best'"):
+        ValidationHandover(retest=True)
+
+
 def test_keep_best_evaluates_with_the_kept_weights_and_trains_with_its_own(tmp_path, demo_cache):
     import torch
 
@@ -927,6 +974,46 @@ def test_keep_best_evaluates_with_the_kept_weights_and_trains_with_its_own(tmp_p
     assert all(torch.equal(v, own[k]) for k, v in model.state_dict().items())  # back
     saved = trainer.state_dict()
     assert saved["deployed_weights"] is trainer.deployed_weights
+
+
+def test_retest_validates_the_kept_weights_beside_the_planners_on_this_rounds_layouts(
+    tmp_path, demo_cache, monkeypatch
+):
+    import torch
+
+    import modem.trainer
+    from modem.trainer import Trainer
+
+    cfg = TrainConfig(**TINY, handover_validation=2, handover_validation_keep="best",
+                      handover_validation_retest=True, mix_steps=200,
+                      bc_centre_std=0.0)  # fmt: skip
+    trainer = Trainer(cfg, tmp_path / "r")
+    gate, model = trainer.agent.gate, trainer.agent.model
+    assert gate.retest and gate.keep == "best"
+    own = {k: v.clone() for k, v in model.state_dict().items()}
+    kept = {k: v + 1.0 if v.is_floating_point() else v for k, v in own.items()}
+    target = {k: v.clone() for k, v in trainer.agent.target.state_dict().items()}
+    calls = []
+
+    def fake_eval(agent, envs, cfg, step, episodes, *, layouts, first, **_):
+        weights = "kept" if torch.equal(next(iter(model.state_dict().values())),
+                                        next(iter(kept.values()))) else "own"  # fmt: skip
+        calls.append((gate.forced, weights, layouts, first, episodes))
+        wins = {"bc": 0.0, "own": 1.0, "kept": 0.5}["bc" if gate.forced == "bc" else weights]
+        return [wins] * episodes, [-50.0] * episodes, []
+
+    monkeypatch.setattr(modem.trainer, "eval_episodes", fake_eval)
+    trainer.validate(100, gate)  # round 0: BC and the planner; nothing kept yet
+    assert calls == [("bc", "own", "validation", 0, 2), ("planner", "own", "validation", 0, 2)]
+    assert gate.best == (1.0, -50.0) and trainer.deployed_weights is not None
+    trainer.deployed_weights = {"model": kept, "target": target}  # a snapshot unlike training's
+    calls.clear()
+    trainer.validate(200, gate)  # round 1: the planner, then the kept one, on layouts 2-3
+    assert calls == [("planner", "own", "validation", 2, 2),
+                     ("planner", "kept", "validation", 2, 2)]  # fmt: skip
+    assert gate.kept_now == (0.5, -50.0)
+    assert gate.best_step == 200 and gate.best_episodes == 2  # the planner did better: replaced
+    assert all(torch.equal(v, own[k]) for k, v in model.state_dict().items())  # back
 
 
 def test_a_validated_run_saved_before_the_test_reads_as_the_plain_comparison():
@@ -1056,6 +1143,10 @@ def test_evaluating_never_changes_training(tmp_path, demo_cache):
     kept = training("kept", remedies="validated", handover_validation=2,
                     handover_validation_keep="best")  # fmt: skip
     assert kept == anchored
+    retested = training("retested", remedies="validated", handover_validation=2,
+                        handover_validation_keep="best",
+                        handover_validation_retest=True)  # fmt: skip
+    assert retested == anchored
     assert training("evaluates-often", eval_every=TINY["eval_every"] // 2) == anchored
     from modem.runlog import load_checkpoint
 

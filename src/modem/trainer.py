@@ -151,7 +151,15 @@ class Trainer(Runner):
     def deployed_planner(self, gate: ValidationHandover) -> Iterator[None]:
         """``handover_validation_keep=best``: the agent acts with the kept snapshot's weights
         (model and target) inside, and with training's own again afterwards."""
-        if gate.keep != "best" or self.deployed_weights is None or not gate.deploys_planner():
+        use = gate.keep == "best" and gate.deploys_planner()
+        with self.kept_weights(use):
+            yield
+
+    @contextmanager
+    def kept_weights(self, use: bool) -> Iterator[None]:
+        """``handover_validation_retest``: the agent acts with the kept snapshot's weights
+        inside (``use``), and with training's own again afterwards."""
+        if not use or self.deployed_weights is None:
             yield
             return
         current = acting_weights(self.agent)
@@ -184,23 +192,34 @@ class Trainer(Runner):
 
     def validate(self, step: int, gate: ValidationHandover) -> None:
         """``handover_validation``: the frozen BC policy (once: it does not change) and the
-        learned planner, each noise-free on the same validation layouts; the better one is
-        the controller the next evaluations act with (ValidationHandover)."""
-        for controller in ("bc", "planner") if gate.bc is None else ("planner",):
-            gate.forced = controller
+        learned planner, each noise-free on validation layouts (the same ones, or with
+        ``handover_validation_retest`` this round's own, where the kept snapshot is validated
+        again beside the planner); the better one is the controller the next evaluations act
+        with (ValidationHandover)."""
+        controllers = ["bc", "planner"] if gate.bc is None else ["planner"]
+        gate.kept_now = None
+        if gate.retest and self.deployed_weights is not None:
+            controllers.append("kept")
+        for controller in controllers:
+            gate.forced = "bc" if controller == "bc" else "planner"
+            bc_side = controller == "bc"
             try:
-                episodes = gate.n_bc if controller == "bc" else gate.episodes
-                successes, returns, _ = eval_episodes(
-                    self.agent, self.evaluation_envs, self.cfg, step, episodes, plan=True,
-                    log=self.print, width=eval_width(self.cfg), layouts="validation",
-                )  # fmt: skip
+                with self.kept_weights(controller == "kept"):
+                    successes, returns, _ = eval_episodes(
+                        self.agent, self.evaluation_envs, self.cfg, step,
+                        gate.n_bc if bc_side else gate.episodes, plan=True, log=self.print,
+                        width=eval_width(self.cfg), layouts="validation",
+                        first=0 if bc_side else gate.layouts_first(),
+                    )  # fmt: skip
             finally:
                 gate.forced = None
             result = (float(np.mean(successes)), float(np.mean(returns)))
             if controller == "bc":
                 gate.bc = result
-            else:
+            elif controller == "planner":
                 gate.planner = result
+            else:
+                gate.kept_now = result
         (bc, bc_ret), (pl, pl_ret) = gate.bc, gate.planner
         if gate.consider(step):  # keep=best: this planner is the one to deploy from now on
             self.deployed_weights = acting_weights(self.agent)
@@ -208,9 +227,12 @@ class Trainer(Runner):
             chosen = "BC policy"
         elif gate.keep == "best":
             assert gate.best is not None
-            chosen = f"planner of step {gate.best_step} (validated {gate.best[0]:.2f})"
+            pooled = f" over {gate.best_episodes} episodes" if gate.retest else ""
+            chosen = f"planner of step {gate.best_step} (validated {gate.best[0]:.2f}{pooled})"
         else:
             chosen = "planner"
+        if gate.kept_now is not None:
+            chosen += f"; the kept planner validated {gate.kept_now[0]:.2f} on this round's layouts"
         sides = gate.episodes if gate.n_bc == gate.episodes else f"{gate.episodes} / {gate.n_bc}"
         self.print(
             f"validation at step {step}: planner {pl:.2f} (return {pl_ret:.1f}), BC policy "

@@ -113,6 +113,7 @@ class AnchorConfig:
     handover_validation_alpha: float = ValidationHandover.alpha  # ours: its test's level (same)
     handover_validation_bc: int = 0  # ours: the BC side's episodes (0 = the same N; same)
     handover_validation_keep: str = "last"  # ours: last | best, the planner deployed (same)
+    handover_validation_retest: bool = False  # ours: keep=best's snapshot validated again (same)
 
     @property
     def needs_bc_model(self) -> bool:
@@ -215,6 +216,7 @@ class TDMPCAgent:
                 alpha=config.anchor.handover_validation_alpha,
                 bc_episodes=config.anchor.handover_validation_bc or None,
                 keep=config.anchor.handover_validation_keep,
+                retest=config.anchor.handover_validation_retest,
             )
             if config.anchor.handover_validation > 0
             else HandoverGate()

@@ -122,6 +122,7 @@ def build_agent(
             handover_validation_alpha=cfg.handover_validation_alpha,
             handover_validation_bc=cfg.handover_validation_bc,
             handover_validation_keep=cfg.handover_validation_keep,
+            handover_validation_retest=cfg.handover_validation_retest,
         ),
     )
     agent = TDMPCAgent(

@@ -198,7 +198,19 @@ class ValidationHandover:
     planner replaces it when the test puts it ahead and its validation is at least as high
     (``consider``). The planner's validation swings from one evaluation to the next by more
     than its noise (door-unlock seed 1: 0.50, 0.85, 0.25, 0.80, 0.30, 0.75 at 1-6K), and
-    ``keep="last"`` deploys whichever the last one was."""
+    ``keep="last"`` deploys whichever the last one was.
+
+    The kept snapshot's validation is the highest of several noisy ones, so it overstates the
+    snapshot (the winner's curse: at 20K steps the kept planner's validation was 0.12 above
+    its evaluation on average, docs/results.md section 5). ``retest`` (with ``keep="best"``)
+    measures it again at every evaluation: each evaluation's validation runs on layouts of
+    its own (round r: validation episodes r N .. r N + N - 1; round 0 is the BC policy's),
+    the kept snapshot beside the current planner on them; the snapshot's record pools all its
+    validations (``best``, over ``best_episodes``), the current planner replaces it where
+    the test puts the planner ahead of the BC policy and it does at least as well as the
+    snapshot on this round's layouts, and evaluation deploys the snapshot only while its
+    pooled record passes the test against the BC policy. Costs N more planner episodes per
+    evaluation once a snapshot is kept."""
 
     episodes: int = 20
     alpha: float = 0.2
@@ -209,10 +221,16 @@ class ValidationHandover:
     keep: str = "last"  # last | best: the planner evaluation deploys
     best: tuple[float, float] | None = None  # keep=best: the deployed snapshot's validation
     best_step: int | None = None  # keep=best: the step its snapshot was taken at
+    retest: bool = False  # keep=best: validate the kept snapshot again at every evaluation
+    best_episodes: int = 0  # keep=best: the validation episodes ``best`` pools
+    kept_now: tuple[float, float] | None = None  # retest: the snapshot's validation this round
+    rounds: int = 0  # the planner's validations so far (retest: round r's own layouts)
 
     def __post_init__(self) -> None:
         if self.keep not in ("last", "best"):
             raise ValueError(f"keep={self.keep!r} must be last or best")
+        if self.retest and self.keep != "best":
+            raise ValueError("retest=True re-validates the kept snapshot: it needs keep='best'")
         if self.episodes < 1:
             raise ValueError(f"episodes={self.episodes} must be >= 1")
         if not 0.0 < self.alpha <= 1.0:
@@ -237,21 +255,51 @@ class ValidationHandover:
             return False  # a tie keeps the BC policy
         return self.p_value() <= self.alpha
 
+    def layouts_first(self) -> int:
+        """The first validation episode of this round's planner validation: 0, or with
+        ``retest`` round r's own, r N (the BC policy's are 0 ..)."""
+        return self.rounds * self.episodes if self.retest else 0
+
+    def kept_better(self) -> bool:
+        """retest: whether the kept snapshot's pooled validation passes the test against the
+        BC policy's (one-sided Fisher test on the two success counts, at ``alpha``)."""
+        if self.best is None or self.bc is None or self.best[0] <= self.bc[0]:
+            return False
+        p = planner_p_value(self.best[0], self.bc[0], self.best_episodes, self.n_bc)
+        return p <= self.alpha
+
     def consider(self, step: int) -> bool:
-        """keep=best, after the current planner's validation at ``step``: True (and it becomes
-        the deployed one) where the test puts it ahead of the BC policy and its validation is
-        at least the deployed snapshot's; the trainer then keeps its weights."""
-        if self.keep != "best" or not self.planner_better():
+        """After the current planner's validation at ``step`` (and, with ``retest``, the kept
+        snapshot's, ``kept_now``), once per round. keep=best: True (and it becomes the
+        deployed one) where the test puts it ahead of the BC policy and its validation is at
+        least the deployed snapshot's (retest: the snapshot's on this round's layouts, and a
+        snapshot whose pooled record no longer passes the test is replaced by any planner
+        that does); the trainer then keeps its weights. retest: the snapshot's validation this
+        round is first pooled into its record."""
+        self.rounds += 1
+        if self.keep != "best":
+            return False
+        if self.retest and self.best is not None and self.kept_now is not None:
+            n, m = self.best_episodes, self.episodes
+            (b, b_ret), (k, k_ret) = self.best, self.kept_now
+            self.best = ((b * n + k * m) / (n + m), (b_ret * n + k_ret * m) / (n + m))
+            self.best_episodes = n + m
+        if not self.planner_better():
             return False
         assert self.planner is not None
-        if self.best is not None and self.planner[0] < self.best[0]:
-            return False
-        self.best, self.best_step = self.planner, step
+        if self.best is not None:
+            rival = self.kept_now if self.retest and self.kept_now is not None else self.best
+            if self.planner[0] < rival[0] and (not self.retest or self.kept_better()):
+                return False
+        self.best, self.best_step, self.best_episodes = self.planner, step, self.episodes
         return True
 
     def deploys_planner(self) -> bool:
-        """Whether evaluation acts with a planner (keep=best: the snapshot, once there is one)."""
-        return self.best is not None if self.keep == "best" else self.planner_better()
+        """Whether evaluation acts with a planner (keep=best: the snapshot, once there is one;
+        with retest, while its pooled record passes the test)."""
+        if self.keep != "best":
+            return self.planner_better()
+        return self.kept_better() if self.retest else self.best is not None
 
     def planner_probability(self, scheduled: float, *, eval_mode: bool) -> float:
         """P(act with the learned planner): in evaluation the validation's choice (or the
@@ -279,11 +327,15 @@ class ValidationHandover:
             **({"deployed_step": nan if self.best_step is None else float(self.best_step),
                 "deployed_validation": nan if self.best is None else self.best[0]}
                if self.keep == "best" else {}),
+            **({"deployed_episodes": float(self.best_episodes) if self.best else nan,
+                "retest_kept": nan if self.kept_now is None else self.kept_now[0]}
+               if self.retest else {}),
         }  # fmt: skip
 
     def state_dict(self) -> dict[str, Any]:
         return {"bc": self.bc, "planner": self.planner, "best": self.best,
-                "best_step": self.best_step}  # fmt: skip
+                "best_step": self.best_step, "best_episodes": self.best_episodes,
+                "kept_now": self.kept_now, "rounds": self.rounds}  # fmt: skip
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         def pair(value) -> tuple[float, float] | None:
@@ -291,6 +343,10 @@ class ValidationHandover:
 
         self.bc, self.planner, self.forced = pair(state["bc"]), pair(state["planner"]), None
         self.best, self.best_step = pair(state.get("best")), state.get("best_step")
+        self.kept_now = pair(state.get("kept_now"))
+        # checkpoints from before retest: one validation behind the snapshot, rounds uncounted
+        self.best_episodes = int(state.get("best_episodes", self.episodes if self.best else 0))
+        self.rounds = int(state.get("rounds", 0))
 
 
 @dataclass

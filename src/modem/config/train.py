@@ -228,6 +228,14 @@ class TrainConfig:
     # one already found (the planner's validation swings from one evaluation to the next:
     # door-unlock 0.85, 0.25, 0.80, 0.30 at 2-5K, results.md section 5)
     handover_validation_keep: str = "last"
+    # keep=best (ours): the kept snapshot is validated again at every evaluation, each round on
+    # validation layouts of its own, beside the current planner; its record pools all its
+    # validations, the current planner replaces it where it does at least as well on this
+    # round's layouts, and evaluation deploys it only while the pooled record passes the test
+    # against the BC policy. Against the winner's curse: a snapshot's best validation overstates
+    # it (0.12 above its evaluation at 20K, results.md section 5). Costs N more episodes per
+    # evaluation once a snapshot is kept
+    handover_validation_retest: bool = False
     # MoDem-V2's ensemble: q_pairs pairs of Q heads (each bootstraps from its own target pair;
     # the policy maximises their mean of pair minima); the planner scores a sequence by
     # value_min_w * min + value_mean_w * mean + value_std_w * std over every head's return
@@ -631,6 +639,12 @@ def check_anchor(cfg: TrainConfig) -> None:
             f"handover_validation_keep={cfg.handover_validation_keep} picks the planner that "
             "handover_validation deploys: set handover_validation=N too (or remedies=validated), "
             "or leave handover_validation_keep out"
+        )
+    if cfg.handover_validation_retest and cfg.handover_validation_keep != "best":
+        raise ModemUserError(
+            "handover_validation_retest=true validates the kept planner again: it needs "
+            "handover_validation_keep=best (or remedies=validated-best); handover_validation_keep="
+            f"{cfg.handover_validation_keep}"
         )
     if cfg.handover_validation == 0 and (
         cfg.handover_validation_alpha != TrainConfig.handover_validation_alpha
