@@ -145,6 +145,30 @@ def test_handover_replay_keeps_the_bc_level_until_the_planner_is_the_better_one(
     assert "1K 0.00 0.10->0.50" in level.stdout and "2K 1.00 0.90->0.90" in level.stdout
 
 
+def test_validation_bias_averages_the_deployed_validation_minus_the_evaluation(tmp_path):
+    run = tmp_path / "sweep" / "seed=1,task=mw-reach"
+    run.mkdir(parents=True)
+    (run / "config.yaml").write_text("task: mw-reach\nhandover_validation: 20\n")
+    (run / "eval.csv").write_text(
+        "step,phase,success,validation_bc,validation_planner,deployed_planner,deployed_validation\n"
+        "0,bc,0.35,,,,\n"
+        "1000,interact,0.30,0.40,0.45,0.0,nan\n"  # BC deployed: not counted
+        "2000,interact,0.60,0.40,0.90,1.0,0.90\n"  # kept: +0.30, the current one +0.30
+        "3000,interact,0.70,0.40,0.50,1.0,0.90\n"  # still 2K's: +0.20; the current -0.20
+    )
+    script = str(BENCH / "validation_bias.py")
+    proc = subprocess.run([sys.executable, script, str(tmp_path / "sweep")],
+                          capture_output=True, text=True, timeout=120)  # fmt: skip
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert "| 1 | 2 | +0.250 | +0.050 |" in proc.stdout
+    proc = subprocess.run([sys.executable, script, str(run), "--after", "2000"],
+                          capture_output=True, text=True, timeout=120)  # fmt: skip
+    assert "| 1 | 1 | +0.200 | -0.200 |" in proc.stdout
+    empty = subprocess.run([sys.executable, script, str(tmp_path / "none")],
+                           capture_output=True, text=True, timeout=120)  # fmt: skip
+    assert empty.returncode == 2 and "no run directory" in empty.stderr
+
+
 def test_validation_replay_keeps_bc_where_the_test_does_not_put_the_planner_ahead(tmp_path):
     run = tmp_path / "sweep" / "seed=1,task=mw-reach"
     run.mkdir(parents=True)
