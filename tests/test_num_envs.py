@@ -147,6 +147,21 @@ def test_evaluation_in_workers_equals_evaluation_in_this_process(one_and_two):
     assert in_workers["return_ci_high"] > in_workers["return_ci_low"]  # 4 different episodes
 
 
+def test_a_dead_workers_reason_is_read_after_it_is_reaped():
+    """A killed worker whose pipe broke is joined before its exit code is read: unreaped, a
+    dead process's exit code reads as None (seen under load, where the next send to the
+    killed worker failed before anything had reaped it)."""
+    from modem.envs.workers import _ended
+
+    class Unreaped:
+        exitcode = None
+
+        def join(self, timeout=None):
+            self.exitcode = -signal.SIGKILL
+
+    assert _ended(Unreaped()) == "the worker ended (killed by signal SIGKILL)"
+
+
 def test_a_killed_worker_is_replaced_and_its_episode_dropped(tmp_path, monkeypatch):
     collect, step = Runner.run_episodes, EnvWorkers.step
     state = {"batch": 0, "t": 0}

@@ -174,6 +174,13 @@ def _stop(processes: list, connections: list) -> None:
             conn.close()
 
 
+def _ended(proc) -> str:
+    """Why worker process ``proc``, whose pipe closed, failed: it is joined first (a dead
+    process's exit code is known only once it is reaped; before, it reads as None)."""
+    proc.join(timeout=5)
+    return f"the worker ended ({_exit_reason(proc)})"
+
+
 def _exit_reason(proc) -> str:
     code = proc.exitcode
     if code is not None and code < 0:
@@ -315,11 +322,10 @@ class EnvWorkers:
                 if conn.poll(min(remaining, _POLL_S)):
                     return conn.recv()
             except (EOFError, OSError):
-                proc.join(timeout=5)
-                self.failed[w] = f"the worker ended ({_exit_reason(proc)})"
+                self.failed[w] = _ended(proc)
                 return None
             if not proc.is_alive():
-                self.failed[w] = f"the worker ended ({_exit_reason(proc)})"
+                self.failed[w] = _ended(proc)
                 return None
 
     @staticmethod
@@ -344,7 +350,7 @@ class EnvWorkers:
                 self._conns[w].send(batch)
                 sent.append(w)
             except (BrokenPipeError, OSError):
-                self.failed[w] = f"the worker ended ({_exit_reason(self._procs[w])})"
+                self.failed[w] = _ended(self._procs[w])
         deadline = time.monotonic() + self.step_timeout
         answers = {w: self._receive(w, deadline) for w in sent}
         results: dict[int, Any] = {}
