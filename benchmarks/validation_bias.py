@@ -16,11 +16,11 @@ noisy validations (the winner's curse).
 from __future__ import annotations
 
 import argparse
-import csv
 import math
 import sys
 from pathlib import Path
 
+from modem.runlog import CsvLog
 from run_logs import found_runs
 
 
@@ -34,10 +34,8 @@ def number(value: str | None) -> float:
 def biases(run: Path, after: int) -> list[tuple[float, float]]:
     """(deployed validation - success, current planner's validation - success) at each
     evaluation of ``run`` after step ``after`` that deployed a planner."""
-    with (run / "eval.csv").open() as f:
-        rows = list(csv.DictReader(f))
     out = []
-    for r in rows:
+    for r in CsvLog(run / "eval.csv").rows():
         if number(r.get("deployed_planner")) != 1.0 or int(float(r["step"])) <= after:
             continue
         success, current = number(r.get("success")), number(r.get("validation_planner"))

@@ -145,16 +145,23 @@ def test_handover_replay_keeps_the_bc_level_until_the_planner_is_the_better_one(
     assert "1K 0.00 0.10->0.50" in level.stdout and "2K 1.00 0.90->0.90" in level.stdout
 
 
-def test_validation_bias_averages_the_deployed_validation_minus_the_evaluation(tmp_path):
+def validated_run(tmp_path: Path, eval_csv: str) -> Path:
+    """A finished handover_validation=20 run of mw-reach in tmp_path/sweep with this eval.csv."""
     run = tmp_path / "sweep" / "seed=1,task=mw-reach"
     run.mkdir(parents=True)
     (run / "config.yaml").write_text("task: mw-reach\nhandover_validation: 20\n")
-    (run / "eval.csv").write_text(
+    (run / "eval.csv").write_text(eval_csv)
+    return run
+
+
+def test_validation_bias_averages_the_deployed_validation_minus_the_evaluation(tmp_path):
+    run = validated_run(
+        tmp_path,
         "step,phase,success,validation_bc,validation_planner,deployed_planner,deployed_validation\n"
         "0,bc,0.35,,,,\n"
         "1000,interact,0.30,0.40,0.45,0.0,nan\n"  # BC deployed: not counted
         "2000,interact,0.60,0.40,0.90,1.0,0.90\n"  # kept: +0.30, the current one +0.30
-        "3000,interact,0.70,0.40,0.50,1.0,0.90\n"  # still 2K's: +0.20; the current -0.20
+        "3000,interact,0.70,0.40,0.50,1.0,0.90\n",  # still 2K's: +0.20; the current -0.20
     )
     script = str(BENCH / "validation_bias.py")
     proc = subprocess.run([sys.executable, script, str(tmp_path / "sweep")],
@@ -170,15 +177,13 @@ def test_validation_bias_averages_the_deployed_validation_minus_the_evaluation(t
 
 
 def test_validation_replay_keeps_bc_where_the_test_does_not_put_the_planner_ahead(tmp_path):
-    run = tmp_path / "sweep" / "seed=1,task=mw-reach"
-    run.mkdir(parents=True)
-    (run / "config.yaml").write_text("task: mw-reach\nhandover_validation: 20\n")
-    (run / "eval.csv").write_text(
+    run = validated_run(
+        tmp_path,
         "step,phase,success,validation_bc,validation_planner,deployed_planner\n"
         "0,bc,0.35,,,\n"
         "1000,interact,0.20,0.40,0.45,1.0\n"  # one success more: p = 0.5, BC at 0.2
         "2000,interact,0.80,0.40,0.90,1.0\n"  # p = 0.001: the planner at any level
-        "3000,interact,0.35,0.40,0.30,0.0\n"  # the run kept BC: its level at every one
+        "3000,interact,0.35,0.40,0.30,0.0\n",  # the run kept BC: its level at every one
     )
     script = str(BENCH / "validation_replay.py")
     proc = subprocess.run([sys.executable, script, str(tmp_path / "sweep"), "--alpha", "1", "0.2"],

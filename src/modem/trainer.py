@@ -201,8 +201,8 @@ class Trainer(Runner):
         if gate.retest and self.deployed_weights is not None:
             controllers.append("kept")
         for controller in controllers:
-            gate.forced = "bc" if controller == "bc" else "planner"
             bc_side = controller == "bc"
+            gate.forced = "bc" if bc_side else "planner"
             try:
                 with self.kept_weights(controller == "kept"):
                     successes, returns, _ = eval_episodes(
@@ -214,7 +214,7 @@ class Trainer(Runner):
             finally:
                 gate.forced = None
             result = (float(np.mean(successes)), float(np.mean(returns)))
-            if controller == "bc":
+            if bc_side:
                 gate.bc = result
             elif controller == "planner":
                 gate.planner = result

@@ -250,10 +250,15 @@ class ValidationHandover:
             return float("nan")
         return planner_p_value(self.planner[0], self.bc[0], self.episodes, self.n_bc)
 
+    def _ahead_of_bc(self, record: tuple[float, float] | None, episodes: int) -> bool:
+        """Whether a planner's validation ``record`` over ``episodes`` passes the test against
+        the BC policy's (a tie keeps the BC policy)."""
+        if self.bc is None or record is None or record[0] <= self.bc[0]:
+            return False
+        return planner_p_value(record[0], self.bc[0], episodes, self.n_bc) <= self.alpha
+
     def planner_better(self) -> bool:
-        if self.bc is None or self.planner is None or self.planner[0] <= self.bc[0]:
-            return False  # a tie keeps the BC policy
-        return self.p_value() <= self.alpha
+        return self._ahead_of_bc(self.planner, self.episodes)
 
     def layouts_first(self) -> int:
         """The first validation episode of this round's planner validation: 0, or with
@@ -263,10 +268,7 @@ class ValidationHandover:
     def kept_better(self) -> bool:
         """retest: whether the kept snapshot's pooled validation passes the test against the
         BC policy's (one-sided Fisher test on the two success counts, at ``alpha``)."""
-        if self.best is None or self.bc is None or self.best[0] <= self.bc[0]:
-            return False
-        p = planner_p_value(self.best[0], self.bc[0], self.best_episodes, self.n_bc)
-        return p <= self.alpha
+        return self._ahead_of_bc(self.best, self.best_episodes)
 
     def consider(self, step: int) -> bool:
         """After the current planner's validation at ``step`` (and, with ``retest``, the kept
