@@ -1119,6 +1119,36 @@ def test_a_validated_run_validates_before_each_evaluation_and_acts_with_the_bett
         evaluate_checkpoint(run, episodes=1, controller="bc", plan=False)
 
 
+def test_a_validated_image_run_validates_on_pixels_and_eval_repeats_it(tmp_path, point_reach_demos):
+    """Validation episodes observe what evaluation's do: the quick preset's rule
+    (`remedies=validated-best`) on image input (PointReach, 32 px frames and state) validates
+    before every evaluation after phase 1, saves its gate, and `modem eval
+    layouts=validation controller=bc` repeats the BC side from the checkpoint."""
+    from modem.config.train import apply_preset
+    from modem.entry import evaluate_checkpoint, train
+    from modem.runlog import load_checkpoint
+    from tiny import rows
+
+    demos = point_reach_demos(tmp_path / "demos.hdf5", n=2, image_size=32)
+    keys = {"remedies", "handover_validation"}
+    pixels = {"task": "gym:ModemTestPointReach-v0", "obs": "rgb+state", "steps": 200}
+    cfg = TrainConfig(**{**TINY, **pixels}, remedies="validated-best", handover_validation=2,
+                      demo_dir=str(demos), demo_source="scripted", image_size=32,
+                      num_channels=4, run_dir=str(tmp_path / "r"))  # fmt: skip
+    cfg = apply_preset(cfg, keys)
+    assert cfg.handover_validation_keep == "best"
+    run = train(cfg, frozenset(keys), log=lambda _: None)
+    evals = rows(run / "eval.csv")
+    assert [r["phase"] for r in evals] == ["bc", "seed", "interact"]
+    later = evals[1:]
+    assert all(r["validation_planner"] != "" and r["validation_bc"] != "" for r in later)
+    assert all(float(r["deployed_planner"]) in (0.0, 1.0) for r in later)
+    gate = load_checkpoint(run / "checkpoint.pt")["handover_gate"]
+    quiet = {"log": lambda _: None, "layouts": "validation"}
+    bc = evaluate_checkpoint(run, episodes=2, controller="bc", **quiet)
+    assert (bc["success"], bc["return"]) == pytest.approx(tuple(gate["bc"]))
+
+
 def test_evaluating_never_changes_training(tmp_path, demo_cache):
     """Validation runs the planner on episodes of its own, and evaluation draws from streams
     of its own: a validated run trains exactly as the bundle without validation does (the
