@@ -1100,6 +1100,11 @@ def test_a_validated_run_validates_before_each_evaluation_and_acts_with_the_bett
             assert float(r["success"]) == bc_level
     assert len({r["validation_bc"] for r in later}) == 1  # the frozen BC policy: measured once
     assert sum("validation at step" in line for line in lines) == len(later)
+    summary = next(line for line in lines if line.startswith("eval success: BC policy"))
+    acted = "the planner" if float(later[-1]["deployed_planner"]) else "the BC policy"
+    assert (
+        f"last (step {later[-1]['step']}) {float(later[-1]['success']):.2f} with {acted}" in summary
+    )
     assert all("over 2 / 3 episodes" in line for line in lines if "validation at step" in line)
     gate = load_checkpoint(run / "checkpoint.pt")["handover_gate"]
     assert gate["bc"][0] == float(later[0]["validation_bc"])

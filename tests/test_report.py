@@ -16,6 +16,7 @@ from modem.report import (
     archive_runs,
     bootstrap_ci,
     end_table,
+    eval_summary,
     find_runs,
     head_start_table,
     iqm,
@@ -340,6 +341,40 @@ def test_archive_copies_finished_runs_results_only_and_keeps_the_layout(tmp_path
     assert again == [tmp_path / "runs" / "archive" / "runs" / "sw" / "seed=1"]
     (target / "complete.json").write_text("not json")  # a damaged record is not "finished"
     assert read_complete(target) is None
+
+
+def write_rows(path: Path, rows: list[dict]) -> None:
+    with path.open("w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=list(rows[0]))
+        writer.writeheader()
+        writer.writerows(rows)
+
+
+def test_eval_summary_names_bc_the_head_start_the_end_and_who_acted(tmp_path):
+    run = make_run(tmp_path, "plain", [(1000, 0.3), (2000, 0.1), (3000, 0.6)], bc=0.4)
+    assert eval_summary(run) == (
+        "eval success: BC policy 0.40; after phase 2 (step 1000) 0.30; "
+        "last (step 3000) 0.60; lowest 0.10 (step 2000)"
+    )
+    validated = make_run(tmp_path, "validated", [(1000, 0.3), (2000, 0.5)], bc=0.3)
+    with (validated / "eval.csv").open() as f:
+        rows = list(csv.DictReader(f))
+    for row, deployed, kept in zip(rows, ["", "0.0", "1.0"], ["", "nan", "2000"], strict=True):
+        row.update(deployed_planner=deployed, deployed_step=kept)
+    write_rows(validated / "eval.csv", rows)
+    assert eval_summary(validated).endswith("last (step 2000) 0.50 with the planner of step 2000; "
+                                            "lowest 0.30 (step 1000)")  # fmt: skip
+    rows[-1].update(deployed_planner="0.0", deployed_step="nan")
+    write_rows(validated / "eval.csv", rows)
+    assert "last (step 2000) 0.50 with the BC policy;" in eval_summary(validated)
+    dense = make_run(tmp_path, "dense", [(1000, 0.0), (2000, 0.0)], task="cartpole-swingup")
+    assert eval_summary(dense) == (
+        "eval return: after phase 2 (step 1000) -100.00; last (step 2000) -100.00; "
+        "lowest -100.00 (step 1000)"
+    )
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    assert eval_summary(empty) is None
 
 
 def test_train_refuses_to_overwrite_a_finished_run_without_its_checkpoint(tmp_path):

@@ -105,8 +105,11 @@ def resume_run(run_dir: Path, log=_write) -> Path:
 
 
 def _finish(run_dir: Path, log) -> Path:
-    from modem.report import plot_eval
+    from modem.report import eval_summary, plot_eval
 
+    summary = eval_summary(run_dir)
+    if summary:
+        log(summary)
     png = plot_eval(run_dir)
     log(f"done: {run_dir}" + (f"; eval curve {png}" if png else ""))
     return run_dir

@@ -569,6 +569,57 @@ def write_report(paths: list[str], out: Path, steps: list[int] | None = None) ->
     return text
 
 
+def _eval_metric(rows: list[dict[str, str]], reward_type: str) -> str:
+    """The column a run's evaluations are read by: success, or return on a dense task that
+    never succeeded."""
+    sparse = any(float(r["success"]) > 0 for r in rows) or reward_type == "sparse"
+    return "success" if sparse else "return"
+
+
+def eval_summary(run_dir: Path) -> str | None:
+    """One line on a run's evaluations, for the end of `modem train`: the BC policy's level
+    after phase 1, the first evaluation after it (right after phase 2), the last one and the
+    controller it acted with (where the run validates), and the lowest after phase 1."""
+    from modem.runlog import CsvLog, read_config, run_reward_type
+
+    rows = CsvLog(run_dir / "eval.csv").rows()
+    if not rows:
+        return None
+    key = _eval_metric(rows, run_reward_type(read_config(run_dir)))
+
+    def value(row: dict[str, str]) -> float:
+        return float(row[key])
+
+    def at(row: dict[str, str]) -> str:
+        return f"step {int(float(row['step']))}"
+
+    bc = [r for r in rows if r["phase"] == "bc"]
+    later = [r for r in rows if r["phase"] != "bc"]
+    parts = [f"BC policy {value(bc[-1]):.2f}"] if bc else []
+    if later:
+        first, last = later[0], later[-1]
+        lowest = min(later, key=value)
+        parts.append(f"after phase 2 ({at(first)}) {value(first):.2f}")
+        end = f"last ({at(last)}) {value(last):.2f}"
+        deployed = _number_or_none(last.get("deployed_planner"))
+        if deployed == 1.0:
+            kept = _number_or_none(last.get("deployed_step"))
+            end += " with the planner" + (f" of step {int(kept)}" if kept is not None else "")
+        elif deployed == 0.0:
+            end += " with the BC policy"
+        parts += [end, f"lowest {value(lowest):.2f} ({at(lowest)})"]
+    return f"eval {key}: " + "; ".join(parts)
+
+
+def _number_or_none(text: str | None) -> float | None:
+    """A CSV cell as a number; None where it is empty, missing or NaN."""
+    try:
+        x = float(text)  # type: ignore[arg-type]
+    except (TypeError, ValueError):
+        return None
+    return None if math.isnan(x) else x
+
+
 def plot_eval(run_dir: Path) -> Path | None:
     """eval.csv -> eval.png (success, or return for dense tasks, with the 95% CI)."""
     from modem.runlog import CsvLog, read_config, run_reward_type
@@ -582,8 +633,7 @@ def plot_eval(run_dir: Path) -> Path | None:
     import matplotlib.pyplot as plt
 
     cfg = read_config(run_dir)
-    sparse = any(float(r["success"]) > 0 for r in rows) or run_reward_type(cfg) == "sparse"
-    key = "success" if sparse else "return"
+    key = _eval_metric(rows, run_reward_type(cfg))
     bc_rows = [r for r in rows if r["phase"] == "bc"]
     rows = [r for r in rows if r["phase"] != "bc"]
     fig, ax = plt.subplots(figsize=(6, 4))
