@@ -142,7 +142,7 @@ def test_cli_config_errors_exit_2(capsys):
 def test_quick_preset_keeps_explicit_overrides():
     cfg = apply_preset(TrainConfig(preset="quick", steps=123), {"steps", "preset"})
     assert cfg.steps == 123 and cfg.obs == "state" and cfg.samples == 128
-    assert cfg.task == "mw-coffee-push" and cfg.remedies == "validated-best"  # the README job
+    assert cfg.task == "mw-door-unlock" and cfg.remedies == "validated-best"  # the README job
     assert cfg.handover_validation == 20 and cfg.handover_validation_keep == "best"
     assert cfg.updates_per_step == 2
 

@@ -289,18 +289,18 @@ class TrainConfig:
 
 
 # The reduced-compute preset: state input, smaller planner and networks, short seeding, so a
-# 2-core CPU finishes a run in minutes; its task (unless you name one) is Meta-World coffee-push,
-# where 5 scripted demos give a BC policy of about 37% success that MoDem with the preset's
-# remedies lifts to 0.52 in 6000 steps (3 seeds; 0.75 with remedies=anchored) while the
-# paper's MoDem falls to 0 (docs/training.md). It uses remedies=validated-best (for
-# algo=modem; remedies=anchored before 2026-12-21), which stays within 0.08 of the BC
-# policy's level at this budget on the 9 tasks measured with 3 seeds (docs/results.md
-# section 5), with two model updates per interaction step; remedies=none
+# 2-core CPU finishes a run in minutes; its task (unless you name one) is Meta-World door-unlock,
+# where 5 scripted demos give a BC policy of about 58% success that MoDem with the preset's
+# remedies lifts to 0.95 in 6000 steps (3 seeds) while the paper's MoDem falls to 0 right
+# after phase 2 (docs/training.md; coffee-push until 2026-12-22). It uses
+# remedies=validated-best (for algo=modem; remedies=anchored before 2026-12-21), which stays
+# within 0.08 of the BC policy's level at this budget on the 11 tasks measured with 3 seeds
+# (docs/results.md section 5), with two model updates per interaction step; remedies=none
 # gives the paper's algorithm (one update per step). Every other value stays the paper's.
 PRESETS: dict[str, dict[str, Any]] = {
     "paper": {},
     "quick": dict(
-        task="mw-coffee-push", obs="state", steps=6000, seed_steps=1000, pretrain_updates=500,
+        task="mw-door-unlock", obs="state", steps=6000, seed_steps=1000, pretrain_updates=500,
         samples=128, elites=16, iterations=2, batch_size=128, mlp_dim=256, enc_dim=128,
         eval_every=1000, eval_episodes=20, demo_fraction_steps=5000, horizon_warmup=2000,
         checkpoint_every=1000, remedies="validated-best",
