@@ -29,6 +29,14 @@ from modem.report import (
 )
 
 
+def write_rows(path: Path, rows: list[dict], fieldnames: list[str] | None = None) -> None:
+    """A CSV log at ``path``: ``fieldnames`` (default: the first row's keys), then ``rows``."""
+    with path.open("w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=fieldnames or list(rows[0]))
+        writer.writeheader()
+        writer.writerows(rows)
+
+
 def make_run(root: Path, name: str, curve: list[tuple[int, float]], *, bc: float | None = None,
              **config) -> Path:  # fmt: skip
     run = root / name
@@ -38,10 +46,7 @@ def make_run(root: Path, name: str, curve: list[tuple[int, float]], *, bc: float
     rows = [] if bc is None else [{"step": 0, "phase": "bc", "success": bc, "return": -50.0}]
     rows += [{"step": s, "phase": "interact", "success": v, "return": -100 + 100 * v}
              for s, v in curve]  # fmt: skip
-    with (run / "eval.csv").open("w", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=["step", "phase", "success", "return"])
-        writer.writeheader()
-        writer.writerows(rows)
+    write_rows(run / "eval.csv", rows, ["step", "phase", "success", "return"])
     return run
 
 
@@ -341,13 +346,6 @@ def test_archive_copies_finished_runs_results_only_and_keeps_the_layout(tmp_path
     assert again == [tmp_path / "runs" / "archive" / "runs" / "sw" / "seed=1"]
     (target / "complete.json").write_text("not json")  # a damaged record is not "finished"
     assert read_complete(target) is None
-
-
-def write_rows(path: Path, rows: list[dict]) -> None:
-    with path.open("w", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=list(rows[0]))
-        writer.writeheader()
-        writer.writerows(rows)
 
 
 def test_eval_summary_names_bc_the_head_start_the_end_and_who_acted(tmp_path):
