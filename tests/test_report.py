@@ -4,6 +4,7 @@ stratified bootstrap, on synthetic run directories."""
 from __future__ import annotations
 
 import csv
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -25,6 +26,7 @@ from modem.report import (
     suite_table,
     task_table,
     value_at,
+    with_bc_policy,
     write_report,
 )
 
@@ -112,6 +114,77 @@ def test_the_bc_policy_is_labelled_by_the_settings_that_change_it_only(tmp_path)
     assert labels == {"bc-policy", "modem mix_draw=random", "modem mix_draw=systematic"}
     rows = {r["method"]: r for r in task_table(runs, [1000]) if r["step"] == 0}
     assert rows["bc-policy"]["n"] == 2 and rows["bc-policy"]["mean"] == pytest.approx(0.3)
+
+
+EPYC = {"cpu": "AMD EPYC", "cores": 2, "threads": 1, "torch": "2.13.0+cpu", "device": "cpu"}
+XEON = {**EPYC, "cpu": "Intel Xeon"}
+
+
+def test_a_bc_policy_that_two_machines_evaluated_differently_is_one_per_machine(tmp_path):
+    """The same settings and seed on another CPU (torch, thread count) round differently and
+    may train another BC policy: the BC row is then one per machine, each labelled by it; the
+    same level on both machines, or runs that recorded no machine, stay one BC policy."""
+    from modem.runlog import record_machine
+
+    for name, bc, machine in (("e1", 0.55, EPYC), ("x1", 0.65, XEON), ("x2", 0.65, XEON)):
+        run = make_run(tmp_path / "runs", name, [(1000, 0.5)], bc=bc, mix_draw=name[0])
+        record_machine(run, machine)
+    lines: list[str] = []
+    runs = find_runs([tmp_path / "runs"])
+    policies = {lab: r for r, lab in zip(runs, method_labels(runs), strict=True)
+                if r.algo == "bc-policy"}  # fmt: skip
+    assert {lab: r.values[0] for lab, r in policies.items()} == {
+        "bc-policy machine=AMD EPYC, 2 cores, 1 thread, torch 2.13.0+cpu": 0.55,
+        "bc-policy machine=Intel Xeon, 2 cores, 1 thread, torch 2.13.0+cpu": 0.65,
+    }
+    plain = [r for r in runs if r.algo != "bc-policy"]
+    with_bc_policy(plain, log=lines.append)
+    assert lines == ["report: mw-drawer-close seed 1: the BC policy of the same settings "
+                     "evaluated differently on different machines (0.55 on AMD EPYC, 2 cores, "
+                     "1 thread, torch 2.13.0+cpu; 0.65 on Intel Xeon, 2 cores, 1 thread, torch "
+                     "2.13.0+cpu): one bc-policy per machine"]  # fmt: skip
+    # one level on both machines: one BC policy, unlabelled
+    same = [replace(r, bc_value=0.65) for r in plain]
+    lines.clear()
+    assert [r.config.get("machine") for r in with_bc_policy(same, log=lines.append)
+            if r.algo == "bc-policy"] == [None] and lines == []  # fmt: skip
+    # no machine recorded: one BC policy (the first run's level), the others named
+    for r in plain:
+        (r.path / "machine.json").unlink()
+    unrecorded = [r for r in find_runs([tmp_path / "runs"]) if r.algo == "bc-policy"]
+    assert [r.values[0] for r in unrecorded] == [0.55]
+    lines.clear()
+    with_bc_policy([r for r in find_runs([tmp_path / "runs"]) if r.algo != "bc-policy"],
+                   log=lines.append)  # fmt: skip
+    assert len(lines) == 1 and "evaluated their BC policy at 0.55" in lines[0]
+    assert "0.65" in lines[0] and "the bc-policy row takes the first" in lines[0]
+
+
+def test_a_run_records_each_machine_it_ran_on_once(tmp_path):
+    import torch
+
+    from modem.runlog import (
+        MACHINE_FILE,
+        RESULT_FILES,
+        machine_label,
+        machine_record,
+        read_machines,
+        record_machine,
+    )
+
+    here = machine_record(torch.device("cpu"))
+    assert here["threads"] == torch.get_num_threads() and here["torch"] == torch.__version__
+    assert here["device"] == "cpu" and here["cpu"] and here["cores"] >= 1
+    assert read_machines(tmp_path) == []  # a run made before runs recorded them
+    record_machine(tmp_path, EPYC)
+    record_machine(tmp_path, EPYC)  # resumed on the same machine: nothing added
+    record_machine(tmp_path, XEON)  # resumed on another: added after the first
+    assert read_machines(tmp_path) == [EPYC, XEON] and MACHINE_FILE in RESULT_FILES
+    assert machine_label({**EPYC, "threads": 2, "device": "NVIDIA H100"}) == (
+        "AMD EPYC, 2 cores, 2 threads, torch 2.13.0+cpu, NVIDIA H100"
+    )
+    (tmp_path / MACHINE_FILE).write_text("[not json")
+    assert read_machines(tmp_path) == []  # unreadable: treated as unrecorded
 
 
 def test_the_default_bc_updates_is_labelled_by_its_value(tmp_path):

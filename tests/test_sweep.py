@@ -6,6 +6,7 @@ the docs tell users to set."""
 
 from __future__ import annotations
 
+import json
 import os
 import re
 import shutil
@@ -83,11 +84,14 @@ def test_a_local_sweep_runs_in_parallel_and_continues(tmp_path):
         assert cfg.run_dir == str(root / name)
         assert (root / name / "eval.csv").is_file() and (root / name / "checkpoint.pt").is_file()
         assert (root / name / "complete.json").is_file()
+        machines = json.loads((root / name / "machine.json").read_text())["machines"]
+        assert [m["threads"] for m in machines] == [max(1, CORES // 2)]  # where it ran, once
     # modem's results archived (no checkpoint) and copied back as on a machine without the
     # sweep; tdmpc as a run finished by a version without complete.json
     archive = tmp_path / "archive"
     assert main(["report", str(root), f"out={tmp_path / 'report'}", f"archive={archive}"]) == 0
     assert not list(archive.rglob("checkpoint.pt"))
+    assert (archive / "s" / "algo=modem,task=mw-reach" / "machine.json").is_file()
     modem, tdmpc = root / "algo=modem,task=mw-reach", root / "algo=tdmpc,task=mw-reach"
     shutil.rmtree(modem)
     shutil.copytree(archive / "s" / modem.name, modem)

@@ -44,6 +44,7 @@ class Run:
     values: np.ndarray  # metric at those steps
     bc_value: float | None  # the BC policy after phase 1, when evaluated
     constant: bool = False  # the "bc-policy" pseudo-run: one value, valid at every step
+    machine: str | None = None  # where its phase 1 ran (machine.json), if recorded
 
 
 def read_run(path: Path) -> Run | None:
@@ -51,6 +52,7 @@ def read_run(path: Path) -> Run | None:
     from omegaconf import OmegaConf
 
     from modem.config.train import augment_images, flat_dict, from_dict
+    from modem.runlog import machine_label, read_machines
 
     saved = OmegaConf.to_container(OmegaConf.load(path / "config.yaml"), resolve=True)
     # settings added since the run was made take their defaults (older layouts are mapped),
@@ -81,8 +83,10 @@ def read_run(path: Path) -> Run | None:
     )
     steps = np.array([s for s, _ in curve], dtype=np.int64)
     values = np.array([v for _, v in curve], dtype=np.float64)
+    machines = read_machines(path)
     return Run(path, task, suite_of(task), str(config["algo"]), int(config["seed"]), config,
-               metric, steps, values, bc[-1] if bc else None)  # fmt: skip
+               metric, steps, values, bc[-1] if bc else None,
+               machine=machine_label(machines[0]) if machines else None)  # fmt: skip
 
 
 def _episode_length(task: str) -> int | None:
@@ -154,22 +158,55 @@ BC_KEYS = ("demos", "demo_source", "obs", "image_size", "frame_stack", "action_r
            "latent_dim", "num_channels", "lr", "precision", "augment", "encoder")  # fmt: skip
 
 
-def with_bc_policy(runs: list[Run]) -> list[Run]:
+def with_bc_policy(runs: list[Run], log=print) -> list[Run]:
     """Replace algo=bc runs by constant ``bc-policy`` runs, and add one for each MoDem run's
     phase-1 evaluation that no algo=bc run with the same task, seed and BC settings gives;
-    algo=bc-frozen runs become constant runs of their own."""
-    policies: dict[tuple, Run] = {}
+    algo=bc-frozen runs become constant runs of their own. Runs that share those but evaluated
+    their BC policy differently on different machines (another CPU, torch or thread count
+    rounds differently) give one ``bc-policy`` per machine, labelled ``machine=...``; where
+    the machine does not tell them apart, the first run's level is taken and the rest named."""
+    shared: dict[tuple, list[Run]] = {}
     for run in sorted(runs, key=lambda r: r.algo != "bc"):  # algo=bc runs first
-        if run.bc_value is None or run.algo not in ("bc", "modem"):
+        if run.bc_value is not None and run.algo in ("bc", "modem"):
+            key = (run.task, run.seed, *(str(run.config.get(k)) for k in BC_KEYS))
+            shared.setdefault(key, []).append(run)
+    policies = []
+    for members in shared.values():
+        first = members[0]
+        levels = {r.bc_value for r in members}
+        machines = {r.machine for r in members}
+        if len(levels) > 1 and len(machines) > 1:
+            per_machine: dict[str | None, Run] = {}
+            for run in members:
+                per_machine.setdefault(run.machine, run)
+            log(f"report: {first.task} seed {first.seed}: the BC policy of the same settings "
+                "evaluated differently on different machines ("
+                + "; ".join(f"{r.bc_value:g} on {m or 'an unrecorded machine'}"
+                            for m, r in per_machine.items())
+                + "): one bc-policy per machine")  # fmt: skip
+            policies += [_bc_policy(r, machine=r.machine or "unrecorded")
+                         for r in per_machine.values()]  # fmt: skip
             continue
-        key = (run.task, run.seed, *(str(run.config.get(k)) for k in BC_KEYS))
-        if key not in policies:  # labelled by the settings that change the BC policy only
-            config = {k: v for k, v in run.config.items() if k in BC_KEYS or k in NOT_A_METHOD}
-            policies[key] = replace(run, algo="bc-policy", steps=np.array([0]), config=config,
-                                    values=np.array([run.bc_value]), constant=True)  # fmt: skip
+        if len(levels) > 1:
+            others = ", ".join(f"{r.bc_value:g} ({r.path})" for r in members if
+                               r.bc_value != first.bc_value)  # fmt: skip
+            log(f"report: {first.task} seed {first.seed}: runs with the same BC settings "
+                f"evaluated their BC policy at {first.bc_value:g} ({first.path}) and {others}; "
+                "the bc-policy row takes the first")  # fmt: skip
+        policies.append(_bc_policy(first))
     frozen = [replace(r, steps=np.array([0]), values=np.array([r.bc_value]), constant=True)
               for r in runs if r.algo == "bc-frozen" and r.bc_value is not None]  # fmt: skip
-    return [r for r in runs if r.algo not in ("bc", "bc-frozen")] + list(policies.values()) + frozen
+    return [r for r in runs if r.algo not in ("bc", "bc-frozen")] + policies + frozen
+
+
+def _bc_policy(run: Run, machine: str | None = None) -> Run:
+    """The constant ``bc-policy`` run of ``run``'s phase-1 level, labelled by the settings that
+    change the BC policy only (and by ``machine`` when given)."""
+    config = {k: v for k, v in run.config.items() if k in BC_KEYS or k in NOT_A_METHOD}
+    if machine is not None:
+        config["machine"] = machine
+    return replace(run, algo="bc-policy", steps=np.array([0]), config=config,
+                   values=np.array([run.bc_value]), constant=True)  # fmt: skip
 
 
 def _explained_by(name: str, config: dict) -> tuple[set[str], set[str]]:
@@ -216,7 +253,8 @@ def method_labels(runs: list[Run]) -> list[str]:
     """``algo``, plus ``key=value`` for each setting (outside NOT_A_METHOD) that varies among
     runs of that algo on some task (so ablations of one algo get distinct names, and the same
     ones on every task: a suite's table groups by them); settings a ``remedies=`` bundle
-    explains are left to its name."""
+    explains are left to its name; ``machine`` (a bc-policy's, where machines disagreed on
+    it) only where a run has it."""
     configs = [_as_bundle(r.config) for r in runs]
     varying: dict[str, set[str]] = {}  # algo -> the settings that tell its methods apart
     for algo, task in {(r.algo, r.task) for r in runs}:
@@ -227,7 +265,8 @@ def method_labels(runs: list[Run]) -> list[str]:
     labels = []
     for run, config in zip(runs, configs, strict=True):
         bundled = _bundled(config)
-        extra = [f"{k}={config.get(k)}" for k in sorted(varying[run.algo]) if k not in bundled]
+        extra = [f"{k}={config.get(k)}" for k in sorted(varying[run.algo])
+                 if k not in bundled and (k in config or k != "machine")]  # fmt: skip
         labels.append(" ".join([run.algo, *extra]))
     return labels
 

@@ -9,6 +9,8 @@
     <run_dir>/checkpoint.pt    the latest checkpoint (torch.save, loaded with weights_only=True)
     <run_dir>/replay_frames.npy  replay frames on disk (image runs), flushed at checkpoints
     <run_dir>/complete.json    written when the run is finished: its last step and evaluation
+    <run_dir>/machine.json     where it ran: CPU, cores, torch threads, torch, device (one
+                               record per machine it ran on, first the one of its phase 1)
 
 A finished run's results are its text files (``RESULT_FILES``): ``archive_run`` copies them
 out, e.g. into a repository, and a run directory holding them and no checkpoint still counts
@@ -20,6 +22,7 @@ from __future__ import annotations
 import csv
 import json
 import os
+import platform
 import shutil
 import time
 from pathlib import Path
@@ -178,8 +181,62 @@ def read_config(run_dir: Path) -> TrainConfig:
 
 
 COMPLETE_FILE = "complete.json"
+MACHINE_FILE = "machine.json"
 # what a finished run's results are: enough for `modem report`, without the checkpoint
-RESULT_FILES = ("config.yaml", "eval.csv", "train.csv", COMPLETE_FILE)
+RESULT_FILES = ("config.yaml", "eval.csv", "train.csv", COMPLETE_FILE, MACHINE_FILE)
+
+
+def _cpu_model() -> str:
+    """The CPU's model name (Linux: /proc/cpuinfo), else what ``platform`` knows."""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name") and ":" in line:
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine() or "unknown"
+
+
+def machine_record(device: torch.device) -> dict[str, Any]:
+    """What a run's numbers depend on beyond its config: the same run on another CPU, with
+    another torch or another thread count, may round differently and so train differently
+    (its BC policy included)."""
+    gpu = torch.cuda.get_device_name(device) if device.type == "cuda" else None
+    return {"cpu": _cpu_model(), "cores": os.cpu_count(), "threads": torch.get_num_threads(),
+            "torch": torch.__version__, "device": gpu or device.type}  # fmt: skip
+
+
+def machine_label(record: dict[str, Any]) -> str:
+    """One line for a machine record, e.g. 'AMD EPYC, 2 cores, 1 thread, torch 2.13.0+cpu'."""
+    threads = record.get("threads")
+    plural = "s" if threads != 1 else ""
+    parts = [str(record.get("cpu", "unknown CPU")), f"{record.get('cores')} cores",
+             f"{threads} thread{plural}", f"torch {record.get('torch')}"]  # fmt: skip
+    if record.get("device") not in (None, "cpu"):
+        parts.append(str(record["device"]))
+    return ", ".join(parts)
+
+
+def record_machine(run_dir: Path, record: dict[str, Any]) -> None:
+    """Add ``record`` to ``run_dir/machine.json`` unless it is the last one there (a run resumed
+    on the machine it ran on adds nothing); written atomically."""
+    records = read_machines(run_dir)
+    if records and records[-1] == record:
+        return
+    tmp = run_dir / (MACHINE_FILE + ".tmp")
+    tmp.write_text(json.dumps({"machines": [*records, record]}, indent=1) + "\n")
+    tmp.replace(run_dir / MACHINE_FILE)
+
+
+def read_machines(run_dir: Path) -> list[dict[str, Any]]:
+    """The machines a run ran on, in order (empty for runs made before runs recorded them, or
+    an unreadable file)."""
+    path = run_dir / MACHINE_FILE
+    try:
+        machines = json.loads(path.read_text()).get("machines", [])
+    except (OSError, ValueError, AttributeError):
+        return []
+    return [m for m in machines if isinstance(m, dict)] if isinstance(machines, list) else []
 
 
 def mark_complete(run_dir: Path, step: int, last_eval: dict[str, Any]) -> None:

@@ -25,7 +25,7 @@ from modem.config.train import TrainConfig, env_reward, to_dict
 from modem.envs import ModemEnv, make_env
 from modem.envs.workers import EnvGroup, EnvWorkers, LocalEnvs
 from modem.errors import ModemUserError
-from modem.runlog import RunLog, mark_complete, save_checkpoint
+from modem.runlog import RunLog, machine_record, mark_complete, record_machine, save_checkpoint
 
 EVAL_SEED_BASE = 10**9
 TRAIN_SEED_STRIDE = 1_000_003
@@ -392,6 +392,7 @@ class Runner(ABC):
         self.runlog = RunLog(
             run_dir, tensorboard=cfg.tensorboard, wandb=cfg.wandb, config=to_dict(cfg)
         )
+        record_machine(run_dir, machine_record(self.device))
         self._start = time.perf_counter()
         self._steps_at_start = 0
         self.last_eval: dict[str, float] = {}
