@@ -187,6 +187,24 @@ def test_a_run_records_each_machine_it_ran_on_once(tmp_path):
     assert read_machines(tmp_path) == []  # unreadable: treated as unrecorded
 
 
+def test_one_metric_per_task_and_no_suite_iqm_mixes_success_and_return(tmp_path):
+    """A gym: task is read by success where its env reported one (one run that succeeded makes
+    every run of the task read by it); Meta-World always by success, dense reward or not, as
+    the end-of-run line reads it; DMControl by return."""
+    gym_success = "gym:Pusher-v5"
+    make_run(tmp_path, "g1", [(1000, 0.0), (2000, 0.5)], task=gym_success)  # succeeded once
+    make_run(tmp_path, "g2", [(1000, 0.0), (2000, 0.0)], task=gym_success, seed=2)
+    make_run(tmp_path, "g3", [(1000, 0.0)], task="gym:Hopper-v5")  # never succeeds
+    dense_mw = make_run(tmp_path, "d1", [(1000, 0.0)], bc=0.0, reward="dense")
+    runs = {r.path.name: r for r in find_runs([tmp_path]) if r.algo != "bc-policy"}
+    assert {n: r.metric for n, r in runs.items()} == {
+        "g1": "success", "g2": "success", "g3": "return", "d1": "success"}  # fmt: skip
+    assert list(runs["g2"].values) == [0.0, 0.0]  # its success, not its return of -100
+    assert eval_summary(dense_mw).startswith("eval success: BC policy 0.00")
+    suites = {r["suite"] for r in suite_table(list(runs.values()), [1000])}
+    assert suites == {"gym (return)", "gym (success)", "metaworld"}
+
+
 def test_the_default_bc_updates_is_labelled_by_its_value(tmp_path):
     """bc_updates=null trains 2 x demos x episode length BC steps: the label says how many, and
     a run that set that number by hand is the same method."""

@@ -2,7 +2,8 @@
 
 ``modem report RUN_DIR...`` finds every run directory (one with ``config.yaml`` and
 ``eval.csv``) under the given paths, groups runs by task and method, and reports the mean
-success (sparse tasks) or return (dense tasks) at chosen interaction steps with 95% percentile
+success (Meta-World, Adroit, gym: tasks that report it) or return (DMControl, other gym: tasks;
+``scored_metric``) at chosen interaction steps with 95% percentile
 bootstrap confidence intervals over seeds; per suite, the interquartile mean (IQM) over all
 (task, seed) scores with a stratified bootstrap (seeds resampled within each task), as rliable
 (Agarwal et al., 2021) defines them. Partial and still-running runs count at the steps they
@@ -39,7 +40,7 @@ class Run:
     algo: str
     seed: int
     config: dict
-    metric: str  # "success" (sparse tasks) or "return"
+    metric: str  # "success" or "return" (scored_metric; one per task)
     steps: np.ndarray  # evaluation steps (interaction steps), BC row excluded
     values: np.ndarray  # metric at those steps
     bc_value: float | None  # the BC policy after phase 1, when evaluated
@@ -47,12 +48,13 @@ class Run:
     machine: str | None = None  # where its phase 1 ran (machine.json), if recorded
 
 
-def read_run(path: Path) -> Run | None:
-    """One run directory, or None when it has no evaluation yet."""
+def read_run(path: Path, metric: str | None = None) -> Run | None:
+    """One run directory, or None when it has no evaluation yet; read by ``metric`` (default:
+    the run's own, ``scored_metric``)."""
     from omegaconf import OmegaConf
 
     from modem.config.train import augment_images, flat_dict, from_dict
-    from modem.runlog import machine_label, read_machines
+    from modem.runlog import machine_label, read_machines, run_reward_type
 
     saved = OmegaConf.to_container(OmegaConf.load(path / "config.yaml"), resolve=True)
     # settings added since the run was made take their defaults (older layouts are mapped),
@@ -75,7 +77,7 @@ def read_run(path: Path) -> Run | None:
         length = _episode_length(task)
         if length is not None:
             config["bc_updates"] = 2 * int(config["demos"]) * length
-    metric = "success" if scored_by_success(task) else "return"
+    metric = metric or scored_metric(task, rows, run_reward_type(cfg))
     bc = [float(r[metric]) for r in rows if r["phase"] == "bc"]
     curve = sorted(  # by step; at equal steps the later row (e.g. "final") wins in value_at
         ((int(float(r["step"])), float(r[metric])) for r in rows if r["phase"] != "bc"),
@@ -87,6 +89,19 @@ def read_run(path: Path) -> Run | None:
     return Run(path, task, suite_of(task), str(config["algo"]), int(config["seed"]), config,
                metric, steps, values, bc[-1] if bc else None,
                machine=machine_label(machines[0]) if machines else None)  # fmt: skip
+
+
+def scored_metric(task: str, rows: list[dict[str, str]], reward_type: str) -> str:
+    """The column a run's evaluations are read by: ``success`` where its suite reports success
+    (Meta-World, Adroit), and on a gym: task that learns from a sparse reward or succeeded in an
+    evaluation (its env reports success); else ``return`` (DMControl, whose episodes never
+    succeed, and other gym: tasks). A report reads every run of a task by success where one of
+    them is."""
+    if scored_by_success(task):
+        return "success"
+    succeeded = any(float(r.get("success") or 0) > 0 for r in rows)
+    gym_success = suite_of(task) == "gym" and (reward_type == "sparse" or succeeded)
+    return "success" if gym_success else "return"
 
 
 def _episode_length(task: str) -> int | None:
@@ -115,7 +130,10 @@ def find_runs(paths: list[str | Path]) -> list[Run]:
         if not p.exists():
             raise ModemUserError(f"{p} does not exist")
         found.update(run_dirs(p))
-    runs = drop_duplicates([r for r in (read_run(p) for p in sorted(found)) if r is not None])
+    runs = [r for r in (read_run(p) for p in sorted(found)) if r is not None]
+    by_success = {r.task for r in runs if r.metric == "success"}  # one metric per task
+    runs = drop_duplicates([r if r.metric == "success" or r.task not in by_success
+                            else read_run(r.path, "success") for r in runs])  # fmt: skip
     if not any(len(r.steps) or r.bc_value is not None for r in runs):
         raise ModemUserError(
             f"no run with evaluations under {', '.join(map(str, paths))} "
@@ -413,17 +431,21 @@ def end_table(runs: list[Run], seed: int = 0) -> list[dict]:
 
 def suite_table(runs: list[Run], steps: list[int], seed: int = 0) -> list[dict]:
     """One row per (suite, method, step): IQM over tasks and seeds, stratified bootstrap CI;
-    only tasks where the method has a value at that step count (``tasks`` says how many)."""
+    only tasks where the method has a value at that step count (``tasks`` says how many). A
+    suite whose tasks are read by different metrics (gym: tasks with and without success) is
+    one suite per metric, ``gym (success)`` and ``gym (return)``: an IQM mixes no units."""
     rng = np.random.default_rng(seed)
     labels = method_labels(runs)
     rows = []
-    for suite in sorted({r.suite for r in runs}):
+    scored = sorted({(r.suite, r.metric) for r in runs})  # a gym: suite may mix the two
+    for suite, metric in scored:
+        name = suite if [s for s, _ in scored].count(suite) == 1 else f"{suite} ({metric})"
         for label in sorted(set(labels)):
             constant = any(r.constant for r, lab in zip(runs, labels, strict=True) if lab == label)
             for step in [0] if constant else steps:
                 per_task: dict[str, list[float]] = {}
                 for run, lab in zip(runs, labels, strict=True):
-                    if run.suite == suite and lab == label:
+                    if (run.suite, run.metric) == (suite, metric) and lab == label:
                         v = value_at(run, step)
                         if v is not None:
                             per_task.setdefault(run.task, []).append(v)
@@ -431,7 +453,7 @@ def suite_table(runs: list[Run], steps: list[int], seed: int = 0) -> list[dict]:
                     continue
                 arrays = [np.array(v) for v in per_task.values()]
                 point, lo, hi = stratified_iqm_ci(arrays, rng)
-                rows.append(dict(suite=suite, method=label, step=step, tasks=len(arrays),
+                rows.append(dict(suite=name, method=label, step=step, tasks=len(arrays),
                                  n=sum(len(a) for a in arrays), iqm=point, ci_low=lo,
                                  ci_high=hi))  # fmt: skip
     return rows
@@ -608,13 +630,6 @@ def write_report(paths: list[str], out: Path, steps: list[int] | None = None) ->
     return text
 
 
-def _eval_metric(rows: list[dict[str, str]], reward_type: str) -> str:
-    """The column a run's evaluations are read by: success, or return on a dense task that
-    never succeeded."""
-    sparse = any(float(r["success"]) > 0 for r in rows) or reward_type == "sparse"
-    return "success" if sparse else "return"
-
-
 def eval_summary(run_dir: Path) -> str | None:
     """One line on a run's evaluations, for the end of `modem train`: the BC policy's level
     after phase 1, the first evaluation after it (right after phase 2), the last one and the
@@ -624,7 +639,8 @@ def eval_summary(run_dir: Path) -> str | None:
     rows = CsvLog(run_dir / "eval.csv").rows()
     if not rows:
         return None
-    key = _eval_metric(rows, run_reward_type(read_config(run_dir)))
+    cfg = read_config(run_dir)
+    key = scored_metric(cfg.task, rows, run_reward_type(cfg))
 
     def value(row: dict[str, str]) -> float:
         return float(row[key])
@@ -660,7 +676,7 @@ def _number_or_none(text: str | None) -> float | None:
 
 
 def plot_eval(run_dir: Path) -> Path | None:
-    """eval.csv -> eval.png (success, or return for dense tasks, with the 95% CI)."""
+    """eval.csv -> eval.png (success, or return where ``scored_metric`` says, with the 95% CI)."""
     from modem.runlog import CsvLog, read_config, run_reward_type
 
     rows = CsvLog(run_dir / "eval.csv").rows()
@@ -672,7 +688,7 @@ def plot_eval(run_dir: Path) -> Path | None:
     import matplotlib.pyplot as plt
 
     cfg = read_config(run_dir)
-    key = _eval_metric(rows, run_reward_type(cfg))
+    key = scored_metric(cfg.task, rows, run_reward_type(cfg))
     bc_rows = [r for r in rows if r["phase"] == "bc"]
     rows = [r for r in rows if r["phase"] != "bc"]
     fig, ax = plt.subplots(figsize=(6, 4))
