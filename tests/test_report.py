@@ -127,7 +127,7 @@ def test_a_bc_policy_that_two_machines_evaluated_differently_is_one_per_machine(
     from modem.runlog import record_machine
 
     for name, bc, machine in (("e1", 0.55, EPYC), ("x1", 0.65, XEON), ("x2", 0.65, XEON)):
-        run = make_run(tmp_path / "runs", name, [(1000, 0.5)], bc=bc, mix_draw=name[0])
+        run = make_run(tmp_path / "runs", name, [(1000, 0.5)], bc=bc, mix_draw=name)
         record_machine(run, machine)
     lines: list[str] = []
     runs = find_runs([tmp_path / "runs"])
@@ -143,6 +143,9 @@ def test_a_bc_policy_that_two_machines_evaluated_differently_is_one_per_machine(
                      "evaluated differently on different machines (0.55 on AMD EPYC, 2 cores, "
                      "1 thread, torch 2.13.0+cpu; 0.65 on Intel Xeon, 2 cores, 1 thread, torch "
                      "2.13.0+cpu): one bc-policy per machine"]  # fmt: skip
+    text = write_report([str(tmp_path / "runs")], tmp_path / "out")
+    assert ("machines: Intel Xeon, 2 cores, 1 thread, torch 2.13.0+cpu: 2 runs; "
+            "AMD EPYC, 2 cores, 1 thread, torch 2.13.0+cpu: 1 run") in text  # fmt: skip
     # one level on both machines: one BC policy, unlabelled
     same = [replace(r, bc_value=0.65) for r in plain]
     lines.clear()

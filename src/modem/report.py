@@ -613,6 +613,7 @@ def write_report(paths: list[str], out: Path, steps: list[int] | None = None) ->
     plots = plot_curves(runs, out / "curves")
     text = "\n\n".join([
         f"{len(runs)} runs; mean over seeds, 95% bootstrap CI (n = seeds that reached the step)",
+        machines_line(runs),
         markdown(tasks, ["task", "method", "step", "metric", "n", "mean", "ci_low", "ci_high"]),
         "IQM over tasks and seeds per suite, 95% stratified bootstrap CI",
         markdown(suites, ["suite", "method", "step", "tasks", "n", "iqm", "ci_low", "ci_high"]),
@@ -628,6 +629,19 @@ def write_report(paths: list[str], out: Path, steps: list[int] | None = None) ->
     ])  # fmt: skip
     (out / "report.md").write_text(text + "\n")
     return text
+
+
+def machines_line(runs: list[Run]) -> str:
+    """Where the runs' phase 1 ran (machine.json), with how many runs each, most first; runs
+    made before runs recorded it count as unrecorded."""
+    trained = [r for r in runs if not r.constant]
+    counts: dict[str, int] = {}
+    for run in trained:
+        name = run.machine or "unrecorded (made before runs recorded their machine)"
+        counts[name] = counts.get(name, 0) + 1
+    ranked = sorted(counts.items(), key=lambda item: (-item[1], item[0]))
+    return "machines: " + "; ".join(f"{name}: {n} run{'s' if n != 1 else ''}"
+                                    for name, n in ranked)  # fmt: skip
 
 
 def eval_summary(run_dir: Path) -> str | None:
