@@ -217,15 +217,21 @@ def machine_label(record: dict[str, Any]) -> str:
     return ", ".join(parts)
 
 
+def _write_json_atomic(path: Path, obj: Any) -> None:
+    """Write ``obj`` as JSON to ``path`` through a temporary file, so that a crash leaves the old
+    file or the new one, never half of one (values JSON cannot hold are written as strings)."""
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(obj, indent=1, default=str) + "\n")
+    tmp.replace(path)
+
+
 def record_machine(run_dir: Path, record: dict[str, Any]) -> None:
     """Add ``record`` to ``run_dir/machine.json`` unless it is the last one there (a run resumed
     on the machine it ran on adds nothing); written atomically."""
     records = read_machines(run_dir)
     if records and records[-1] == record:
         return
-    tmp = run_dir / (MACHINE_FILE + ".tmp")
-    tmp.write_text(json.dumps({"machines": [*records, record]}, indent=1) + "\n")
-    tmp.replace(run_dir / MACHINE_FILE)
+    _write_json_atomic(run_dir / MACHINE_FILE, {"machines": [*records, record]})
 
 
 def read_machines(run_dir: Path) -> list[dict[str, Any]]:
@@ -242,9 +248,7 @@ def read_machines(run_dir: Path) -> list[dict[str, Any]]:
 def mark_complete(run_dir: Path, step: int, last_eval: dict[str, Any]) -> None:
     """Record that the run in ``run_dir`` is finished (written last, atomically)."""
     record = {"complete": True, "step": int(step), "last_eval": last_eval}
-    tmp = run_dir / (COMPLETE_FILE + ".tmp")
-    tmp.write_text(json.dumps(record, indent=1, default=str) + "\n")
-    tmp.replace(run_dir / COMPLETE_FILE)
+    _write_json_atomic(run_dir / COMPLETE_FILE, record)
 
 
 def read_complete(run_dir: Path) -> dict[str, Any] | None:
