@@ -38,24 +38,49 @@ the replayed curves (mean over seeds with 95% bootstrap CIs per step, and the he
 table: the BC level, right after phase 2, the lowest mean against BC, the end): the runs as
 they would read had they run at that level. A run with an unknown replayed evaluation at that
 level is left out, and named.
+
+``--rule SPEC... [--against DIR...] [--total-steps T...] [--detail]`` (issue 47) replays
+cheaper validation schedules over keep=best runs (``remedies=validated-best``; a retest run and
+a second run of one task and seed are left out): per rule (``Rule``: futility curtailment,
+a two-stage pilot, validating every k-th evaluation or from a step on, a screen on the
+planner's training episodes, joined by ``+``; ``full`` is today's rule, and its replay must
+give each run's own deployments) and per run length, the expected validation episodes and
+steps (the BC policy's 20 at the rule's first validation) and their ratio to training; then
+per task the replayed mean over seeds on the total-steps axis (training + validation so far,
+an evaluation's validation counted before it; the value at a budget is the last evaluation
+within it, the BC policy before any) against ``--against``'s runs at the same total (theirs
+= training), the lowest mean against BC at any evaluation, and the means over the held-out
+tasks and all tasks. Only the 20-episode counts are logged, so where a rule stops a
+validation early its episode order is taken as random (the successes after n of 20
+hypergeometric given the count): futility curtailment then decides as the full validation
+does (its cost is an expectation), a pilot may stop one the full validation would have
+deployed (the paths that opens are followed with their probabilities, and the costs and
+values are expectations, placed on the axis at their expected totals). A kept snapshot's
+value is the run's own evaluation where the run deployed that snapshot there (exact), its
+mean evaluation elsewhere (approximate: another draw of its planning noise), or, for a
+snapshot the run never deployed, its validation rate (unknown: that overstates it); the
+shares of each are printed.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-from dataclasses import replace
+from dataclasses import dataclass, replace
+from math import comb
 from pathlib import Path
 
 import numpy as np
 
-from modem.agent.handover import ValidationHandover
+from modem.agent.handover import ValidationHandover, planner_p_value
 from modem.report import (
     HEAD_START_COLUMNS,
     head_start_table,
     markdown,
     read_run,
+    run_dirs,
     task_table,
+    value_at,
 )
 from modem.runlog import CsvLog, read_config
 from run_logs import found_runs
@@ -168,6 +193,445 @@ def by_task(found: list[tuple[Path, list[dict]]], alpha: float) -> str:
     return "\n".join(text)
 
 
+# --- what validation costs, and cheaper rules (issue 47) -------------------------------------
+
+HELD_OUT = ("mw-door-unlock", "mw-lever-pull", "mw-soccer", "mw-sweep-into", "mw-hammer",
+            "mw-door-open", "mw-door-lock", "mw-plate-slide", "mw-reach-wall", "mw-coffee-pull",
+            "mw-sweep")  # fmt: skip
+TRAINING_KEYS = ("updates_per_step", "mix_steps", "eval_every", "bc_updates", "demos", "obs")
+
+
+@dataclass
+class Rule:
+    """A deploy rule's validation schedule (``--rule``), replayed over keep=best runs: which
+    evaluations validate (``every`` k-th of those at or after step ``start``; ``screen``: only
+    where the planner's last ``screen`` training episodes succeeded at least as often as the
+    BC policy's, ``screen_on="train"``, or as its validation, ``"validation"``, plus
+    ``screen_margin``) and how a validation stops early (``futility``: in batches of that
+    many, once even all remaining successes cannot deploy the planner; ``pilot``: after that
+    many episodes, unless their success rate is above the BC policy's validation rate plus
+    ``pilot_margin``). Spec: terms joined by ``+``, e.g. ``futility:5``, ``pilot:10``,
+    ``pilot:10:-0.1``, ``every:2``, ``from:3000``, ``screen:5``, ``screenv:5:-0.1``, or
+    ``full`` (today's rule)."""
+
+    name: str = "full"
+    futility: int | None = None
+    pilot: int | None = None
+    pilot_margin: float = 0.0
+    every: int = 1
+    start: int = 0
+    screen: int | None = None
+    screen_on: str = "train"
+    screen_margin: float = 0.0
+
+    @classmethod
+    def parse(cls, spec: str, episodes: int = 20) -> Rule:
+        rule = cls(name=spec)
+        for term in spec.split("+"):
+            key, *vals = term.split(":")
+            try:
+                if key == "full" and not vals:
+                    continue
+                if key == "futility" and len(vals) == 1:
+                    rule.futility = int(vals[0])
+                elif key == "pilot" and len(vals) in (1, 2):
+                    rule.pilot = int(vals[0])
+                    rule.pilot_margin = float(vals[1]) if len(vals) == 2 else 0.0
+                elif key == "every" and len(vals) == 1:
+                    rule.every = int(vals[0])
+                elif key == "from" and len(vals) == 1:
+                    rule.start = int(vals[0])
+                elif key in ("screen", "screenv") and len(vals) in (1, 2):
+                    rule.screen = int(vals[0])
+                    rule.screen_on = "train" if key == "screen" else "validation"
+                    rule.screen_margin = float(vals[1]) if len(vals) == 2 else 0.0
+                else:
+                    raise ValueError
+            except ValueError:
+                raise SystemExit(f"--rule {spec}: cannot read {term!r}") from None
+        if rule.futility is not None and not 1 <= rule.futility <= episodes:
+            raise SystemExit(f"--rule {spec}: futility batches in 1..{episodes}")
+        if rule.pilot is not None and not 1 <= rule.pilot < episodes:
+            raise SystemExit(f"--rule {spec}: pilot episodes in 1..{episodes - 1}")
+        if rule.every < 1 or (rule.screen is not None and rule.screen < 1):
+            raise SystemExit(f"--rule {spec}: every and screen take k >= 1")
+        return rule
+
+
+@dataclass
+class Validated:
+    """A finished keep=best run (``remedies=validated-best``), read for the cost replay."""
+
+    path: Path
+    task: str
+    seed: int
+    steps: int  # the run's training steps (its ``steps`` setting)
+    length: int  # interaction steps per episode
+    episodes: int  # validation episodes per side
+    bc_level: float  # the BC policy's evaluation (the value wherever BC is deployed)
+    bc_count: int  # its validation successes (of ``episodes``)
+    evals: list[dict]  # per validated evaluation: step, count, own, deployed (snapshot step)
+    planner_train: list[tuple[int, float]]  # phase 3 training episodes (step, success)
+    bc_train: list[tuple[int, float]]
+    config: dict
+
+
+def read_validated(run: Path) -> Validated:
+    """A keep=best run's validations, evaluations and training episodes (NotReplayable for
+    any other run)."""
+    saved = read_config(run)
+    if saved.handover_validation_keep != "best" or not saved.handover_validation:
+        raise NotReplayable("not a keep=best validated run")
+    if saved.handover_validation_retest:
+        raise NotReplayable("a retest run (its kept snapshot is validated again)")
+    read = read_run(run)
+    rows = CsvLog(run / "eval.csv").rows()
+    bc_rows = [r for r in rows if r.get("phase") == "bc"]
+    n = int(saved.handover_validation)
+    evals = []
+    for r in rows:
+        if r.get("validation_planner") in (None, ""):
+            continue
+        deployed = float(r["deployed_planner"]) == 1.0
+        count = round(float(r["validation_planner"]) * n)
+        kept = int(float(r["deployed_step"])) if deployed else None
+        evals.append(dict(step=int(float(r["step"])), count=count, own=float(r["success"]),
+                          deployed=kept))  # fmt: skip
+    if not bc_rows or not evals or read is None:
+        raise NotReplayable("no validation columns in eval.csv")
+    planner, bc = [], []
+    train = run / "train.csv"
+    for r in CsvLog(train).rows() if train.is_file() else []:
+        if r.get("bc_episode") in (None, "") or r.get("episode_success") in (None, ""):
+            continue
+        (bc if float(r["bc_episode"]) == 1.0 else planner).append(
+            (int(float(r["step"])), float(r["episode_success"])))  # fmt: skip
+    from modem.report import _episode_length
+
+    bc_count = next(round(float(r["validation_bc"]) * n) for r in rows
+                    if r.get("validation_bc") not in (None, ""))  # fmt: skip
+    return Validated(run, read.task, read.seed, int(saved.steps), _episode_length(read.task) or 100,
+                     n, float(bc_rows[0]["success"]), bc_count, evals, planner, bc,
+                     read.config)  # fmt: skip
+
+
+def needed(bc_count: int, best: int | None, episodes: int, alpha: float) -> int:
+    """The fewest planner successes (of ``episodes``) that deploy it: more than the BC
+    policy's and ahead at ``alpha``, and at least the kept snapshot's; episodes + 1 where none
+    does."""
+    for k in range(bc_count + 1, episodes + 1):
+        if best is not None and k < best:
+            continue
+        if planner_p_value(k / episodes, bc_count / episodes, episodes) <= alpha:
+            return k
+    return episodes + 1
+
+
+def sequential(count: int, need: int, rule: Rule, bc_count: int, episodes: int
+               ) -> tuple[float, float]:  # fmt: skip
+    """(expected planner episodes, P(the pilot stops it)) of one validation whose full run has
+    ``count`` successes, its order random (the successes after n episodes hypergeometric)."""
+    if rule.futility is not None and need > episodes:
+        return 0.0, 0.0  # nothing can deploy it: no episode is run
+    checks = set()
+    if rule.futility is not None:
+        checks.update(range(rule.futility, episodes, rule.futility))
+    if rule.pilot is not None:
+        checks.add(rule.pilot)
+    dist, n, cost, pilot_stop = {0: 1.0}, 0, 0.0, 0.0
+    for nxt in [*sorted(checks), episodes]:
+        d, left = nxt - n, episodes - n
+        cost += d * sum(dist.values())
+        new: dict[int, float] = {}
+        for x, p in dist.items():
+            s = count - x
+            for y in range(max(0, d - (left - s)), min(d, s) + 1):
+                q = comb(s, y) * comb(left - s, d - y) / comb(left, d)
+                new[x + y] = new.get(x + y, 0.0) + p * q
+        dist, n = new, nxt
+        if n == episodes:
+            break
+        for x in list(dist):
+            if rule.futility is not None and n - x >= episodes + 1 - need:
+                del dist[x]  # futile (the full validation would not deploy it either)
+            elif n == rule.pilot and x / n <= bc_count / episodes + rule.pilot_margin + 1e-9:
+                pilot_stop += dist.pop(x)
+    return cost, pilot_stop
+
+
+def validates(run: Validated, rule: Rule, index: int) -> bool:
+    """Whether ``rule`` validates at the run's ``index``-th validated evaluation."""
+    step = run.evals[index]["step"]
+    on = [i for i, e in enumerate(run.evals) if e["step"] >= rule.start]
+    if index not in on or on.index(index) % rule.every:
+        return False
+    if rule.screen is None:
+        return True
+    planner = [s for t, s in run.planner_train if t <= step][-rule.screen :]
+    if not planner:
+        return False
+    if rule.screen_on == "validation":
+        ref = run.bc_count / run.episodes
+    else:
+        bc = [s for t, s in run.bc_train if t <= step][-rule.screen :]
+        ref = float(np.mean(bc)) if bc else run.bc_count / run.episodes
+    return float(np.mean(planner)) >= ref + rule.screen_margin - 1e-9
+
+
+def snapshot_value(run: Validated, index: int, snapshot: int | None) -> tuple[float, str]:
+    """The value of deploying ``snapshot`` (a step; None: the BC policy) at the run's
+    ``index``-th evaluation and how it is known: "exact" (the BC level, or the run deployed
+    that snapshot there), "approx" (the run's mean evaluation of that snapshot at its other
+    evaluations: another draw of its planning noise) or "unknown" (the run never deployed it:
+    its validation stands in, which overstates it)."""
+    if snapshot is None:
+        return run.bc_level, "exact"
+    if run.evals[index]["deployed"] == snapshot:
+        return run.evals[index]["own"], "exact"
+    seen = [e["own"] for e in run.evals if e["deployed"] == snapshot]
+    if seen:
+        return float(np.mean(seen)), "approx"
+    count = next(e["count"] for e in run.evals if e["step"] == snapshot)
+    return count / run.episodes, "unknown"
+
+
+def cost_replay(run: Validated, rule: Rule, alpha: float) -> list[dict]:
+    """Per validated evaluation of ``run`` under ``rule``: expected validation episodes
+    (planner and BC, this evaluation's), the expected replayed value, the probability mass of
+    its approximate and unknown parts, and P(the deployed controller differs from the full
+    rule's). The paths a pilot's misses open are followed with their probabilities."""
+    n = run.episodes
+    paths = {(None, None, False): 1.0}  # (kept count, kept step, BC measured) -> probability
+    full: tuple[int | None, int | None] = (None, None)
+    out = []
+    for i, e in enumerate(run.evals):
+        need_full = needed(run.bc_count, full[0], n, alpha)
+        if e["count"] >= need_full:
+            full = (e["count"], e["step"])
+        on = validates(run, rule, i)
+        cell = dict(step=e["step"], planner=0.0, bc=0.0, value=0.0, approx=0.0, unknown=0.0,
+                    differs=0.0, full=full[1], own=e["own"],
+                    run_deployed=e["deployed"])  # fmt: skip
+        new: dict[tuple, float] = {}
+        for (kept, kept_step, measured), p in paths.items():
+            branches = [((kept, kept_step), 1.0)]
+            if on:
+                if not measured:
+                    cell["bc"] += p * n
+                need = needed(run.bc_count, kept, n, alpha)
+                cost, stop = sequential(e["count"], need, rule, run.bc_count, n)
+                cell["planner"] += p * cost
+                if e["count"] >= need:
+                    branches = [((e["count"], e["step"]), 1.0 - stop), ((kept, kept_step), stop)]
+            for (k, s), q in branches:
+                if q > 0:
+                    key = (k, s, measured or on)
+                    new[key] = new.get(key, 0.0) + p * q
+        paths = new
+        for (_, kept_step, _), p in paths.items():
+            value, how = snapshot_value(run, i, kept_step)
+            cell["value"] += p * value
+            cell["approx"] += p * (how == "approx")
+            cell["unknown"] += p * (how == "unknown")
+            cell["differs"] += p * (kept_step != full[1])
+        out.append(cell)
+    return out
+
+
+def check_full(run: Validated, cells: list[dict]) -> list[int]:
+    """The steps where the full rule's replayed deployment is not the run's own (none
+    expected: a check on the reading)."""
+    return [c["step"] for c in cells if c["full"] != c["run_deployed"]]
+
+
+def on_total_axis(run: Validated, cells: list[dict]) -> tuple[np.ndarray, np.ndarray]:
+    """(total steps, value) per evaluation: training steps plus the expected validation steps
+    so far, an evaluation's validation counted before it."""
+    spent = np.cumsum([(c["planner"] + c["bc"]) * run.length for c in cells])
+    return np.array([c["step"] for c in cells]) + spent, np.array([c["value"] for c in cells])
+
+
+def value_at_total(totals: np.ndarray, values: np.ndarray, bc: float, budget: float) -> float:
+    """What a run deploys with ``budget`` steps spent: its last evaluation within it (the BC
+    policy before its first)."""
+    within = np.flatnonzero(totals <= budget + 1e-6)
+    return float(values[within[-1]]) if len(within) else bc
+
+
+def cost_report(found: list[Path], against: list[Path], rules: list[str], alpha: float,
+                budgets: list[int] | None, detail: bool) -> int:  # fmt: skip
+    """``--rule``: per rule and per run length, validation's cost and the replayed curves on
+    the total-steps axis against ``against``'s runs (their total: their training)."""
+    runs, left_out = [], []
+    for path in found:
+        try:
+            runs.append(read_validated(path))
+        except NotReplayable as why:
+            left_out.append(f"{path.parent.name}/{path.name} ({why})")
+    seen: dict[tuple, Path] = {}
+    for run in list(runs):  # a rerun of one (task, seed, steps) counts once in the means
+        key = (run.task, run.seed, run.steps)
+        if key in seen:
+            runs.remove(run)
+            left_out.append(f"{run.path.parent.name}/{run.path.name} (a second run of "
+                            f"{seen[key].parent.name}/{seen[key].name})")  # fmt: skip
+        seen.setdefault(key, run.path)
+    if left_out:
+        print(f"left out {len(left_out)}: {'; '.join(left_out)}")
+    if not runs:
+        return 2
+    baseline = [r for p in against if (r := read_run(p)) is not None and r.bc_value is not None]
+    lengths = sorted({r.steps for r in runs})
+    for rule_spec in rules:
+        rule = Rule.parse(rule_spec, runs[0].episodes)
+        print(f"\n## rule {rule.name} (alpha {alpha:g})")
+        replayed = {}
+        for run in runs:
+            cells = cost_replay(run, rule, alpha)
+            if bad := check_full(run, cells):
+                print(f"  {run.path.name}: the full rule's replay misses the run's own at {bad}")
+            replayed[run.path] = cells
+            if detail:
+                print(f"{run.path.parent.name}/{run.path.name}: BC {run.bc_level:.2f} "
+                      f"(validation {run.bc_count}/{run.episodes})")  # fmt: skip
+                totals, _ = on_total_axis(run, cells)
+                for c, t in zip(cells, totals, strict=True):
+                    print(f"  {c['step']:>6} total {t:>8.0f} | planner {c['planner']:5.2f} + BC "
+                          f"{c['bc']:4.1f} episodes | value {c['value']:.2f} (own {c['own']:.2f})"
+                          f" differs {c['differs']:.2f} approx {c['approx']:.2f} unknown "
+                          f"{c['unknown']:.2f}")  # fmt: skip
+        for length in lengths:
+            group = [r for r in runs if r.steps == length]
+            print(cost_summary(group, replayed, length))
+            print(axis_tables(group, replayed, baseline, budgets))
+    return 0
+
+
+def cost_summary(group: list[Validated], replayed: dict, length: int) -> str:
+    """Validation's expected episodes, steps and ratio to training, and how often the
+    deployed controller differs from the full rule's, over ``group``."""
+    episodes = [sum(c["planner"] + c["bc"] for c in replayed[r.path]) for r in group]
+    steps = [e * r.length for e, r in zip(episodes, group, strict=True)]
+    cells = [c for r in group for c in replayed[r.path]]
+    differs = [c["differs"] for c in cells]
+    ends = [on_total_axis(r, replayed[r.path])[0][-1] for r in group]
+    return (f"\n{length}-step runs: {len(group)} | validation per run {np.mean(episodes):.1f} "
+            f"episodes (min {min(episodes):.1f}, max {max(episodes):.1f}), {np.mean(steps):,.0f} "
+            f"steps, {np.mean(steps) / length:.2f} x training | evaluations deploying another "
+            f"controller than the full rule: {np.mean(differs):.3f} (expected share), approx "
+            f"{np.mean([c['approx'] for c in cells]):.3f}, unknown "
+            f"{np.mean([c['unknown'] for c in cells]):.3f} | total at the last evaluation "
+            f"{np.mean(ends):,.0f}")  # fmt: skip
+
+
+def axis_tables(group: list[Validated], replayed: dict, baseline: list, budgets: list[int] | None
+                ) -> str:  # fmt: skip
+    """Per task: the replayed mean over seeds at each total budget (and at the runs' own end)
+    against the baseline's at the same total, and the lowest mean (over the evaluations every
+    seed has) minus BC; then the means over the held-out tasks both have. At a budget the
+    baseline is its runs that reach it, those that train as the validated runs where there are
+    any (a cell marked ``(n*)``: n baseline runs that train otherwise; ``(n)``: n seeds)."""
+    if budgets is None:
+        budgets = sorted({int(s) for b in baseline for s in b.steps}) or [
+            1000 * i for i in range(1, 7)
+        ]
+    columns = ["task", "n", "bc", *map(str, budgets), "end", "lowest_vs_bc", "lowest_step",
+               "base_lowest_vs_bc", "unknown"]  # fmt: skip
+    rows, held = [], {c: ([], [], []) for c in columns}  # per column: mine, theirs, n seeds
+    every = {c: ([], [], []) for c in columns}  # the same over all tasks
+    tasks = sorted({r.task for r in group})
+    for task in tasks:
+        members = [r for r in group if r.task == task]
+        bc = float(np.mean([r.bc_level for r in members]))
+        steps = sorted(set.intersection(*({c["step"] for c in replayed[r.path]} for r in members)))
+        means = [np.mean([next(c["value"] for c in replayed[r.path] if c["step"] == s)
+                          for r in members]) for s in steps]  # fmt: skip
+        lowest = int(np.argmin(means))
+        row = dict(task=task, n=len(members), bc=bc, lowest_vs_bc=means[lowest] - bc,
+                   lowest_step=steps[lowest],
+                   unknown=max(c["unknown"] for r in members for c in replayed[r.path]),
+                   base_lowest_vs_bc=None)  # fmt: skip
+        alike = ([b for b in baseline if b.task == task and trains_alike(members[0], b)]
+                 or [b for b in baseline if b.task == task
+                     and b.config["steps"] == members[0].steps])  # fmt: skip
+        if alike:
+            base_steps = sorted(set.intersection(*(set(map(int, b.steps)) for b in alike)))
+            base_means = [np.mean([value_at(b, s) for b in alike]) for s in base_steps]
+            row["base_lowest_vs_bc"] = min(base_means) - float(np.mean([b.bc_value for b in alike]))
+        ends = [on_total_axis(r, replayed[r.path])[0][-1] for r in members]
+        for column, budget in [*((str(b), b) for b in budgets), ("end", float(np.mean(ends)))]:
+            if column == "end":  # each run's last evaluation, at its own total
+                mine = np.mean([replayed[r.path][-1]["value"] for r in members])
+            else:
+                mine = np.mean([value_at_total(*on_total_axis(r, replayed[r.path]), r.bc_level,
+                                               budget) for r in members])  # fmt: skip
+            row[column] = f"{mine:.2f}" + (f" @{budget:,.0f}" if column == "end" else "")
+            reach = [b for b in baseline if b.task == task and b.steps[-1] >= budget - 1e-6]
+            base = (
+                [b for b in reach if trains_alike(members[0], b)]
+                or [b for b in reach if b.config["steps"] == members[0].steps]
+                or reach
+            )
+            if not base:
+                continue
+            theirs = np.mean([value_at_total(b.steps, b.values, b.bc_value, budget)
+                              for b in base])  # fmt: skip
+            mark = "" if trains_alike(members[0], base[0]) else "*"
+            note = f" ({len(base)}{mark})" if mark or len(base) != len(members) else ""
+            row[column] += f" / {theirs:.2f}{note}"
+            for pools in (held[column], every[column]) if task in HELD_OUT else (every[column],):
+                for pool, value in zip(pools, (mine, theirs, len(base)), strict=True):
+                    pool.append(value)
+        rows.append(row)
+    header = ("at total steps (training + validation so far): replayed mean over seeds / the "
+              "baseline's (total = training)")  # fmt: skip
+    lines = [header, markdown(rows, columns)]
+    for pools, least, name in ((held, 1, "held-out"), (held, 3, "held-out"), (every, 1, "all")):
+        parts = []
+        for column in [*map(str, budgets), "end"]:
+            mine, theirs, n = pools[column]
+            keep = [i for i, k in enumerate(n) if k >= least]
+            if keep:
+                parts.append(f"{column}: {np.mean([mine[i] for i in keep]):.3f} / "
+                             f"{np.mean([theirs[i] for i in keep]):.3f} [{len(keep)}]")  # fmt: skip
+        lines.append(f"{name} mean over the tasks with >= {least} baseline seeds [tasks], "
+                     f"replayed / baseline: {' | '.join(parts) or 'none'}")  # fmt: skip
+    worst = min(rows, key=lambda r: r["lowest_vs_bc"])
+    based = [r for r in rows if r["base_lowest_vs_bc"] is not None]
+    base_worst = min(based, key=lambda r: r["base_lowest_vs_bc"]) if based else None
+    lines.append(f"lowest mean over seeds - BC at any evaluation: replayed "
+                 f"{worst['lowest_vs_bc']:+.3f} ({worst['task']} at {worst['lowest_step']}; tasks "
+                 f"below -0.05: {sum(r['lowest_vs_bc'] < -0.05 - 1e-9 for r in rows)} of "
+                 f"{len(rows)})" + (f", baseline {base_worst['base_lowest_vs_bc']:+.3f} "
+                                    f"({base_worst['task']})" if base_worst else ""))  # fmt: skip
+    return "\n".join([*lines, *training_differences(group, baseline)])
+
+
+def trains_alike(run: Validated, base) -> bool:
+    """Whether a baseline run trains with the validated run's settings (TRAINING_KEYS)."""
+    return all(str(run.config.get(k)) == str(base.config.get(k)) for k in TRAINING_KEYS)
+
+
+def training_differences(group: list[Validated], baseline: list) -> list[str]:
+    """One line: the settings in which the baseline runs that train otherwise than the
+    validated runs of their task differ (the cells marked ``*``)."""
+    diff: dict[str, set[str]] = {}
+    for run in group:
+        for base in baseline:
+            if base.task == run.task and not trains_alike(run, base):
+                for k in TRAINING_KEYS:
+                    if str(run.config.get(k)) != str(base.config.get(k)):
+                        diff.setdefault(k, set()).add(
+                            f"{run.config.get(k)} vs {base.config.get(k)}"
+                        )
+    if not diff:
+        return []
+    return [
+        "* trains otherwise (validated vs baseline): "
+        + "; ".join(f"{k} {', '.join(sorted(v))}" for k, v in sorted(diff.items()))
+    ]
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("runs", nargs="+", type=Path, help="run directories or folders of them")
@@ -179,7 +643,29 @@ def main(argv: list[str] | None = None) -> int:
                         help="the planner deployed (handover_validation_keep)")  # fmt: skip
     parser.add_argument("--by-task", type=float, default=None, metavar="ALPHA",
                         help="per-task tables of the curves replayed at this level")  # fmt: skip
+    parser.add_argument("--rule", nargs="+", default=None, metavar="SPEC",
+                        help="validation cost and total-steps replay of these rules over "
+                        "keep=best runs (Rule: full, futility:B, pilot:N[:M], every:K, from:S, "
+                        "screen:W[:M], screenv:W[:M], joined by +)")  # fmt: skip
+    parser.add_argument(
+        "--against",
+        nargs="*",
+        type=Path,
+        default=[],
+        help="--rule: baseline runs (e.g. remedies=anchored), total = training",
+    )
+    parser.add_argument("--total-steps", type=int, nargs="+", default=None, metavar="T",
+                        help="--rule: the total-steps budgets compared (default: the baseline's "
+                        "evaluation steps)")  # fmt: skip
+    parser.add_argument("--detail", action="store_true", help="--rule: every run's evaluations")
     args = parser.parse_args(argv)
+    if args.rule is not None:
+        found = found_runs(args.runs)
+        against = [d for p in args.against for d in run_dirs(p)]
+        if not found:
+            return 2
+        return cost_report(found, against, args.rule, args.alpha[0] if len(args.alpha) == 1
+                           else 0.2, args.total_steps, args.detail)  # fmt: skip
     if not all(0.0 < a <= 1.0 for a in args.alpha):
         parser.error("use --alpha values in (0, 1]")
     if args.bc_episodes is not None and args.bc_episodes < 1:
