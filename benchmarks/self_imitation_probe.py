@@ -98,9 +98,9 @@ def probe(run_dir: Path, updates: int) -> dict[str, float | int | str]:
                 rng = np.random.default_rng(0)
                 for _ in range(updates):
                     agent.bc_update(bc_batch(pool, cfg.batch_size, rng, trainer.device))
-            values, _, _ = eval_episodes(
+            values = eval_episodes(
                 agent, envs, cfg, 0, cfg.eval_episodes, plan=False, log=lambda _: None
-            )
+            ).successes
             result[name] = float(np.mean(values))
         trainer.close()
         return result

@@ -20,6 +20,7 @@ from modem.agent.planner import MPPIPlanner, PlannerConfig
 from modem.agent.world_model import ModelSizes
 from modem.config.train import TrainConfig, check
 from modem.errors import ModemUserError
+from modem.runner import EvalEpisodes
 from tiny import TINY_RUN
 
 SIZES = ModelSizes(latent_dim=16, mlp_dim=64, enc_dim=32, num_channels=8)
@@ -1000,7 +1001,7 @@ def test_retest_validates_the_kept_weights_beside_the_planners_on_this_rounds_la
                                         next(iter(kept.values()))) else "own"  # fmt: skip
         calls.append((gate.forced, weights, layouts, first, episodes))
         wins = {"bc": 0.0, "own": 1.0, "kept": 0.5}["bc" if gate.forced == "bc" else weights]
-        return [wins] * episodes, [-50.0] * episodes, []
+        return EvalEpisodes([wins] * episodes, [-50.0] * episodes, [], 100 * episodes)
 
     monkeypatch.setattr(modem.trainer, "eval_episodes", fake_eval)
     trainer.validate(100, gate)  # round 0: BC and the planner; nothing kept yet
@@ -1075,8 +1076,9 @@ def test_a_validated_run_validates_before_each_evaluation_and_acts_with_the_bett
     from modem.agent.handover import planner_p_value
     from modem.config.train import apply_preset
     from modem.entry import train
-    from modem.runlog import load_checkpoint
+    from modem.runlog import load_checkpoint, read_config
     from modem.runner import validation_episode_seed
+    from tiny import rows
 
     keys = {"remedies", "handover_validation", "handover_validation_bc"}
     cfg = TrainConfig(**TINY, remedies="validated", handover_validation=2,
@@ -1110,6 +1112,54 @@ def test_a_validated_run_validates_before_each_evaluation_and_acts_with_the_bett
     assert gate["bc"][0] == float(later[0]["validation_bc"])
     assert gate["planner"][0] == float(later[-1]["validation_planner"])
     assert validation_episode_seed(1, 0) not in (1_000_003, 10**9 + 1000)  # seeds of their own
+    # the budget (issue 47): each evaluation row counts the validation run right before it (3
+    # BC episodes once, 2 planner episodes each time) and every evaluation episode, 100 steps
+    # each on mw-reach (and 2 evaluation episodes)
+    length = 100
+    for i, r in enumerate(later):
+        assert int(r["validation_steps"]) == (3 + 2 * (i + 1)) * length
+        assert int(r["interaction_steps"]) == int(r["step"]) + int(r["validation_steps"])
+    per_eval = TINY["eval_episodes"] * length
+    assert [int(r["eval_steps"]) for r in evals] == [per_eval * (i + 1) for i in range(len(evals))]
+    assert evals[0]["validation_steps"] == "0" and evals[0]["interaction_steps"] == "0"
+    train_rows = [r for r in rows(run / "train.csv") if r.get("phase") == "interact"]
+    last_val = max(int(r["validation_steps"]) for r in later if int(r["step"]) < 300)
+    assert int(train_rows[-1]["interaction_steps"]) == int(train_rows[-1]["step"]) + last_val
+    assert "budget 300 training + " in summary
+    assert f"= {300 + int(later[-1]['validation_steps'])} interaction steps" in summary
+    # a run from before these columns: counted from its validation columns, the same numbers
+    from modem.budget import STEP_COLUMNS, run_budget
+    from modem.report import read_run
+
+    logged = run_budget(run)
+    assert not any(b["reconstructed"] for b in logged)
+    old = tmp_path / "old"
+    old.mkdir()
+    (old / "config.yaml").write_text((run / "config.yaml").read_text())
+    with (old / "eval.csv").open("w", newline="") as f:
+        kept = [c for c in evals[0] if c not in STEP_COLUMNS]
+        writer = csv.DictWriter(f, fieldnames=kept, extrasaction="ignore")
+        writer.writeheader()
+        writer.writerows(evals)
+    counted = run_budget(old)
+    assert all(b["reconstructed"] for b in counted)
+    assert [{k: v for k, v in b.items() if k != "reconstructed"} for b in counted] == [
+        {k: v for k, v in b.items() if k != "reconstructed"} for b in logged
+    ]
+    total = read_run(old, x="interaction")
+    assert list(total.steps) == [int(r["interaction_steps"]) for r in later]
+    assert list(read_run(old, x="train").steps) == [int(r["step"]) for r in later]
+    # resuming a checkpoint saved before the counters counts them from eval.csv
+    from modem.trainer import Trainer
+
+    state = load_checkpoint(run / "checkpoint.pt")
+    saved = {k: v for k, v in state["progress"].items() if k not in ("validation_steps",
+                                                                       "eval_steps")}  # fmt: skip
+    resumed = Trainer(read_config(run), run, log=lambda _: None, resume=True)
+    progress = resumed.restore_progress(saved)
+    resumed.close()
+    assert (progress.validation_steps, progress.eval_steps) == (
+        state["progress"]["validation_steps"], state["progress"]["eval_steps"])  # fmt: skip
     # modem eval repeats the validation: the frozen BC policy acts without noise or draws
     from modem.entry import evaluate_checkpoint
 
@@ -1170,7 +1220,9 @@ def test_evaluating_never_changes_training(tmp_path, demo_cache):
         run = train(apply_preset(cfg, keys), frozenset(keys), log=lambda _: None)
         with (run / "train.csv").open() as f:
             rows = list(csv.DictReader(f))
-        return [{k: v for k, v in r.items() if k != "steps_per_s"} for r in rows]
+        # the budget column counts the validation episodes too: not training
+        return [{k: v for k, v in r.items() if k not in ("steps_per_s", "interaction_steps")}
+                for r in rows]  # fmt: skip
 
     anchored = training("anchored")
     assert any(r["phase"] == "interact" and r["value_loss"] for r in anchored)
@@ -1219,7 +1271,7 @@ def test_modem_eval_of_a_keep_best_run_acts_with_the_kept_planner(tmp_path, demo
 
     def recorded(agent, *args, **kwargs):
         seen.append({k: v.clone() for k, v in agent.model.state_dict().items()})
-        return [0.0], [0.0], []
+        return EvalEpisodes([0.0], [0.0], [], 100)
 
     monkeypatch.setattr(modem.entry, "eval_episodes", recorded)
     quiet = {"log": lambda _: None}

@@ -20,6 +20,7 @@ LAYERS = {
     "modem.demos": 3,
     "modem.agent": 3,
     "modem.runlog": 4,
+    "modem.budget": 4,
     "modem.runner": 5,
     "modem.progress": 4,
     "modem.trainer": 6,

@@ -446,7 +446,8 @@ def test_eval_summary_names_bc_the_head_start_the_end_and_who_acted(tmp_path):
     run = make_run(tmp_path, "plain", [(1000, 0.3), (2000, 0.1), (3000, 0.6)], bc=0.4)
     assert eval_summary(run) == (
         "eval success: BC policy 0.40; after phase 2 (step 1000) 0.30; "
-        "last (step 3000) 0.60; lowest 0.10 (step 2000)"
+        "last (step 3000) 0.60; lowest 0.10 (step 2000); "
+        "budget 3000 training + 0 validation = 3000 interaction steps"
     )
     validated = make_run(tmp_path, "validated", [(1000, 0.3), (2000, 0.5)], bc=0.3)
     with (validated / "eval.csv").open() as f:
@@ -454,15 +455,15 @@ def test_eval_summary_names_bc_the_head_start_the_end_and_who_acted(tmp_path):
     for row, deployed, kept in zip(rows, ["", "0.0", "1.0"], ["", "nan", "2000"], strict=True):
         row.update(deployed_planner=deployed, deployed_step=kept)
     write_rows(validated / "eval.csv", rows)
-    assert eval_summary(validated).endswith("last (step 2000) 0.50 with the planner of step 2000; "
-                                            "lowest 0.30 (step 1000)")  # fmt: skip
+    assert ("last (step 2000) 0.50 with the planner of step 2000; lowest 0.30 (step 1000); "
+            "budget 2000 training") in eval_summary(validated)  # fmt: skip
     rows[-1].update(deployed_planner="0.0", deployed_step="nan")
     write_rows(validated / "eval.csv", rows)
     assert "last (step 2000) 0.50 with the BC policy;" in eval_summary(validated)
     dense = make_run(tmp_path, "dense", [(1000, 0.0), (2000, 0.0)], task="cartpole-swingup")
     assert eval_summary(dense) == (
         "eval return: after phase 2 (step 1000) -100.00; last (step 2000) -100.00; "
-        "lowest -100.00 (step 1000)"
+        "lowest -100.00 (step 1000); budget 2000 training + 0 validation = 2000 interaction steps"
     )
     empty = tmp_path / "empty"
     empty.mkdir()
@@ -480,3 +481,74 @@ def test_train_refuses_to_overwrite_a_finished_run_without_its_checkpoint(tmp_pa
     with pytest.raises(ModemUserError, match="holds a finished run"):
         train(cfg, frozenset({"task", "obs", "run_dir"}))
     assert (run / "eval.csv").is_file()
+
+
+ARCHIVE = Path(__file__).resolve().parents[1] / "docs" / "results" / "runs"
+
+
+def copy_archived(group: str, name: str, dest: Path) -> Path:
+    """A copy of an archived run's config.yaml and eval.csv (made before eval.csv counted the
+    validation steps)."""
+    import shutil
+
+    run = dest / group / name
+    run.mkdir(parents=True)
+    for file in ("config.yaml", "eval.csv"):
+        shutil.copy(ARCHIVE / group / name / file, run / file)
+    return run
+
+
+def test_archived_runs_are_read_with_their_validation_counted(tmp_path, capsys):
+    """issue 47: a validated-best run of 6000 training steps validated 20 BC episodes once and 20
+    planner episodes at each of its six evaluations (100 steps each): 20000 interaction steps,
+    its first evaluation after phase 2 at 1000 + 4000. An anchored run validates nothing."""
+    from modem.budget import run_budget
+
+    validated = copy_archived("heldout-keepbest", "seed=3,task=mw-lever-pull", tmp_path)
+    anchored = copy_archived("heldout-quick", "seed=3,task=mw-lever-pull", tmp_path)
+    budget = run_budget(validated)
+    assert [b["validation_steps"] for b in budget] == [0, 4000, 6000, 8000, 10000, 12000, 14000]
+    assert [b["eval_steps"] for b in budget] == [2000 * (i + 1) for i in range(7)]
+    assert all(b["reconstructed"] for b in budget)
+    by_path = {r.path: r for r in find_runs([tmp_path]) if not r.constant}
+    assert list(by_path[validated].steps) == [5000, 8000, 11000, 14000, 17000, 20000]
+    assert list(by_path[validated].train_steps) == [1000, 2000, 3000, 4000, 5000, 6000]
+    assert list(by_path[anchored].steps) == [1000, 2000, 3000, 4000, 5000, 6000]
+    train_axis = {r.path: r for r in find_runs([tmp_path], x="train") if not r.constant}
+    assert list(train_axis[validated].steps) == [1000, 2000, 3000, 4000, 5000, 6000]
+    # at 6000 interaction steps the validated run stands where it stood after phase 2
+    assert value_at(by_path[validated], 6000) == by_path[validated].values[0]
+    ends = {r["method"]: r for r in end_table(list(by_path.values()))}
+    assert {r["end_step"] for r in ends.values()} == {6000}
+    heads = {r["method"]: r for r in head_start_table(list(by_path.values()))}
+    assert {r["end_step"] for r in heads.values()} == {6000, 20000}
+    text = write_report([str(tmp_path)], tmp_path / "out")
+    assert "steps: interaction steps (training + validation) (x=interaction)" in text
+    assert "| task | method | interaction step |" in text
+    assert "end (interaction step)" in text
+    assert main(["report", str(tmp_path), f"out={tmp_path / 'out2'}", "x=train"]) == 0
+    assert "| task | method | training step |" in capsys.readouterr().out
+    with pytest.raises(ModemUserError, match="x='total' is not an axis; use one of interaction"):
+        write_report([str(tmp_path)], tmp_path / "out3", x="total")
+
+
+def test_a_retest_counts_the_kept_planners_validation_too(tmp_path):
+    """With handover_validation_retest, an evaluation whose row has a retest_kept value
+    validated the kept snapshot beside the planner: N more episodes."""
+    from modem.budget import budget_rows
+    from modem.config.train import TrainConfig
+
+    cfg = TrainConfig(handover_validation=20, handover_validation_bc=30)
+    rows = [{"step": "0", "phase": "bc", "episodes": "20"},
+            {"step": "1000", "phase": "seed", "episodes": "20", "validation_planner": "0.4",
+             "retest_kept": "nan"},
+            {"step": "2000", "phase": "interact", "episodes": "20", "validation_planner": "0.5",
+             "retest_kept": "0.6"},
+            {"step": "3000", "phase": "interact", "episodes": "20", "validation_planner": "0.5",
+             "retest_kept": ""}]  # fmt: skip
+    budget = budget_rows(rows, cfg, 100)
+    assert [b["validation_steps"] for b in budget] == [0, 5000, 9000, 11000]
+    assert [b["interaction_steps"] for b in budget] == [0, 6000, 11000, 14000]
+    with pytest.raises(ValueError, match="episode length is unknown"):
+        budget_rows(rows, cfg, None)
+    assert budget_rows(rows[:1], cfg, None)[0]["interaction_steps"] == 0  # nothing validated

@@ -38,8 +38,10 @@ commands:
                            one train run per combination (Hydra multirun) in runs/sweeps/NAME;
                            the same command again continues the sweep
   report RUN_DIR... [out=runs/report] [steps=[10000,50000,100000]] [archive=DIR]
+         [x=interaction|train]
                            tables (per task, per suite IQM, 95% bootstrap CIs) and curves;
-                           archive=DIR: also copy finished runs' logs (no checkpoints) there
+                           archive=DIR: also copy finished runs' logs (no checkpoints) there;
+                           x: steps counted with validation episodes (default) or without
   envs                     list tasks by suite (* = a task of the paper)
   envs show TASK [k=v ..]  save a frame and print the observation/action spec
                            keys: obs image_size frame_stack action_repeat seed camera
@@ -249,7 +251,7 @@ def cmd_report(args: list[str]) -> int:
         raise ModemUserError("usage: modem report RUN_DIR... [out=DIR] [steps=[1000,5000]]")
     cfg = compose("report", [a for a in args if a not in paths])
     out = Path(cfg.out)
-    print(write_report(paths, out, list(cfg.steps) if cfg.steps else None))
+    print(write_report(paths, out, list(cfg.steps) if cfg.steps else None, cfg.x))
     print(f"report: {out / 'report.md'}")
     if cfg.archive:
         archived, unfinished = archive_runs(paths, Path(cfg.archive))

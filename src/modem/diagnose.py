@@ -237,7 +237,7 @@ def diagnose(path: Path, states: int = 512, episodes: int = 2, log=None) -> dict
     successes: list[float] = []
     returns: list[float] = []
     if episodes:
-        successes, returns, _ = eval_episodes(recorder, envs, cfg, step, episodes)
+        successes, returns, _, _ = eval_episodes(recorder, envs, cfg, step, episodes)
     agent.planner.record_stats = False
     result["planner_rollouts"] = _mean_stats(recorder.records)
     result["rollout_episodes"] = episodes

@@ -227,7 +227,7 @@ def evaluate_checkpoint(
             agent.act_frozen_bc = controller == "bc"  # the frozen BC policy's own actions
             plan = plan and not d.phases.bc_only  # BC runs have only their policy
         step = int(state["progress"]["step"])
-        successes, returns, frames = eval_episodes(
+        successes, returns, frames, _ = eval_episodes(
             agent, envs, cfg, step, episodes, video, plan=plan, log=log, width=width,
             noise=noise, layouts=layouts, first=first,
         )  # fmt: skip

@@ -9,6 +9,10 @@ bootstrap confidence intervals over seeds; per suite, the interquartile mean (IQ
 (Agarwal et al., 2021) defines them. Partial and still-running runs count at the steps they
 have reached. The BC policy's evaluation at the end of phase 1 is reported as its own method,
 ``bc-policy``, at every step.
+
+Steps are read on one axis (``x``, modem.budget): ``interaction`` (the default: training plus
+validation steps, what a method costs in the environment; equal to training for methods that do
+not validate) or ``train`` (training steps alone). Evaluation episodes are never counted.
 """
 
 from __future__ import annotations
@@ -41,18 +45,22 @@ class Run:
     seed: int
     config: dict
     metric: str  # "success" or "return" (scored_metric; one per task)
-    steps: np.ndarray  # evaluation steps (interaction steps), BC row excluded
+    steps: np.ndarray  # evaluation steps on the report's axis (x), BC row excluded
     values: np.ndarray  # metric at those steps
     bc_value: float | None  # the BC policy after phase 1, when evaluated
     constant: bool = False  # the "bc-policy" pseudo-run: one value, valid at every step
     machine: str | None = None  # where its phase 1 ran (machine.json), if recorded
+    train_steps: np.ndarray | None = None  # the training steps of ``steps`` (None: the same)
 
 
-def read_run(path: Path, metric: str | None = None) -> Run | None:
+def read_run(path: Path, metric: str | None = None, x: str = "train") -> Run | None:
     """One run directory, or None when it has no evaluation yet; read by ``metric`` (default:
-    the run's own, ``scored_metric``)."""
+    the run's own, ``scored_metric``), its steps on the axis ``x`` (``train`` | ``interaction``:
+    training + validation steps, modem.budget; counted from the validation columns for runs
+    made before eval.csv had them)."""
     from omegaconf import OmegaConf
 
+    from modem.budget import AXES, budget_rows, episode_length_of
     from modem.config.train import augment_images, flat_dict, from_dict
     from modem.runlog import machine_label, read_machines, run_reward_type
 
@@ -77,18 +85,27 @@ def read_run(path: Path, metric: str | None = None) -> Run | None:
         length = _episode_length(task)
         if length is not None:
             config["bc_updates"] = 2 * int(config["demos"]) * length
+    if x not in AXES:
+        raise ModemUserError(f"x={x!r} is not an axis; use one of {', '.join(AXES)}")
     metric = metric or scored_metric(task, rows, run_reward_type(cfg))
     bc = [float(r[metric]) for r in rows if r["phase"] == "bc"]
+    try:
+        budget = budget_rows(rows, cfg, episode_length_of(task, path))
+    except ValueError as exc:
+        raise ModemUserError(f"{path}: {exc}; read it with x=train") from None
     curve = sorted(  # by step; at equal steps the later row (e.g. "final") wins in value_at
-        ((int(float(r["step"])), float(r[metric])) for r in rows if r["phase"] != "bc"),
+        ((b["train_steps"], b["interaction_steps"], float(r[metric]))
+         for r, b in zip(rows, budget, strict=True) if r["phase"] != "bc"),
         key=lambda row: row[0],
-    )
-    steps = np.array([s for s, _ in curve], dtype=np.int64)
-    values = np.array([v for _, v in curve], dtype=np.float64)
+    )  # fmt: skip
+    train = np.array([t for t, _, _ in curve], dtype=np.int64)
+    steps = train if x == "train" else np.array([i for _, i, _ in curve], dtype=np.int64)
+    values = np.array([v for _, _, v in curve], dtype=np.float64)
     machines = read_machines(path)
     return Run(path, task, suite_of(task), str(config["algo"]), int(config["seed"]), config,
                metric, steps, values, bc[-1] if bc else None,
-               machine=machine_label(machines[0]) if machines else None)  # fmt: skip
+               machine=machine_label(machines[0]) if machines else None,
+               train_steps=train)  # fmt: skip
 
 
 def scored_metric(task: str, rows: list[dict[str, str]], reward_type: str) -> str:
@@ -108,10 +125,9 @@ def _episode_length(task: str) -> int | None:
     """A benchmark task's interaction steps per episode, from its name alone (no suite is
     imported: archived runs are read without them); None for gym: tasks, whose length is
     their env's."""
-    from modem.envs.registry import ParsedTask, default_episode_length
+    from modem.budget import episode_length_of
 
-    suite = suite_of(task)
-    return default_episode_length(ParsedTask(suite, task, task.removeprefix("adroit-")))
+    return episode_length_of(task)
 
 
 def run_dirs(path: Path) -> list[Path]:
@@ -123,17 +139,17 @@ def run_dirs(path: Path) -> list[Path]:
     return sorted({c.parent for c in logs if c.is_file() and (c.parent / "config.yaml").is_file()})
 
 
-def find_runs(paths: list[str | Path]) -> list[Run]:
-    """Every run directory at or under ``paths`` (sorted, each once)."""
+def find_runs(paths: list[str | Path], x: str = "interaction") -> list[Run]:
+    """Every run directory at or under ``paths`` (sorted, each once), on the axis ``x``."""
     found: set[Path] = set()
     for p in map(Path, paths):
         if not p.exists():
             raise ModemUserError(f"{p} does not exist")
         found.update(run_dirs(p))
-    runs = [r for r in (read_run(p) for p in sorted(found)) if r is not None]
+    runs = [r for r in (read_run(p, x=x) for p in sorted(found)) if r is not None]
     by_success = {r.task for r in runs if r.metric == "success"}  # one metric per task
     runs = drop_duplicates([r if r.metric == "success" or r.task not in by_success
-                            else read_run(r.path, "success") for r in runs])  # fmt: skip
+                            else read_run(r.path, "success", x) for r in runs])  # fmt: skip
     if not any(len(r.steps) or r.bc_value is not None for r in runs):
         raise ModemUserError(
             f"no run with evaluations under {', '.join(map(str, paths))} "
@@ -289,6 +305,14 @@ def method_labels(runs: list[Run]) -> list[str]:
     return labels
 
 
+def _by_train_step(run: Run) -> dict[int, tuple[int, float]]:
+    """The run's evaluations by training step: (the step on the report's axis, value); at
+    equal training steps the later row wins, as in value_at."""
+    train = run.steps if run.train_steps is None else run.train_steps
+    return {int(t): (int(s), float(v)) for t, s, v in zip(train, run.steps, run.values,
+                                                          strict=True)}  # fmt: skip
+
+
 def value_at(run: Run, step: int) -> float | None:
     """The run's last evaluation at or before ``step``, if the run has reached ``step``."""
     if run.constant:
@@ -364,10 +388,13 @@ def head_start_table(runs: list[Run], seed: int = 0) -> list[dict]:
     it keep the demos' head start? Over the seeds of the group, each against its own BC level:
     ``bc`` (mean BC level, with its 95% bootstrap CI), ``after_phase_2`` (mean of each run's
     first evaluation after phase 1, the one at the end of seeding and model pretraining),
-    ``lowest_vs_bc`` (the lowest mean over seeds at any step that every seed reached, minus
-    ``bc``, and its ``lowest_step``), ``end`` (the mean at the last step every seed reached,
-    ``end_step``, with its CI) and ``above_bc``: the end's CI lies wholly above the BC's (None
-    for one seed, whose "CI" over seeds is a point and says nothing about the spread)."""
+    ``lowest_vs_bc`` (the lowest mean over seeds at any evaluation that every seed reached,
+    minus ``bc``, and its ``lowest_step``), ``end`` (the mean at the last evaluation every seed
+    reached, at ``end_step``, with its CI) and ``above_bc``: the end's CI lies wholly above the
+    BC's (None for one seed, whose "CI" over seeds is a point and says nothing about the
+    spread). The seeds' evaluations are matched by training step (every seed evaluates at the
+    same ones); a step reported is on the report's axis, the largest of the seeds' there (on
+    the interaction axis seeds may differ by the validation a retest adds)."""
     rng = np.random.default_rng(seed)
     groups: dict[tuple[str, str], list[Run]] = {}
     for run, label in zip(runs, method_labels(runs), strict=True):
@@ -376,20 +403,23 @@ def head_start_table(runs: list[Run], seed: int = 0) -> list[dict]:
     rows = []
     for (task, label), members in sorted(groups.items()):
         bc = np.array([r.bc_value for r in members], dtype=np.float64)
-        common = sorted(set.intersection(*(set(map(int, r.steps)) for r in members)))
+        evals = [_by_train_step(r) for r in members]
+        common = sorted(set.intersection(*(set(e) for e in evals)))
         if not common:
             continue
-        means = {step: float(np.mean([value_at(r, step) for r in members])) for step in common}
-        lowest = min(common, key=lambda step: (means[step], step))
+        means = {t: float(np.mean([e[t][1] for e in evals])) for t in common}
+        axis = {t: max(e[t][0] for e in evals) for t in common}
+        lowest = min(common, key=lambda t: (means[t], t))
         end = common[-1]
-        end_values = np.array([value_at(r, end) for r in members], dtype=np.float64)
+        end_values = np.array([e[end][1] for e in evals], dtype=np.float64)
         bc_lo, bc_hi = bootstrap_ci(bc, rng)
         end_lo, end_hi = bootstrap_ci(end_values, rng)
         rows.append(dict(task=task, method=label, n=len(members), bc=float(bc.mean()),
                          bc_ci_low=bc_lo, bc_ci_high=bc_hi,
                          after_phase_2=float(np.mean([r.values[0] for r in members])),
-                         lowest_vs_bc=means[lowest] - float(bc.mean()), lowest_step=lowest,
-                         end_step=end, end=means[end], end_ci_low=end_lo, end_ci_high=end_hi,
+                         lowest_vs_bc=means[lowest] - float(bc.mean()),
+                         lowest_step=axis[lowest], end_step=axis[end], end=means[end],
+                         end_ci_low=end_lo, end_ci_high=end_hi,
                          above_bc=bool(end_lo > bc_hi) if len(members) > 1 else None))  # fmt: skip
     return rows
 
@@ -459,10 +489,14 @@ def suite_table(runs: list[Run], steps: list[int], seed: int = 0) -> list[dict]:
     return rows
 
 
-def plot_curves(runs: list[Run], out_dir: Path, seed: int = 0) -> list[Path]:
-    """One PNG per task: mean over seeds per method vs interaction steps, shaded 95% bootstrap
-    CI; the BC policy (after phase 1) as a dashed level."""
+def plot_curves(
+    runs: list[Run], out_dir: Path, seed: int = 0, x: str = "interaction"
+) -> list[Path]:
+    """One PNG per task: mean over seeds per method vs steps on the axis ``x``, shaded 95%
+    bootstrap CI; the BC policy (after phase 1) as a dashed level."""
     import matplotlib
+
+    from modem.budget import AXES
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -497,7 +531,7 @@ def plot_curves(runs: list[Run], out_dir: Path, seed: int = 0) -> list[Path]:
                 xs, means, marker="o", markersize=3, label=f"{label} (n={len(group)})"
             )
             ax.fill_between(xs, lows, highs, alpha=0.2, color=line.get_color())
-        ax.set_xlabel("interaction steps")
+        ax.set_xlabel(AXES[x])
         ax.set_ylabel(f"eval {metric}")
         ax.set_title(task)
         ax.grid(alpha=0.3)
@@ -514,11 +548,14 @@ def plot_curves(runs: list[Run], out_dir: Path, seed: int = 0) -> list[Path]:
     return paths
 
 
-def markdown(rows: list[dict], columns: list[str]) -> str:
+def markdown(rows: list[dict], columns: list[str], names: dict[str, str] | None = None) -> str:
+    """A markdown table of ``rows``' ``columns``, headed by their ``names`` where given."""
+
     def fmt(v):
         return f"{v:.3g}" if isinstance(v, float) else "-" if v is None or v == "" else str(v)
 
-    lines = ["| " + " | ".join(columns) + " |", "|" + "---|" * len(columns)]
+    header = [(names or {}).get(c, c) for c in columns]
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(columns)]
     lines += ["| " + " | ".join(fmt(r[c]) for c in columns) + " |" for r in rows]
     return "\n".join(lines)
 
@@ -594,9 +631,16 @@ def controller_episodes(run_dir: Path, window: int) -> list[dict]:
     return out
 
 
-def write_report(paths: list[str], out: Path, steps: list[int] | None = None) -> str:
-    """Tables (markdown + CSV) and curves for the runs under ``paths``; returns the markdown."""
-    runs = find_runs(paths)
+def write_report(
+    paths: list[str], out: Path, steps: list[int] | None = None, x: str = "interaction"
+) -> str:
+    """Tables (markdown + CSV) and curves for the runs under ``paths``, their steps on the axis
+    ``x`` (modem.budget.AXES); returns the markdown."""
+    from modem.budget import AXES
+
+    if x not in AXES:
+        raise ModemUserError(f"x={x!r} is not an axis; use one of {', '.join(AXES)}")
+    runs = find_runs(paths, x)
     steps = steps or default_steps(runs)
     tasks = task_table(runs, steps)
     suites = suite_table(runs, steps)
@@ -610,21 +654,30 @@ def write_report(paths: list[str], out: Path, steps: list[int] | None = None) ->
             writer = csv.DictWriter(f, fieldnames=list(rows[0]) if rows else ["empty"])
             writer.writeheader()
             writer.writerows(rows)
-    plots = plot_curves(runs, out / "curves")
+    plots = plot_curves(runs, out / "curves", x=x)
+    unit = {"interaction": "interaction", "train": "training"}[x]
+    names = {"step": f"{unit} step", "lowest_step": f"lowest ({unit} step)",
+             "end_step": f"end ({unit} step)"}  # fmt: skip
     text = "\n\n".join([
         f"{len(runs)} runs; mean over seeds, 95% bootstrap CI (n = seeds that reached the step)",
+        f"steps: {AXES[x]} (x={x}); "
+        + ("a method's validation episodes count as what it costs; evaluation episodes are not "
+           "counted" if x == "interaction" else
+           "validation episodes are not counted (x=interaction counts them)"),
         machines_line(runs),
-        markdown(tasks, ["task", "method", "step", "metric", "n", "mean", "ci_low", "ci_high"]),
+        markdown(tasks, ["task", "method", "step", "metric", "n", "mean", "ci_low", "ci_high"],
+                 names),
         "IQM over tasks and seeds per suite, 95% stratified bootstrap CI",
-        markdown(suites, ["suite", "method", "step", "tasks", "n", "iqm", "ci_low", "ci_high"]),
+        markdown(suites, ["suite", "method", "step", "tasks", "n", "iqm", "ci_low", "ci_high"],
+                 names),
         "Head start (runs that evaluated their BC policy): mean over seeds against the same "
         "seeds' BC level; lowest = the lowest mean at a step every seed reached, minus BC; "
         "above_bc = the 95% CIs at the end and of BC do not overlap (- for one seed)",
-        markdown(head_start, HEAD_START_COLUMNS),
+        markdown(head_start, HEAD_START_COLUMNS, names),
         "At the end of each task's budget (the last step every run of the task reached): mean "
         "over seeds, 95% bootstrap CI; above = the methods whose CI lies wholly below this "
         "one's (methods with one seed are not compared)",
-        markdown(ends, END_COLUMNS),
+        markdown(ends, END_COLUMNS, names),
         "curves: " + ", ".join(str(p) for p in plots),
     ])  # fmt: skip
     (out / "report.md").write_text(text + "\n")
@@ -647,7 +700,9 @@ def machines_line(runs: list[Run]) -> str:
 def eval_summary(run_dir: Path) -> str | None:
     """One line on a run's evaluations, for the end of `modem train`: the BC policy's level
     after phase 1, the first evaluation after it (right after phase 2), the last one and the
-    controller it acted with (where the run validates), and the lowest after phase 1."""
+    controller it acted with (where the run validates), the lowest after phase 1, and the
+    budget: training and validation steps (modem.budget)."""
+    from modem.budget import budget_text, run_budget
     from modem.runlog import CsvLog, read_config, run_reward_type
 
     rows = CsvLog(run_dir / "eval.csv").rows()
@@ -677,6 +732,11 @@ def eval_summary(run_dir: Path) -> str | None:
         elif deployed == 0.0:
             end += " with the BC policy"
         parts += [end, f"lowest {value(lowest):.2f} ({at(lowest)})"]
+    try:
+        last_budget = run_budget(run_dir)[-1]
+        parts.append(budget_text(last_budget["train_steps"], last_budget["validation_steps"]))
+    except ValueError:  # a validated gym: run whose episode length is unknown
+        pass
     return f"eval {key}: " + "; ".join(parts)
 
 
@@ -690,7 +750,10 @@ def _number_or_none(text: str | None) -> float | None:
 
 
 def plot_eval(run_dir: Path) -> Path | None:
-    """eval.csv -> eval.png (success, or return where ``scored_metric`` says, with the 95% CI)."""
+    """eval.csv -> eval.png (success, or return where ``scored_metric`` says, with the 95% CI)
+    against training steps; where the run validated, interaction steps (training +
+    validation, modem.budget) on the top axis."""
+    from modem.budget import AXES, run_budget
     from modem.runlog import CsvLog, read_config, run_reward_type
 
     rows = CsvLog(run_dir / "eval.csv").rows()
@@ -717,9 +780,23 @@ def plot_eval(run_dir: Path) -> Path | None:
         bc = float(bc_rows[-1][key])
         ax.axhline(bc, color="grey", linestyle="--", label=f"BC policy after phase 1: {bc:.2f}")
     ax.legend(loc="best", fontsize=8)
-    ax.set_xlabel("interaction steps")
+    ax.set_xlabel(AXES["train"])
     ax.set_ylabel(f"eval {key}")
-    ax.set_title(f"{cfg.task}, algo={cfg.algo}, seed {cfg.seed}")
+    title = f"{cfg.task}, algo={cfg.algo}, seed {cfg.seed}"
+    try:
+        budget = run_budget(run_dir)
+    except ValueError:  # a validated gym: run whose episode length is unknown
+        budget = []
+    train = np.array([0] + [b["train_steps"] for b in budget], dtype=np.float64)
+    total = np.array([0] + [b["interaction_steps"] for b in budget], dtype=np.float64)
+    if len(budget) and total[-1] > train[-1] and np.all(np.diff(train) >= 0):
+        # the two axes map one onto the other through the evaluations' (training, total) pairs
+        ax.secondary_xaxis(
+            "top", functions=(lambda t: np.interp(t, train, total),
+                              lambda i: np.interp(i, total, train)),
+        ).set_xlabel(AXES["interaction"], fontsize=8)  # fmt: skip
+        title += f": {int(train[-1])} training + {int(total[-1] - train[-1])} validation steps"
+    ax.set_title(title, fontsize=9)
     ax.grid(alpha=0.3)
     out = run_dir / "eval.png"
     fig.tight_layout()

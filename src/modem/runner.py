@@ -16,7 +16,7 @@ from abc import ABC, abstractmethod
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Protocol
+from typing import Any, NamedTuple, Protocol
 
 import numpy as np
 import torch
@@ -68,6 +68,10 @@ class Progress:
     phase: str = "start"  # last completed phase: start | bc | seed | interact
     last_eval_step: int = -1
     last_success: float = float("nan")
+    # interaction steps outside training (modem.budget): validation episodes (they choose the
+    # deployed controller: part of the budget) and the reported evaluation's episodes
+    validation_steps: int = 0
+    eval_steps: int = 0
 
 
 def _number(text: str) -> float | str:
@@ -164,6 +168,15 @@ class EvalAgent(Protocol):
     ) -> np.ndarray: ...
 
 
+class EvalEpisodes(NamedTuple):
+    """What ``eval_episodes`` returns."""
+
+    successes: list[float]
+    returns: list[float]
+    frames: list[np.ndarray]  # the first episode's, when a video was asked for
+    steps: int  # interaction steps taken, a group's that was run again included
+
+
 def eval_episodes(
     agent: EvalAgent,
     envs: list[ModemEnv] | EnvWorkers,
@@ -178,7 +191,8 @@ def eval_episodes(
     noise: float = 0.0,
     layouts: str = "eval",
     first: int = 0,
-) -> tuple[list[float], list[float], list[np.ndarray]]:
+    record: list[_Collected] | None = None,
+) -> EvalEpisodes:
     """Evaluation episodes on fixed seeds (episode j: ``EVAL_SEED_BASE + 1000 seed + j``;
     ``layouts="training"``: the seeds of the run's training episodes ``first``, ``first + 1``
     .., to see how the agent does on layouts its training episodes had; ``"validation"``:
@@ -188,12 +202,16 @@ def eval_episodes(
     (``num_envs`` > 1), which give the same episodes. A group of episodes whose worker failed
     is run again on a new worker. ``noise`` > 0 adds clipped Gaussian noise of that std to
     every action (``policy_noise``), to see what noisy training episodes act like. Returns
-    successes, returns, and the frames of the first episode when ``video``."""
+    successes, returns, the frames of the first episode when ``video``, and the interaction
+    steps taken (every env's step, a failed group's included: they happened). ``record``
+    (a list) gets each episode's transitions (``_Collected``, in episode order; a group run
+    again gives its second run's), for validation episodes that are training data."""
     group = envs if isinstance(envs, EnvWorkers) else LocalEnvs(envs)
     width = len(group) if width is None else min(width, len(group))
     successes: list[float] = []
     returns: list[float] = []
     frames: list[np.ndarray] = []
+    taken = [0]  # _eval_group adds the steps it takes
     for first_episode in range(0, episodes, width):
         last = min(first_episode + width, episodes)
         seed_of = {"training": train_episode_seed, "validation": validation_episode_seed}.get(
@@ -201,9 +219,11 @@ def eval_episodes(
         )
         seeds = [seed_of(cfg.seed, first + j) for j in range(first_episode, last)]
         for _ in range(EVAL_ATTEMPTS):
+            collected = None if record is None else [_Collected(j) for j in range(len(seeds))]
             result = _eval_group(
-                agent, group, seeds, step, plan, video and first_episode == 0, noise
-            )
+                agent, group, seeds, step, plan, video and first_episode == 0, noise, taken,
+                collected,
+            )  # fmt: skip
             failed = dict(group.failed)
             for k, why in group.restart_failed():
                 log(f"evaluation at step {step}: environment worker {k} replaced ({why})")
@@ -219,10 +239,14 @@ def eval_episodes(
                 f"a row ({'; '.join(failed.values())})"
             )
         success, ret, group_frames = result
+        if record is not None and collected is not None:
+            for j, episode in enumerate(collected):
+                episode.index, episode.success = first + first_episode + j, bool(success[j])
+            record += collected
         successes += [float(x) for x in success]
         returns += ret
         frames = frames or group_frames
-    return successes, returns, frames
+    return EvalEpisodes(successes, returns, frames, taken[0])
 
 
 def _eval_group(
@@ -233,12 +257,19 @@ def _eval_group(
     plan: bool,
     video: bool,
     noise: float = 0.0,
+    taken: list[int] | None = None,
+    collected: list[_Collected] | None = None,
 ) -> tuple[list[bool], list[float], list[np.ndarray]] | None:
     """One group of evaluation episodes side by side (env k reset with ``seeds[k]``); None when
-    a worker failed on the way."""
+    a worker failed on the way. ``taken[0]`` grows by each env step taken; ``collected[k]``
+    gets env k's transitions (dropped where its simulator became unstable)."""
     obs = group.reset(seeds)
     if any(o is None for o in obs):
         return None
+    if collected is not None:
+        for k, o in enumerate(obs):
+            if not collected[k].observe(o):
+                collected[k].dropped = "simulator instability at step 0"
     n = len(seeds)
     ret, success, done = [0.0] * n, [False] * n, [False] * n
     frames: list[np.ndarray] = []
@@ -251,7 +282,15 @@ def _eval_group(
         for k, result in results.items():
             if result is None:
                 return None
+            if taken is not None:
+                taken[0] += 1
             obs[k], reward, _, truncated, info = result
+            if collected is not None and collected[k].dropped is None:
+                rec = collected[k]
+                rec.actions.append(np.clip(np.asarray(actions[k], dtype=np.float32), -1, 1))
+                rec.rewards.append(reward)
+                if info["unstable"] or not rec.observe(obs[k]):
+                    rec.dropped = f"simulator instability at step {len(rec.actions)}"
             ret[k] += reward
             success[k] = bool(info["success"])
             done[k] = truncated
@@ -606,10 +645,11 @@ class Runner(ABC):
     ) -> dict[str, float]:
         """``eval_episodes`` fixed-seed episodes with ``agent`` (in the environment workers
         when there are some); one row of eval.csv (plus ``columns``)."""
-        successes, returns, frames = eval_episodes(
+        successes, returns, frames, taken = eval_episodes(
             agent, self.evaluation_envs, self.cfg, step, self.cfg.eval_episodes,
             video=self.cfg.video, plan=plan, log=self.print, width=eval_width(self.cfg),
         )  # fmt: skip
+        self.progress.eval_steps += taken
         if frames:
             stem = self.run_dir / "videos" / f"eval-{step:07d}-{phase}"
             write_video(frames, stem, self.cfg.video_format)
@@ -621,6 +661,7 @@ class Runner(ABC):
             **summarize("return", returns),
             "episodes": len(successes),
             "wall_s": round(time.perf_counter() - self._start, 1),
+            **self.budget(step),
             **(columns or {}),
         }
         self.runlog.log("eval", row)
@@ -634,6 +675,31 @@ class Runner(ABC):
             f"return {row['return']:.1f}"
         )
         return row
+
+    def budget(self, step: int) -> dict[str, int]:
+        """The interaction steps so far besides training's ``step`` (modem.budget):
+        validation's, evaluation's, and training + validation."""
+        p = self.progress
+        return {"validation_steps": p.validation_steps, "eval_steps": p.eval_steps,
+                "interaction_steps": step + p.validation_steps}  # fmt: skip
+
+    def restore_progress(self, saved: dict[str, Any]) -> Progress:
+        """A checkpoint's ``progress``. One saved before the budget counters had them counts
+        its validation and evaluation steps from eval.csv up to its last evaluation, as
+        ``modem report`` reads such runs (modem.budget.budget_rows)."""
+        progress = Progress(**saved)
+        if "validation_steps" in saved and "eval_steps" in saved:
+            return progress
+        from modem.budget import budget_rows, episode_length_of
+
+        rows = [r for r in self.runlog.eval.rows()
+                if int(float(r["step"])) <= progress.last_eval_step]  # fmt: skip
+        length = episode_length_of(self.cfg.task, self.run_dir)
+        counted = budget_rows(rows, self.cfg, length or self.env.task_spec.episode_length)
+        if counted:
+            progress.validation_steps = counted[-1]["validation_steps"]
+            progress.eval_steps = counted[-1]["eval_steps"]
+        return progress
 
     def eval_due(self, step: int | None = None) -> bool:
         """True when ``step`` (default ``progress.step``) crossed an ``eval_every`` boundary
@@ -656,6 +722,7 @@ class Runner(ABC):
             "episode_return": ret,
             "episode_success": float(success),
             "steps_per_s": sps,
+            "interaction_steps": step + self.progress.validation_steps,
             **logs,
         }
         self.runlog.log("train", row)

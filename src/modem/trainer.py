@@ -36,7 +36,7 @@ from modem.agent.pretrained import frozen_encoder_path
 from modem.config.train import TrainConfig, augment_images, derive, to_dict
 from modem.demos.training import add_demos, load_training_demos
 from modem.runlog import load_checkpoint
-from modem.runner import Progress, Runner, _write, eval_episodes, eval_width, policy_noise
+from modem.runner import Runner, _Collected, _write, eval_episodes, eval_width, policy_noise
 
 SEED_POLICY_STD = 0.05  # phase 2: std of the BC policy's exploration noise (REFERENCE.md)
 EVAL_STREAM = 7  # the evaluation streams' key in their seed sequence (seed, step, EVAL_STREAM)
@@ -139,13 +139,59 @@ class Trainer(Runner):
         """``eval_episodes`` episodes planning without noise (``plan``) or with the policy;
         with ``handover_validation``, after phase 1, the validation first (``validate``)."""
         gate = self.agent.gate
+        validated = isinstance(gate, ValidationHandover) and plan and phase != "bc"
+        own_stream = self.cfg.handover_validation_cost != "full" or self.training_on_validation
+        if not validated or not own_stream:  # the evaluation draws after the validation, as before
+            with self.evaluation_streams(step):
+                if not validated:
+                    return self.evaluate_agent(self.agent, step, phase, plan=plan)
+                self.validate(step, gate)
+                columns = gate.eval_columns()
+                with self.deployed_planner(gate):
+                    return self.evaluate_agent(self.agent, step, phase, plan=plan, columns=columns)
+        # handover_validation_cost=lean / handover_validation_train: the evaluation draws from a
+        # stream of its own, whatever the validation took; validation episodes that are training
+        # data move the step on and are trained on after the evaluation
+        assert isinstance(gate, ValidationHandover)
         with self.evaluation_streams(step):
-            if not (isinstance(gate, ValidationHandover) and plan and phase != "bc"):
-                return self.evaluate_agent(self.agent, step, phase, plan=plan)
-            self.validate(step, gate)
-            columns = gate.eval_columns()
-            with self.deployed_planner(gate):
-                return self.evaluate_agent(self.agent, step, phase, plan=plan, columns=columns)
+            episodes = self.validate(step, gate)
+        start = self.progress.step
+        for episode in episodes:
+            self.add_validation_episode(episode)
+        step = self.progress.step
+        columns = gate.eval_columns()
+        with self.evaluation_streams(step, EVAL_STREAM + 1), self.deployed_planner(gate):
+            row = self.evaluate_agent(self.agent, step, phase, plan=plan, columns=columns)
+        if step > start:  # updates_per_step for every step of the validation episodes
+            logs = self.updates(step - start, start)
+            self.runlog.log("train", {"step": step, "phase": "validation", **logs})
+        return row
+
+    def record_training(self, bc_acted: bool | None, success: bool) -> None:
+        """A phase-3 training episode's success for handover_validation_cost=lean's screen
+        (``ValidationHandover.record_training``), where one controller acted it."""
+        gate = self.agent.gate
+        if isinstance(gate, ValidationHandover) and bc_acted is not None:
+            gate.record_training(bc=bc_acted, success=success)
+
+    @property
+    def training_on_validation(self) -> bool:
+        """``handover_validation_train``: validation episodes are training episodes."""
+        return self.cfg.handover_validation_train
+
+    def add_validation_episode(self, episode: _Collected) -> None:
+        """A validation episode that is training data: into the replay (unless its simulator
+        became unstable) and counted in ``progress.step``, with a train.csv row."""
+        steps = len(episode.actions)
+        self.progress.step += steps
+        if episode.dropped is None:
+            self.replay.add_episode(
+                np.stack(episode.frames) if episode.frames else None,
+                np.stack(episode.states) if episode.states else None,
+                np.stack(episode.actions),
+                np.asarray(episode.rewards, dtype=np.float32),
+            )
+        self.log_episode(float(sum(episode.rewards)), episode.success, "validation", {})
 
     @contextmanager
     def deployed_planner(self, gate: ValidationHandover) -> Iterator[None]:
@@ -170,7 +216,7 @@ class Trainer(Runner):
             load_acting_weights(self.agent, current)
 
     @contextmanager
-    def evaluation_streams(self, step: int) -> Iterator[None]:
+    def evaluation_streams(self, step: int, stream: int = EVAL_STREAM) -> Iterator[None]:
         """Evaluation's own random streams: the agent's generator (the planner's samples, the
         handover's draws) and torch's global one (policy noise) are seeded from (seed, step)
         for the evaluation and set back to training's state afterwards, so that evaluating
@@ -179,7 +225,7 @@ class Trainer(Runner):
         generator = self.agent.generator
         saved = generator.get_state()
         cuda = [generator.device.index or 0] if generator.device.type == "cuda" else []
-        seed = int(np.random.SeedSequence([self.cfg.seed, step, EVAL_STREAM]).generate_state(1)[0])
+        seed = int(np.random.SeedSequence([self.cfg.seed, step, stream]).generate_state(1)[0])
         with torch.random.fork_rng(devices=cuda):
             torch.default_generator.manual_seed(seed)
             if cuda:
@@ -190,36 +236,56 @@ class Trainer(Runner):
             finally:
                 generator.set_state(saved)
 
-    def validate(self, step: int, gate: ValidationHandover) -> None:
+    def validate(self, step: int, gate: ValidationHandover) -> list[_Collected]:
         """``handover_validation``: the frozen BC policy (once: it does not change) and the
         learned planner, each noise-free on validation layouts (the same ones, or with
-        ``handover_validation_retest`` this round's own, where the kept snapshot is validated
-        again beside the planner); the better one is the controller the next evaluations act
-        with (ValidationHandover)."""
-        controllers = ["bc", "planner"] if gate.bc is None else ["planner"]
+        ``handover_validation_retest`` / ``fresh_layouts`` this round's own, where a kept
+        snapshot is validated again beside the planner); the better one is the controller the
+        next evaluations act with (ValidationHandover). With handover_validation_cost=lean only
+        where it is due and a win possible, the planner's episodes stopped once the decision
+        is made. Returns the episodes' transitions where they are training data
+        (``handover_validation_train``), else nothing; their steps count in the budget."""
+        recorded: list[_Collected] | None = [] if self.training_on_validation else None
+        length = self.env.task_spec.episode_length
+        left = self.cfg.steps - self.progress.step  # validation as training: within the budget
+        n_bc = gate.n_bc if gate.bc is None else 0
+        first_stage = min(gate.stage or gate.episodes, gate.pilot or gate.episodes)
+        if recorded is not None and left < (n_bc + first_stage) * length:
+            gate.evaluations += 1
+            gate.validated_now = False
+            self.print(f"validation at step {step}: none (the run's {self.cfg.steps} steps are "
+                       "spent); evaluation acts with the last validation's choice")  # fmt: skip
+            return []
+        if not gate.validates_now():
+            self.print(f"validation at step {step}: none (not due, or the training episodes "
+                       "make no win possible); evaluation acts with the last validation's "
+                       "choice")  # fmt: skip
+            return []
         gate.kept_now = None
+        if gate.bc is None:
+            successes, returns = self._validation_episodes(step, gate, "bc", n_bc, 0, recorded)
+            gate.bc = (float(np.mean(successes)), float(np.mean(returns)))
+        limit = gate.episodes
+        if recorded is not None:
+            used = sum(len(e.actions) for e in recorded)
+            limit = min(limit, (left - used) // length)
+        successes, returns = [], []
+        while len(successes) < limit:
+            count = min(gate.stage or gate.episodes, limit - len(successes))
+            if gate.pilot and len(successes) < gate.pilot:
+                count = min(count, gate.pilot - len(successes))
+            first = gate.layouts_first() + len(successes)
+            more = self._validation_episodes(step, gate, "planner", count, first, recorded)
+            successes += more[0]
+            returns += more[1]
+            if gate.stop_after(round(sum(successes)), len(successes)):
+                break
+        gate.planner = (float(np.mean(successes)), float(np.mean(returns)))
+        gate.planner_episodes = len(successes)
         if gate.retest and self.deployed_weights is not None:
-            controllers.append("kept")
-        for controller in controllers:
-            bc_side = controller == "bc"
-            gate.forced = "bc" if bc_side else "planner"
-            try:
-                with self.kept_weights(controller == "kept"):
-                    successes, returns, _ = eval_episodes(
-                        self.agent, self.evaluation_envs, self.cfg, step,
-                        gate.n_bc if bc_side else gate.episodes, plan=True, log=self.print,
-                        width=eval_width(self.cfg), layouts="validation",
-                        first=0 if bc_side else gate.layouts_first(),
-                    )  # fmt: skip
-            finally:
-                gate.forced = None
-            result = (float(np.mean(successes)), float(np.mean(returns)))
-            if bc_side:
-                gate.bc = result
-            elif controller == "planner":
-                gate.planner = result
-            else:
-                gate.kept_now = result
+            kept = self._validation_episodes(step, gate, "kept", gate.episodes,
+                                             gate.layouts_first(), recorded)  # fmt: skip
+            gate.kept_now = (float(np.mean(kept[0])), float(np.mean(kept[1])))
         (bc, bc_ret), (pl, pl_ret) = gate.bc, gate.planner
         if gate.consider(step):  # keep=best: this planner is the one to deploy from now on
             self.deployed_weights = acting_weights(self.agent)
@@ -233,12 +299,42 @@ class Trainer(Runner):
             chosen = "planner"
         if gate.kept_now is not None:
             chosen += f"; the kept planner validated {gate.kept_now[0]:.2f} on this round's layouts"
-        sides = gate.episodes if gate.n_bc == gate.episodes else f"{gate.episodes} / {gate.n_bc}"
+        ran = gate.planner_episodes
+        sides = ran if gate.n_bc == ran else f"{ran} / {gate.n_bc}"
+        stopped = f" (stopped after {ran} of {gate.episodes})" if gate.stopped_early else ""
         self.print(
             f"validation at step {step}: planner {pl:.2f} (return {pl_ret:.1f}), BC policy "
-            f"{bc:.2f} ({bc_ret:.1f}) over {sides} episodes, p = {gate.p_value():.3f} "
+            f"{bc:.2f} ({bc_ret:.1f}) over {sides} episodes{stopped}, p = {gate.p_value():.3f} "
             f"(alpha {gate.alpha:g}): evaluation acts with the {chosen}"
         )
+        return recorded or []
+
+    def _validation_episodes(
+        self,
+        step: int,
+        gate: ValidationHandover,
+        controller: str,
+        count: int,
+        first: int,
+        recorded: list[_Collected] | None,
+    ) -> tuple[list[float], list[float]]:
+        """``count`` noise-free validation episodes from layout ``first`` on with the frozen BC
+        policy, the current planner or the kept snapshot (``controller``); their steps go to
+        the budget's ``validation_steps``, or with ``recorded`` (training data) their
+        transitions into it. Returns successes and returns."""
+        gate.forced = "bc" if controller == "bc" else "planner"
+        try:
+            with self.kept_weights(controller == "kept"):
+                successes, returns, _, taken = eval_episodes(
+                    self.agent, self.evaluation_envs, self.cfg, step, count, plan=True,
+                    log=self.print, width=eval_width(self.cfg), layouts="validation",
+                    first=first, record=recorded,
+                )  # fmt: skip
+        finally:
+            gate.forced = None
+        if recorded is None:
+            self.progress.validation_steps += taken  # part of the budget (modem.budget)
+        return successes, returns
 
     # -- checkpoints -----------------------------------------------------------------------
     def state_dict(self) -> dict[str, Any]:
@@ -285,7 +381,7 @@ class Trainer(Runner):
             self.replay.load_state_dict(state["replay"])
         if self.demo_buffer is not None and state["demo_buffer"] is not None:
             self.demo_buffer.load_state_dict(state["demo_buffer"])
-        self.progress = Progress(**state["progress"])
+        self.progress = self.restore_progress(state["progress"])
 
     @property
     def complete(self) -> bool:
@@ -438,6 +534,7 @@ class Trainer(Runner):
 
                 ret, success = self.run_episode(act)
                 self.agent.record_episode(ret)  # evidence for handover_gate / handover_evidence
+                self.record_training(self.agent.bc_acted_episode, success)
                 logs = self.updates(self.progress.step - start_step, start_step)
                 if bc_shares:  # the share of this episode's actions that were the BC policy's
                     logs["bc_action_share"] = float(np.mean(bc_shares))
@@ -495,7 +592,11 @@ class Trainer(Runner):
             return actions
 
         step = start_step
-        for episode in self.run_episodes(act, self.episodes_to_run(self.cfg.steps)):
+        episodes = self.run_episodes(act, self.episodes_to_run(self.cfg.steps))
+        controllers = self.agent.episode_controllers  # the batch's, before an evaluation acts
+        for k, episode in enumerate(episodes):
+            if controllers is not None and len(controllers) == len(episodes):
+                self.record_training(controllers[k], episode.success)
             logs = self.updates(episode.steps, step)
             step = episode.end_step
             if bc_shares:

@@ -15,6 +15,7 @@ import torch
 from modem.agent.augment import random_shift, shift_pad
 from modem.agent.compiled import HotPaths, eager_notes, hot_paths
 from modem.agent.handover import (
+    VALIDATION_COSTS,
     EvidenceHandover,
     HandoverGate,
     SystematicDraws,
@@ -114,6 +115,7 @@ class AnchorConfig:
     handover_validation_bc: int = 0  # ours: the BC side's episodes (0 = the same N; same)
     handover_validation_keep: str = "last"  # ours: last | best, the planner deployed (same)
     handover_validation_retest: bool = False  # ours: keep=best's snapshot validated again (same)
+    handover_validation_cost: str = "full"  # ours: full | lean, what validation pays (same)
 
     @property
     def needs_bc_model(self) -> bool:
@@ -217,6 +219,7 @@ class TDMPCAgent:
                 bc_episodes=config.anchor.handover_validation_bc or None,
                 keep=config.anchor.handover_validation_keep,
                 retest=config.anchor.handover_validation_retest,
+                **VALIDATION_COSTS[config.anchor.handover_validation_cost],
             )
             if config.anchor.handover_validation > 0
             else HandoverGate()
@@ -252,6 +255,14 @@ class TDMPCAgent:
         if self.cfg.anchor.mix_unit != "episode" or self._episode_bc is None:
             return None
         return bool(self._episode_bc[0]) if len(self._episode_bc) == 1 else None
+
+    @property
+    def episode_controllers(self) -> list[bool] | None:
+        """With ``mix_unit=episode``: for each training episode of the current (or just
+        finished) batch, whether the BC controller acted it; None otherwise."""
+        if self.cfg.anchor.mix_unit != "episode" or self._episode_bc is None:
+            return None
+        return [bool(b) for b in self._episode_bc]
 
     def record_episode(self, episode_return: float) -> None:
         """After a training episode (one environment): its return, for the handover's rule."""

@@ -123,6 +123,7 @@ def build_agent(
             handover_validation_bc=cfg.handover_validation_bc,
             handover_validation_keep=cfg.handover_validation_keep,
             handover_validation_retest=cfg.handover_validation_retest,
+            handover_validation_cost=cfg.handover_validation_cost,
         ),
     )
     agent = TDMPCAgent(

@@ -160,6 +160,13 @@ def planner_p_value(
     return float(fisher_exact(table, alternative="greater").pvalue)
 
 
+# handover_validation_cost: what each level sets in ValidationHandover (docstring)
+VALIDATION_COSTS: dict[str, dict[str, Any]] = {
+    "full": {},
+    "lean": dict(every=2, screen=5, screen_margin=0.1, stage=5, pilot=5, fresh_layouts=True),
+}
+
+
 @dataclass
 class ValidationHandover:
     """Deploy by validation (ours, ``handover_validation=N``; docs/results.md section 5).
@@ -210,7 +217,24 @@ class ValidationHandover:
     the test puts the planner ahead of the BC policy and it does at least as well as the
     snapshot on this round's layouts, and evaluation deploys the snapshot only while its
     pooled record passes the test against the BC policy. Costs N more planner episodes per
-    evaluation once a snapshot is kept."""
+    evaluation once a snapshot is kept.
+
+    What validation costs (issue 47: every validation episode is an episode in the
+    environment, counted in a run's budget) is cut by ``VALIDATION_COSTS["lean"]``
+    (``handover_validation_cost=lean``), screened over the archived runs by
+    ``benchmarks/validation_replay.py --rule screen:5:0.1+pilot:5+futility:5+every:2``:
+    ``every`` = k validates at every k-th evaluation after phase 1 only (the others deploy what
+    the last validation chose); ``screen`` = W validates only where the planner's last W
+    training episodes (``record_training``) succeeded at least ``screen_margin`` more often
+    than the BC controller's last W (a win is then possible; the training episodes are biased
+    evidence for deployment, so they only decide whether to pay for the unbiased one);
+    ``stage`` = b runs the planner's N episodes b at a time and stops once the decision cannot
+    change (:meth:`futile`: even if every episode left succeeded, the planner would not pass
+    the test, or with keep=best not reach the kept snapshot's validation); ``pilot`` = n also
+    stops after the first n episodes unless their success rate is above the BC policy's
+    validation; ``fresh_layouts`` validates each round on layouts of its own (round r:
+    validation episodes r N .. r N + N - 1, as ``retest``), so that a pilot's first layouts are
+    not the same ones every time."""
 
     episodes: int = 20
     alpha: float = 0.2
@@ -225,6 +249,17 @@ class ValidationHandover:
     best_episodes: int = 0  # keep=best: the validation episodes ``best`` pools
     kept_now: tuple[float, float] | None = None  # retest: the snapshot's validation this round
     rounds: int = 0  # the planner's validations so far (retest: round r's own layouts)
+    every: int = 1  # validate at every ``every``-th evaluation after phase 1
+    screen: int = 0  # > 0: validate only where the last ``screen`` training episodes say a win
+    screen_margin: float = 0.0  # ... is possible: the planner's success >= the BC's + this
+    stage: int = 0  # > 0: the planner's episodes this many at a time, stopped once futile
+    pilot: int = 0  # > 0: stop after this many unless their success beats the BC policy's
+    fresh_layouts: bool = False  # each round's validation on layouts of its own
+    planner_episodes: int = 0  # the episodes the last planner validation ran (<= N)
+    evaluations: int = 0  # evaluations after phase 1 so far (``every`` counts them)
+    validated_now: bool = False  # whether the last evaluation validated
+    planner_train: deque = field(default_factory=deque)  # ``screen``: training successes
+    bc_train: deque = field(default_factory=deque)
 
     def __post_init__(self) -> None:
         if self.keep not in ("last", "best"):
@@ -237,18 +272,85 @@ class ValidationHandover:
             raise ValueError(f"alpha={self.alpha} must be in (0, 1]")
         if self.bc_episodes is not None and self.bc_episodes < 1:
             raise ValueError(f"bc_episodes={self.bc_episodes} must be >= 1 (or None)")
+        if self.every < 1 or min(self.screen, self.stage, self.pilot) < 0:
+            raise ValueError(f"every={self.every} must be >= 1, screen={self.screen}, "
+                             f"stage={self.stage}, pilot={self.pilot} >= 0")  # fmt: skip
+        if self.retest and (self.stage or self.pilot):
+            raise ValueError("stage / pilot stop the planner's validation early; retest pools "
+                             "the kept snapshot's validations: one or the other")  # fmt: skip
 
     @property
     def n_bc(self) -> int:
         """The BC policy's validation episodes."""
         return self.episodes if self.bc_episodes is None else self.bc_episodes
 
+    @property
+    def stopped_early(self) -> bool:
+        """Whether the last planner validation stopped before N episodes (``stage`` /
+        ``pilot``: it could no longer change the decision, or its pilot trailed)."""
+        return 0 < self.planner_episodes < self.episodes
+
     def p_value(self) -> float:
         """One-sided p of "the planner succeeds more often" (Fisher's exact test on the two
-        validations' success counts); nan before both are measured."""
+        validations' success counts, the planner's over the episodes it ran); nan before both
+        are measured."""
         if self.bc is None or self.planner is None:
             return float("nan")
-        return planner_p_value(self.planner[0], self.bc[0], self.episodes, self.n_bc)
+        return planner_p_value(
+            self.planner[0], self.bc[0], self.planner_episodes or self.episodes, self.n_bc
+        )
+
+    def record_training(self, *, bc: bool, success: bool) -> None:
+        """One phase-3 training episode's success and whether the BC controller acted it
+        (``screen``'s evidence)."""
+        if self.screen:
+            record = self.bc_train if bc else self.planner_train
+            record.append(float(success))
+            while len(record) > self.screen:
+                record.popleft()
+
+    def screen_passes(self) -> bool:
+        """``screen``: whether the planner's last training episodes make a win possible (its
+        success at least the BC controller's, or without BC episodes its validation, plus
+        ``screen_margin``); no planner episodes yet: no."""
+        if not self.screen:
+            return True
+        if not self.planner_train:
+            return False
+        ref = (sum(self.bc_train) / len(self.bc_train) if self.bc_train
+               else self.bc[0] if self.bc is not None else 0.0)  # fmt: skip
+        planner = sum(self.planner_train) / len(self.planner_train)
+        return planner >= ref + self.screen_margin - 1e-9
+
+    def validates_now(self) -> bool:
+        """Called once per evaluation after phase 1: whether this one validates (every
+        ``every``-th, where ``screen`` passes); sets ``validated_now``."""
+        self.evaluations += 1
+        due = (self.evaluations - 1) % self.every == 0
+        self.validated_now = due and self.screen_passes()
+        return self.validated_now
+
+    def stop_after(self, successes: int, episodes: int) -> bool:
+        """After ``successes`` of the planner's first ``episodes`` validation episodes this
+        round: stop here? At a ``pilot`` whose success is not above the BC policy's
+        validation, and at the end of a ``stage`` where it is ``futile``."""
+        if episodes >= self.episodes:
+            return True
+        assert self.bc is not None
+        if self.pilot and episodes == self.pilot and successes / episodes <= self.bc[0]:
+            return True
+        return bool(self.stage) and episodes % self.stage == 0 and self.futile(successes, episodes)
+
+    def futile(self, successes: int, episodes: int) -> bool:
+        """After ``successes`` of the planner's first ``episodes`` validation episodes, whether
+        the decision is already made: even with every one of the N - ``episodes`` left a
+        success, the planner would not pass the test against the BC policy, or (keep=best, a
+        snapshot kept) its validation would stay below the snapshot's, so that it would not be
+        deployed whatever they give."""
+        rate = (successes + self.episodes - episodes) / self.episodes
+        if not self._ahead_of_bc((rate, 0.0), self.episodes):
+            return True
+        return self.keep == "best" and self.best is not None and rate < self.best[0]
 
     def _ahead_of_bc(self, record: tuple[float, float] | None, episodes: int) -> bool:
         """Whether a planner's validation ``record`` over ``episodes`` passes the test against
@@ -258,12 +360,14 @@ class ValidationHandover:
         return planner_p_value(record[0], self.bc[0], episodes, self.n_bc) <= self.alpha
 
     def planner_better(self) -> bool:
+        if self.stopped_early:  # stopped because it could no longer pass (futile)
+            return False
         return self._ahead_of_bc(self.planner, self.episodes)
 
     def layouts_first(self) -> int:
         """The first validation episode of this round's planner validation: 0, or with
-        ``retest`` round r's own, r N (the BC policy's are 0 ..)."""
-        return self.rounds * self.episodes if self.retest else 0
+        ``retest`` or ``fresh_layouts`` round r's own, r N (the BC policy's are 0 ..)."""
+        return self.rounds * self.episodes if self.retest or self.fresh_layouts else 0
 
     def kept_better(self) -> bool:
         """retest: whether the kept snapshot's pooled validation passes the test against the
@@ -332,12 +436,19 @@ class ValidationHandover:
             **({"deployed_episodes": float(self.best_episodes) if self.best else nan,
                 "retest_kept": nan if self.kept_now is None else self.kept_now[0]}
                if self.retest else {}),
+            **({"validated": float(self.validated_now),
+                "validation_planner_episodes": float(self.planner_episodes)}
+               if self.every > 1 or self.screen or self.stage or self.pilot else {}),
         }  # fmt: skip
 
     def state_dict(self) -> dict[str, Any]:
         return {"bc": self.bc, "planner": self.planner, "best": self.best,
                 "best_step": self.best_step, "best_episodes": self.best_episodes,
-                "kept_now": self.kept_now, "rounds": self.rounds}  # fmt: skip
+                "kept_now": self.kept_now, "rounds": self.rounds,
+                "planner_episodes": self.planner_episodes,
+                "evaluations": self.evaluations, "validated_now": self.validated_now,
+                "planner_train": list(self.planner_train),
+                "bc_train": list(self.bc_train)}  # fmt: skip
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         def pair(value) -> tuple[float, float] | None:
@@ -349,6 +460,13 @@ class ValidationHandover:
         # checkpoints from before retest: one validation behind the snapshot, rounds uncounted
         self.best_episodes = int(state.get("best_episodes", self.episodes if self.best else 0))
         self.rounds = int(state.get("rounds", 0))
+        # checkpoints from before sequential validation: every validation ran N episodes
+        self.planner_episodes = int(state.get("planner_episodes", self.episodes if self.planner
+                                              else 0))  # fmt: skip
+        self.evaluations = int(state.get("evaluations", self.rounds))
+        self.validated_now = bool(state.get("validated_now", self.planner is not None))
+        self.planner_train = deque(float(x) for x in state.get("planner_train", ()))
+        self.bc_train = deque(float(x) for x in state.get("bc_train", ()))
 
 
 @dataclass

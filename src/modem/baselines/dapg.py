@@ -44,7 +44,7 @@ from modem.config.train import TrainConfig, to_dict
 from modem.demos.training import load_training_demos
 from modem.envs import ModemEnv
 from modem.errors import ModemUserError
-from modem.runner import Progress, Runner, _write, make_train_env, train_episode_seed
+from modem.runner import Runner, _write, make_train_env, train_episode_seed
 
 
 # -- rollouts ---------------------------------------------------------------------------------
@@ -336,7 +336,7 @@ class DAPGRunner(Runner):
         self.iteration = int(state["iteration"])
         self.rng.bit_generator.state = state["numpy_rng"]
         torch.set_rng_state(state["torch_rng"])
-        self.progress = Progress(**state["progress"])
+        self.progress = self.restore_progress(state["progress"])
 
     # -- modem eval -------------------------------------------------------------------------
     @staticmethod

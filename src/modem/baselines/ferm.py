@@ -66,7 +66,7 @@ from modem.baselines.sac import (
 from modem.config.train import TrainConfig, augment_images, to_dict
 from modem.demos.training import add_demos, load_training_demos
 from modem.envs import ModemEnv, TaskSpec
-from modem.runner import Progress, Runner, _write
+from modem.runner import Runner, _write
 
 # CURL/FERM's Adam betas: actor and critic (--actor_beta/--critic_beta 0.9), temperature
 # (--alpha_beta 0.5); the encoder/CURL optimiser uses PyTorch's default (0.9, 0.999).
@@ -401,7 +401,7 @@ class FERMRunner(Runner):
         torch.set_rng_state(state["torch_rng"])
         self.rng.bit_generator.state = state["numpy_rng"]
         self.replay.load_state_dict(state["replay"])
-        self.progress = Progress(**state["progress"])
+        self.progress = self.restore_progress(state["progress"])
 
     def checkpoint(self) -> None:
         self.replay.flush()

@@ -112,7 +112,10 @@ class DemosConvertConfig:
 class ReportConfig:
     paths: list[str] = field(default_factory=list)  # run directories or folders holding them
     out: str = "runs/report"  # folder for report.md, tasks.csv, suites.csv and curves/
-    steps: list[int] | None = None  # interaction steps for the tables; null = 5 evenly spaced
+    steps: list[int] | None = None  # steps (on the x axis) for the tables; null = 5 evenly spaced
+    # the axis of steps: interaction (training + validation episodes, what a method costs in the
+    # environment; the same as training for methods that do not validate) | train
+    x: str = "interaction"
     # also copy each finished run's results (config.yaml, eval.csv, train.csv, complete.json;
     # no checkpoint) into this folder, as <folder>/<name of each path given>/...: small enough
     # to commit, reported the same, and a sweep copied back skips its finished runs

@@ -236,6 +236,17 @@ class TrainConfig:
     # it (0.12 above its evaluation at 20K, results.md section 5). Costs N more episodes per
     # evaluation once a snapshot is kept
     handover_validation_retest: bool = False
+    # what validation pays (ours, issue 47; every validation episode is an episode in the
+    # environment, counted in the run's interaction steps): full = N planner episodes at every
+    # evaluation | lean = only at every 2nd evaluation and where the planner's last 5 training
+    # episodes succeeded 0.1 more often than the BC controller's, its N episodes 5 at a time,
+    # stopped once the decision cannot change or when the first 5 do not beat the BC policy's
+    # validation, each round on layouts of its own (handover.py VALIDATION_COSTS)
+    handover_validation_cost: str = "full"
+    # ours: validation episodes are training episodes: added to the replay, counted in
+    # `steps` (not on top of it), trained on (updates_per_step each); a run never validates
+    # beyond its `steps`, so its last evaluations may deploy an earlier validation's choice
+    handover_validation_train: bool = False
     # MoDem-V2's ensemble: q_pairs pairs of Q heads (each bootstraps from its own target pair;
     # the policy maximises their mean of pair minima); the planner scores a sequence by
     # value_min_w * min + value_mean_w * mean + value_std_w * std over every head's return
@@ -645,6 +656,25 @@ def check_anchor(cfg: TrainConfig) -> None:
             "handover_validation_retest=true validates the kept planner again: it needs "
             "handover_validation_keep=best (or remedies=validated-best); handover_validation_keep="
             f"{cfg.handover_validation_keep}"
+        )
+    if cfg.handover_validation_cost not in ("full", "lean"):
+        raise ModemUserError(
+            f"handover_validation_cost={cfg.handover_validation_cost!r} is not allowed: use full "
+            "(N planner episodes at every evaluation) or lean (fewer, where a win is possible)"
+        )
+    if cfg.handover_validation == 0 and (
+        cfg.handover_validation_cost != "full" or cfg.handover_validation_train
+    ):
+        key = "handover_validation_train=true" if cfg.handover_validation_train else (
+            f"handover_validation_cost={cfg.handover_validation_cost}")  # fmt: skip
+        raise ModemUserError(
+            f"{key} is about handover_validation's episodes: set handover_validation=N too (or "
+            "remedies=validated-best), or leave it out"
+        )
+    if cfg.handover_validation_retest and cfg.handover_validation_cost != "full":
+        raise ModemUserError(
+            f"handover_validation_cost={cfg.handover_validation_cost} stops validations early, "
+            "and handover_validation_retest=true pools the kept planner's: set one"
         )
     if cfg.handover_validation == 0 and (
         cfg.handover_validation_alpha != TrainConfig.handover_validation_alpha

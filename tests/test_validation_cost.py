@@ -1,0 +1,140 @@
+"""What validation costs (issue 47): handover_validation_cost=lean (validate every 2nd
+evaluation where the training episodes make a win possible, stop once the decision is made) and
+handover_validation_train (validation episodes are training episodes), and their budget."""
+
+from __future__ import annotations
+
+import pytest
+
+from modem.agent.handover import VALIDATION_COSTS, ValidationHandover
+from modem.config.train import TrainConfig, check
+from modem.errors import ModemUserError
+from modem.runner import EvalEpisodes
+from tiny import TINY_RUN, rows
+
+TINY = {**TINY_RUN, "eval_episodes": 2}
+
+
+def lean(**kw) -> ValidationHandover:
+    return ValidationHandover(episodes=20, keep="best", **{**VALIDATION_COSTS["lean"], **kw})
+
+
+def test_futility_stops_only_where_no_outcome_of_the_rest_could_deploy_the_planner():
+    gate = lean(pilot=0)
+    gate.bc = (0.5, 0.0)
+    # 10 / 20 against 10 / 20 is no win; 15 / 20 passes at alpha 0.2 (p ~ 0.05)
+    assert gate.futile(0, 10)  # at most 10 / 20
+    assert not gate.futile(5, 10)  # 15 / 20 still possible
+    assert gate.stop_after(0, 10) and not gate.stop_after(5, 10)
+    assert not gate.stop_after(0, 7)  # not at a stage's end
+    gate.best = (0.9, 0.0)  # a kept snapshot at 18 / 20: 17 / 20 could no longer replace it
+    assert gate.futile(7, 10) and not gate.futile(8, 10)
+    assert gate.stop_after(20, 20)  # all N run
+
+
+def test_the_pilot_stops_unless_it_beats_the_bc_policys_validation():
+    gate = lean(stage=0)
+    gate.bc = (0.4, 0.0)
+    assert gate.stop_after(2, 5)  # 0.4: not above
+    assert not gate.stop_after(3, 5)  # 0.6
+    gate.planner, gate.planner_episodes = (0.4, 0.0), 5
+    assert gate.stopped_early and not gate.planner_better() and not gate.consider(100)
+
+
+def test_lean_validates_every_second_evaluation_where_the_training_episodes_allow_a_win():
+    gate = lean()
+    assert [gate.validates_now() for _ in range(2)] == [False, False]  # no planner episodes
+    for success in (1, 1, 0, 1, 0):
+        gate.record_training(bc=False, success=bool(success))
+    for success in (1, 0, 0, 1, 0, 1, 0):  # the BC controller's last 5: 0.4
+        gate.record_training(bc=True, success=bool(success))
+    assert list(gate.bc_train) == [0.0, 1.0, 0.0, 1.0, 0.0] and gate.screen_passes()  # 0.6
+    assert [gate.validates_now() for _ in range(4)] == [True, False, True, False]
+    gate.record_training(bc=True, success=True)  # BC 0.6: the planner is not 0.1 ahead
+    assert not gate.screen_passes() and not gate.validates_now() and not gate.validates_now()
+    state = gate.state_dict()
+    again = lean()
+    again.load_state_dict(state)
+    assert (again.evaluations, list(again.bc_train)) == (gate.evaluations, list(gate.bc_train))
+    full = ValidationHandover(episodes=20)
+    assert all(full.validates_now() for _ in range(3))  # full: every evaluation
+    assert full.layouts_first() == 0 and lean().layouts_first() == 0
+    fresh = lean()
+    fresh.rounds = 2
+    assert fresh.layouts_first() == 40  # each round on layouts of its own
+
+
+def test_bad_validation_cost_settings_say_what_to_do():
+    with pytest.raises(ModemUserError, match="handover_validation_cost='cheap' is not allowed"):
+        check(TrainConfig(handover_validation_cost="cheap"))
+    with pytest.raises(ModemUserError, match="set handover_validation=N too"):
+        check(TrainConfig(handover_validation_train=True))
+    with pytest.raises(ModemUserError, match="handover_validation_retest=true pools"):
+        check(TrainConfig(remedies="validated-best", handover_validation=20,
+                          handover_validation_keep="best", handover_validation_retest=True,
+                          handover_validation_cost="lean", mix_steps=100,
+                          bc_centre_std=0.0))  # fmt: skip
+
+
+def test_a_lean_validation_runs_in_stages_and_stops_once_decided(tmp_path, demo_cache,
+                                                                  monkeypatch):  # fmt: skip
+    import modem.trainer
+    from modem.trainer import Trainer
+
+    cfg = TrainConfig(**TINY, handover_validation=20, handover_validation_keep="best",
+                      handover_validation_cost="lean", mix_steps=200,
+                      bc_centre_std=0.0)  # fmt: skip
+    trainer = Trainer(cfg, tmp_path / "r", log=lambda _: None)
+    gate = trainer.agent.gate
+    calls = []
+
+    def fake_eval(agent, envs, cfg, step, episodes, *, layouts, first, record, **_):
+        calls.append((gate.forced, first, episodes))
+        wins = 0.5 if gate.forced == "bc" else 0.2
+        return EvalEpisodes([wins] * episodes, [-50.0] * episodes, [], 100 * episodes)
+
+    monkeypatch.setattr(modem.trainer, "eval_episodes", fake_eval)
+    assert trainer.validate(100, gate) == [] and calls == []  # no planner episodes yet
+    for _ in range(5):
+        gate.record_training(bc=False, success=True)
+    trainer.validate(200, gate)  # the 2nd evaluation: not due
+    assert calls == [] and trainer.progress.validation_steps == 0
+    trainer.validate(300, gate)  # BC once, then a pilot of 5 that does not beat it
+    assert calls == [("bc", 0, 20), ("planner", 0, 5)]
+    assert gate.planner_episodes == 5 and not gate.deploys_planner()
+    assert trainer.progress.validation_steps == 2500
+    assert gate.eval_columns()["validated"] == 1.0
+
+
+def test_validation_episodes_that_are_training_data_count_once(tmp_path, demo_cache):
+    """handover_validation_train: each validation episode goes into the replay and counts in
+    the run's steps, with a train.csv row; nothing is counted on top (validation_steps 0), and
+    the run ends at its steps."""
+    from modem.config.train import apply_preset
+    from modem.entry import train
+    from modem.runlog import load_checkpoint
+
+    keys = {
+        "remedies",
+        "handover_validation",
+        "handover_validation_bc",
+        "handover_validation_train",
+    }
+    cfg = TrainConfig(**{**TINY, "steps": 600}, remedies="validated-best", handover_validation=1,
+                      handover_validation_bc=1, handover_validation_train=True,
+                      run_dir=str(tmp_path / "r"))  # fmt: skip
+    lines: list[str] = []
+    run = train(apply_preset(cfg, keys), frozenset(keys), log=lines.append)
+    evals = rows(run / "eval.csv")
+    train_rows = rows(run / "train.csv")
+    validation = [r for r in train_rows if r["phase"] == "validation" and r["episode_return"]]
+    assert validation  # the BC policy's and the planner's episodes, 100 steps each
+    assert all(r["validation_steps"] == "0" for r in evals)
+    assert all(r["interaction_steps"] == r["step"] for r in evals)
+    episodes = [r for r in train_rows if r.get("episode_return")]
+    steps = [int(r["step"]) for r in episodes]
+    assert steps == sorted(steps) and steps[-1] == 600  # one budget: training, validation in it
+    assert len(episodes) == 6  # 600 steps of 100-step episodes, the validation ones among them
+    state = load_checkpoint(run / "checkpoint.pt")
+    assert state["replay"]["num_episodes"] == 6  # every episode is in the replay
+    assert "budget 600 training + 0 validation = 600 interaction steps" in lines[-2]
