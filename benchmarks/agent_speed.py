@@ -4,6 +4,7 @@
     python benchmarks/agent_speed.py --sizes 0 64 --repeats 5 --device cpu
     python benchmarks/agent_speed.py --sizes 64 --batch 32 --precision fp32 --frozen resnet18
     python benchmarks/agent_speed.py --sizes 0 64 --precision fp32 --compile both
+    python benchmarks/agent_speed.py --sizes 64 --batch 128 --precision fp32 --threads 1
 
 Per input size: median milliseconds (after one warm-up) of (a) sampling a batch of 256
 sub-trajectories (H=5) from a prioritised buffer holding 20 episodes of 100 steps, (b) one
@@ -179,7 +180,10 @@ def main() -> None:
     parser.add_argument("--compile", nargs="?", const="on", default="off",
                         choices=("off", "on", "both"))  # fmt: skip
     parser.add_argument("--out", default="runs/benchmarks/agent_speed.json")
+    parser.add_argument("--threads", type=int, default=None, help="torch threads (default: all)")
     args = parser.parse_args()
+    if args.threads is not None:
+        torch.set_num_threads(args.threads)
     device = torch.device(args.device)
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, device {device}")
     print("| input | params | sample ms | update ms | BC iteration ms | plan ms (4/6/8 it) |")

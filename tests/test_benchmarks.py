@@ -27,7 +27,7 @@ NUM_ENVS_ARGS = ["task=gym:conftest:ModemTestPointReach-v0", "obs=rgb+state", "i
                  "enc_dim=16", "latent_dim=8"]  # fmt: skip
 RESET_ARGS = ["mw-reach", "--size", "16", "--resets", "1", "--steps", "2"]
 SPEED_ARGS = ["--baseline", "HEAD", "--sizes", "0", "--rounds", "1", "--repeats", "1",
-              "--batch", "16"]  # fmt: skip
+              "--batch", "16", "--threads", "1"]  # fmt: skip
 
 
 @pytest.mark.parametrize(
