@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
-from modem.agent.augment import random_shift, shift_pad
+from modem.agent.augment import random_shift_steps, shift_pad
 from modem.agent.compiled import HotPaths, eager_notes, hot_paths
 from modem.agent.handover import (
     VALIDATION_COSTS,
@@ -21,6 +21,7 @@ from modem.agent.handover import (
     SystematicDraws,
     ValidationHandover,
 )
+from modem.agent.heap import retain_freed_memory
 from modem.agent.losses import (
     Batch,
     LossWeights,
@@ -165,6 +166,8 @@ class TDMPCAgent:
         weights never train; ``encoder=frozen:<path>``)."""
         self.cfg = config
         self.device = torch.device(device)
+        if image_channels is not None and self.device.type == "cpu":
+            retain_freed_memory()  # reuse the update's large blocks (modem.agent.heap)
         torch.manual_seed(seed)
         self.model = WorldModel(
             action_dim=action_dim,
@@ -437,9 +440,7 @@ class TDMPCAgent:
         if batch.rgb is None or self.pad == 0:
             return batch
         rgb = batch.rgb if steps is None else batch.rgb[:steps]
-        h1, b = rgb.shape[:2]
-        flat = random_shift(rgb.flatten(0, 1), self.pad, self.generator)
-        return batch._replace(rgb=flat.view(h1, b, *flat.shape[1:]))
+        return batch._replace(rgb=random_shift_steps(rgb, self.pad, self.generator))
 
     def update(
         self,

@@ -3,7 +3,8 @@
 - Frames are stored once each (uint8, 3 x S x S; optionally in a disk-backed ``np.memmap``);
   frame stacks are rebuilt at sample time, clamped at the episode's first frame.
 - Priorities live in a sum tree: O(log N) updates and sampling, vectorised over the batch.
-- A batch holds only what one update needs: uint8 frames [H+1, B, 3*k, S, S] (no float copy).
+- A batch holds only what one update needs: uint8 frames [H+1, B, 3*k, S, S] (no float copy),
+  a view of each sample's H+k distinct frames (:mod:`modem.agent.frames`), gathered once each.
 """
 
 from __future__ import annotations
@@ -14,6 +15,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from modem.agent.frames import frame_stack_base, frame_stack_view
 from modem.agent.losses import Batch
 
 
@@ -196,16 +198,6 @@ class EpisodeBuffer:
         priorities = np.asarray(priorities, dtype=np.float64) + self.spec.eps
         self.tree.update(idx, priorities**self.spec.alpha)
 
-    def _stack(self, frame_idx: np.ndarray, first_frame: np.ndarray) -> np.ndarray:
-        """Stacked frames (..., 3k, S, S) at ``frame_idx``, oldest first, clamped at the
-        episode's first frame."""
-        k = self.spec.frame_stack
-        offsets = np.arange(k - 1, -1, -1)  # k-1, ..., 0
-        idx = np.maximum(frame_idx[..., None] - offsets, first_frame[..., None])
-        frames = self.frames[idx.reshape(-1)]  # (..., k, 3, S, S)
-        s = self.spec.image_size
-        return frames.reshape(*frame_idx.shape, 3 * k, s, s)
-
     def gather(
         self, idx: np.ndarray, weights: np.ndarray, device: torch.device, horizon: int | None = None
     ) -> Batch:
@@ -218,9 +210,13 @@ class EpisodeBuffer:
         frame_idx = first_frame[None] + step[None] + np.arange(h + 1)[:, None]  # (H+1, B)
         step_idx = idx[None] + np.arange(h)[:, None]  # (H, B)
         rgb = state = None
-        if self.frames is not None:
-            stacked = self._stack(frame_idx, np.broadcast_to(first_frame, frame_idx.shape))
-            rgb = torch.from_numpy(np.ascontiguousarray(stacked)).to(device, non_blocking=True)
+        if self.frames is not None:  # the H+k distinct frames of each sample, stacked as a view
+            k, s = self.spec.frame_stack, self.spec.image_size
+            window = first_frame[:, None] + step[:, None] + np.arange(1 - k, h + 1)[None]
+            window = np.maximum(window, first_frame[:, None])  # (B, H+k), clamped at the start
+            frames = self.frames[window.reshape(-1)].reshape(len(idx), h + k, 3, s, s)
+            frames_t = torch.from_numpy(np.ascontiguousarray(frames)).to(device, non_blocking=True)
+            rgb = frame_stack_view(frames_t, k)
         if self.states is not None:
             state = torch.from_numpy(self.states[frame_idx]).to(device)
         return Batch(
@@ -233,12 +229,25 @@ class EpisodeBuffer:
 
 
 def concat_batches(parts: list[Batch]) -> Batch:
-    """Concatenate batches along the batch dimension (demo part first)."""
+    """Concatenate batches along the batch dimension (demo part first). One part is returned as
+    it is; frame-stack views (:func:`~modem.agent.frames.frame_stack_view`) stay views of their
+    concatenated distinct frames."""
     parts = [p for p in parts if p.action.shape[1] > 0]
+    if len(parts) == 1:
+        return parts[0]
 
     def cat(name: str, dim: int) -> torch.Tensor | None:
         values = [getattr(p, name) for p in parts]
-        return None if values[0] is None else torch.cat(values, dim=dim)
+        if values[0] is None:
+            return None
+        if name == "rgb":
+            bases = [frame_stack_base(v) for v in values]
+            shapes = {None if b is None else (b[0].shape[1:], b[1]) for b in bases}
+            if len(shapes) == 1 and None not in shapes:  # one layout: concatenate the frames
+                frames = torch.cat([b[0] for b in bases], dim=0)  # type: ignore[index]
+                k = bases[0][1]  # type: ignore[index]
+                return frame_stack_view(frames, k)[: values[0].shape[0]]
+        return torch.cat(values, dim=dim)
 
     return Batch(
         rgb=cat("rgb", 1),
@@ -251,7 +260,7 @@ def concat_batches(parts: list[Batch]) -> Batch:
 
 def stack_indices(steps: int, frame_stack: int) -> np.ndarray:
     """Frame indices (steps, k) of the stacked observations o_0..o_{steps-1} of one episode:
-    frames t-k+1..t, oldest first, clamped at the episode's first frame (as ``_stack``)."""
+    frames t-k+1..t, oldest first, clamped at the episode's first frame (as ``gather``)."""
     return np.clip(np.arange(steps)[:, None] + np.arange(1 - frame_stack, 1)[None], 0, None)
 
 

@@ -7,6 +7,7 @@ the same class serves every suite and image size.
 
 from __future__ import annotations
 
+import contextlib
 from dataclasses import dataclass
 
 import torch
@@ -52,6 +53,15 @@ def conv_output_size(image_size: int) -> int:
     for kernel, stride in conv_layout(image_size):
         size = (size - kernel) // stride + 1
     return size
+
+
+CHUNK_PIXELS = 1 << 20  # pixels per image times images per chunk of the CPU conv stack
+
+
+def chunk_images(image_size: int) -> int:
+    """Images per chunk of the conv encoder on a CPU: 20 at 224 px, 256 at 64 px (a batch of
+    up to 256 in one piece)."""
+    return max(1, CHUNK_PIXELS // (image_size * image_size))
 
 
 class MLP(nn.Sequential):
@@ -135,6 +145,21 @@ class Encoder(nn.Module):
         if (self.image is not None or self.frozen is not None) and self.state is not None:
             self.fuse = MLP(nn.Linear(z, sizes.enc_dim), nn.ELU(), nn.Linear(sizes.enc_dim, z))
 
+    def _image_latent(self, rgb: torch.Tensor) -> torch.Tensor:
+        """x/255 and the conv stack, on the CPU ``chunk_images(S)`` images at a time (each chunk
+        converted to float just before its convolutions: the activations stay in the caches,
+        about 1.3x faster at 224 px, issue 48), then the Linear once on all of them."""
+        assert self.image is not None
+        convs, head = self.image[:-1], self.image[-1]
+        step = chunk_images(rgb.shape[-1]) if rgb.device.type == "cpu" else max(len(rgb), 1)
+        bf16 = torch.autocast(device_type=rgb.device.type, dtype=torch.bfloat16)
+        with bf16 if self.bf16 else contextlib.nullcontext():  # bf16: the conv stack only
+            feats = [
+                convs(part.contiguous(memory_format=torch.channels_last).float().div_(255.0))
+                for part in rgb.split(step)
+            ]
+            return head(feats[0] if len(feats) == 1 else torch.cat(feats)).float()
+
     def forward(
         self,
         rgb: torch.Tensor | None,
@@ -153,12 +178,7 @@ class Encoder(nn.Module):
         if self.image is not None:
             if rgb is None:
                 raise ValueError("this encoder needs rgb input")
-            x = rgb.contiguous(memory_format=torch.channels_last).float().div_(255.0)
-            if self.bf16:  # bf16 autocast on the conv stack only (about 2x on a CPU)
-                with torch.autocast(device_type=x.device.type, dtype=torch.bfloat16):
-                    parts.append(self.image(x).float())
-            else:
-                parts.append(self.image(x))
+            parts.append(self._image_latent(rgb))
         if self.state is not None:
             if state is None:
                 raise ValueError("this encoder needs state input")
