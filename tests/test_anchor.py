@@ -1192,9 +1192,13 @@ def test_a_validated_image_run_validates_on_pixels_and_eval_repeats_it(tmp_path,
                       num_channels=4, run_dir=str(tmp_path / "r"))  # fmt: skip
     cfg = apply_preset(cfg, keys)
     assert cfg.handover_validation_keep == "best"
-    run = train(cfg, frozenset(keys), log=lambda _: None)
+    lines: list[str] = []
+    run = train(cfg, frozenset(keys), log=lines.append)
     evals = rows(run / "eval.csv")
     assert [r["phase"] for r in evals] == ["bc", "seed", "interact"]
+    # a gym: task is judged by its return: validation compares returns (Welch's test)
+    validations = [line for line in lines if line.startswith("validation at step")]
+    assert len(validations) == 2 and all("(alpha 0.2, return)" in v for v in validations)
     later = evals[1:]
     assert all(r["validation_planner"] != "" and r["validation_bc"] != "" for r in later)
     assert all(float(r["deployed_planner"]) in (0.0, 1.0) for r in later)

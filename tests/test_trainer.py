@@ -147,20 +147,20 @@ def test_quick_preset_keeps_explicit_overrides():
     assert cfg.updates_per_step == 2
 
 
-def test_quick_preset_validates_only_where_episodes_report_success():
+def test_quick_preset_validates_on_every_suite_by_success_or_by_return():
+    from modem.agent.build import build_agent  # noqa: F401  (the metric is chosen there)
+
     def quick(task, **settings):
         settings = {"task": task, **settings}
         check(cfg := apply_preset(TrainConfig(preset="quick", **settings), {"preset", *settings}))
         return cfg
 
-    assert quick("adroit-door").remedies == "validated-best"
-    for task in ("walker-run", "gym:MyEnv-v0"):  # no success to validate on: the clock's
+    for task in ("adroit-door", "walker-run", "gym:MyEnv-v0"):
         cfg = quick(task)
-        assert cfg.remedies == "anchored" and cfg.handover_validation == 0
+        assert cfg.remedies == "validated-best" and cfg.handover_validation == 20
         assert cfg.updates_per_step == 2
-    assert quick("gym:MyEnv-v0", remedies="validated-best").handover_validation == 20  # asked for
-    with pytest.raises(ModemUserError, match=r"DMControl.*has no success: use remedies=anchored"):
-        quick("walker-run", remedies="validated-best")
+    with pytest.raises(ModemUserError, match=r"judged by its return .* leave it out"):
+        quick("walker-run", handover_validation_retest=True)
 
 
 def test_quick_preset_updates_twice_per_step_only_with_a_remedies_bundle():

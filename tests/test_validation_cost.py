@@ -138,3 +138,32 @@ def test_validation_episodes_that_are_training_data_count_once(tmp_path, demo_ca
     state = load_checkpoint(run / "checkpoint.pt")
     assert state["replay"]["num_episodes"] == 6  # every episode is in the replay
     assert "budget 600 training + 0 validation = 600 interaction steps" in lines[-2]
+
+
+def test_validation_by_return_is_welchs_test_on_the_mean_returns():
+    """metric=return (DMControl, gym: tasks): the planner deploys where its mean return is
+    higher beyond noise (one-sided Welch t-test at alpha)."""
+    from modem.agent.handover import return_p_value
+
+    assert return_p_value((100.0, 10.0, 20), (50.0, 10.0, 20)) < 1e-6
+    assert return_p_value((50.0, 10.0, 20), (100.0, 10.0, 20)) > 1 - 1e-6
+    assert return_p_value((51.0, 10.0, 20), (50.0, 10.0, 20)) > 0.3  # within noise
+    assert return_p_value((60.0, 0.0, 5), (50.0, 0.0, 5)) == 0.0  # no spread at all
+    gate = ValidationHandover(episodes=20, keep="best", metric="return")
+    gate.bc, gate.bc_std = (0.0, 50.0), 10.0
+    gate.planner, gate.planner_std, gate.planner_episodes = (0.0, 58.0), 10.0, 20
+    assert gate.p_value() < 0.2 and gate.consider(100) and gate.best_std == 10.0
+    assert gate.deploys_planner()
+    gate.planner, gate.planner_std = (0.0, 55.0), 10.0  # ahead of BC, below the kept one
+    assert gate.planner_better() and not gate.consider(200) and gate.best_step == 100
+    assert not gate.futile(0, 10)  # returns are unbounded: never futile
+    gate.pilot = 5
+    assert gate.pilot_trails([50.0] * 5) and not gate.pilot_trails([51.0] * 5)
+    for ret in (10.0, 30.0):
+        gate.record_training(bc=False, success=False, episode_return=ret)
+    gate.screen = 5
+    gate.record_training(bc=False, success=False, episode_return=60.0)
+    gate.record_training(bc=True, success=False, episode_return=50.0)
+    assert gate.screen_passes()  # 60 >= 50 (no margin on returns)
+    with pytest.raises(ValueError, match="metric='return' is not supported"):
+        ValidationHandover(metric="return", keep="best", retest=True)

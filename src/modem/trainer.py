@@ -55,6 +55,11 @@ def load_acting_weights(agent: Any, weights: dict[str, dict[str, torch.Tensor]])
     agent.target.load_state_dict(weights["target"])
 
 
+def _std(values: list[float]) -> float:
+    """The sample standard deviation (n - 1) of ``values``; 0 for fewer than two."""
+    return float(np.std(values, ddof=1)) if len(values) > 1 else 0.0
+
+
 # -- the run ---------------------------------------------------------------------------------
 class Trainer(Runner):
     """MoDem, TD-MPC (with or without demos) and end-to-end BC: the three phases."""
@@ -167,12 +172,12 @@ class Trainer(Runner):
             self.runlog.log("train", {"step": step, "phase": "validation", **logs})
         return row
 
-    def record_training(self, bc_acted: bool | None, success: bool) -> None:
-        """A phase-3 training episode's success for handover_validation_cost=lean's screen
-        (``ValidationHandover.record_training``), where one controller acted it."""
+    def record_training(self, bc_acted: bool | None, success: bool, episode_return: float) -> None:
+        """A phase-3 training episode's success and return for handover_validation_cost=lean's
+        screen (``ValidationHandover.record_training``), where one controller acted it."""
         gate = self.agent.gate
         if isinstance(gate, ValidationHandover) and bc_acted is not None:
-            gate.record_training(bc=bc_acted, success=success)
+            gate.record_training(bc=bc_acted, success=success, episode_return=episode_return)
 
     @property
     def training_on_validation(self) -> bool:
@@ -265,6 +270,7 @@ class Trainer(Runner):
         if gate.bc is None:
             successes, returns = self._validation_episodes(step, gate, "bc", n_bc, 0, recorded)
             gate.bc = (float(np.mean(successes)), float(np.mean(returns)))
+            gate.bc_std = _std(returns)
         limit = gate.episodes
         if recorded is not None:
             used = sum(len(e.actions) for e in recorded)
@@ -278,15 +284,20 @@ class Trainer(Runner):
             more = self._validation_episodes(step, gate, "planner", count, first, recorded)
             successes += more[0]
             returns += more[1]
-            if gate.stop_after(round(sum(successes)), len(successes)):
+            if gate.stop_after(round(sum(successes)), len(successes)) or (
+                gate.metric == "return" and gate.pilot_trails(returns)
+            ):
                 break
         gate.planner = (float(np.mean(successes)), float(np.mean(returns)))
+        gate.planner_std = _std(returns)
         gate.planner_episodes = len(successes)
         if gate.retest and self.deployed_weights is not None:
             kept = self._validation_episodes(step, gate, "kept", gate.episodes,
                                              gate.layouts_first(), recorded)  # fmt: skip
             gate.kept_now = (float(np.mean(kept[0])), float(np.mean(kept[1])))
         (bc, bc_ret), (pl, pl_ret) = gate.bc, gate.planner
+        if gate.metric == "return":  # the returns are compared: say them first
+            bc, bc_ret, pl, pl_ret = bc_ret, bc, pl_ret, pl
         if gate.consider(step):  # keep=best: this planner is the one to deploy from now on
             self.deployed_weights = acting_weights(self.agent)
         if not gate.deploys_planner():
@@ -302,10 +313,11 @@ class Trainer(Runner):
         ran = gate.planner_episodes
         sides = ran if gate.n_bc == ran else f"{ran} / {gate.n_bc}"
         stopped = f" (stopped after {ran} of {gate.episodes})" if gate.stopped_early else ""
+        other = "return" if gate.metric == "success" else "success"
         self.print(
-            f"validation at step {step}: planner {pl:.2f} (return {pl_ret:.1f}), BC policy "
+            f"validation at step {step}: planner {pl:.2f} ({other} {pl_ret:.1f}), BC policy "
             f"{bc:.2f} ({bc_ret:.1f}) over {sides} episodes{stopped}, p = {gate.p_value():.3f} "
-            f"(alpha {gate.alpha:g}): evaluation acts with the {chosen}"
+            f"(alpha {gate.alpha:g}, {gate.metric}): evaluation acts with the {chosen}"
         )
         return recorded or []
 
@@ -534,7 +546,7 @@ class Trainer(Runner):
 
                 ret, success = self.run_episode(act)
                 self.agent.record_episode(ret)  # evidence for handover_gate / handover_evidence
-                self.record_training(self.agent.bc_acted_episode, success)
+                self.record_training(self.agent.bc_acted_episode, success, ret)
                 logs = self.updates(self.progress.step - start_step, start_step)
                 if bc_shares:  # the share of this episode's actions that were the BC policy's
                     logs["bc_action_share"] = float(np.mean(bc_shares))
@@ -596,7 +608,7 @@ class Trainer(Runner):
         controllers = self.agent.episode_controllers  # the batch's, before an evaluation acts
         for k, episode in enumerate(episodes):
             if controllers is not None and len(controllers) == len(episodes):
-                self.record_training(controllers[k], episode.success)
+                self.record_training(controllers[k], episode.success, episode.ret)
             logs = self.updates(episode.steps, step)
             step = episode.end_step
             if bc_shares:

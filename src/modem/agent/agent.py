@@ -117,6 +117,7 @@ class AnchorConfig:
     handover_validation_keep: str = "last"  # ours: last | best, the planner deployed (same)
     handover_validation_retest: bool = False  # ours: keep=best's snapshot validated again (same)
     handover_validation_cost: str = "full"  # ours: full | lean, what validation pays (same)
+    handover_validation_metric: str = "success"  # ours: success | return, what it compares
 
     @property
     def needs_bc_model(self) -> bool:
@@ -222,6 +223,7 @@ class TDMPCAgent:
                 bc_episodes=config.anchor.handover_validation_bc or None,
                 keep=config.anchor.handover_validation_keep,
                 retest=config.anchor.handover_validation_retest,
+                metric=config.anchor.handover_validation_metric,
                 **VALIDATION_COSTS[config.anchor.handover_validation_cost],
             )
             if config.anchor.handover_validation > 0

@@ -22,6 +22,7 @@ from modem.agent.pretrained import (
 from modem.agent.world_model import ModelSizes
 from modem.config.train import Derived, TrainConfig, augment_images
 from modem.errors import ModemUserError
+from modem.suites import scored_by_success
 
 if TYPE_CHECKING:
     from modem.envs import ModemEnv
@@ -124,6 +125,8 @@ def build_agent(
             handover_validation_keep=cfg.handover_validation_keep,
             handover_validation_retest=cfg.handover_validation_retest,
             handover_validation_cost=cfg.handover_validation_cost,
+            # validation compares success counts where episodes report success, else returns
+            handover_validation_metric="success" if scored_by_success(cfg.task) else "return",
         ),
     )
     agent = TDMPCAgent(

@@ -160,6 +160,19 @@ def planner_p_value(
     return float(fisher_exact(table, alternative="greater").pvalue)
 
 
+def return_p_value(planner: tuple[float, float, int], bc: tuple[float, float, int]) -> float:
+    """One-sided p-value of "the planner's mean return is higher than the BC policy's", from
+    each side's (mean, standard deviation, episodes) (Welch's t-test; 1 where neither side
+    varies and the planner is not ahead, 0 where neither varies and it is)."""
+    from scipy.stats import ttest_ind_from_stats
+
+    (m1, s1, n1), (m2, s2, n2) = planner, bc
+    if s1 == 0 and s2 == 0:
+        return 0.0 if m1 > m2 else 1.0
+    result = ttest_ind_from_stats(m1, s1, n1, m2, s2, n2, equal_var=False, alternative="greater")
+    return float(result.pvalue)
+
+
 # handover_validation_cost: what each level sets in ValidationHandover (docstring)
 VALIDATION_COSTS: dict[str, dict[str, Any]] = {
     "full": {},
@@ -234,7 +247,15 @@ class ValidationHandover:
     stops after the first n episodes unless their success rate is above the BC policy's
     validation; ``fresh_layouts`` validates each round on layouts of its own (round r:
     validation episodes r N .. r N + N - 1, as ``retest``), so that a pilot's first layouts are
-    not the same ones every time."""
+    not the same ones every time.
+
+    ``metric="return"`` (tasks whose episodes report no success: DMControl, ``gym:`` tasks)
+    compares the two validations' returns instead: a one-sided Welch t-test on the mean
+    returns (:func:`return_p_value`, each side's standard deviation recorded beside its mean),
+    at the same ``alpha``; "at least as high" for keep=best compares mean returns, the pilot
+    compares its mean return with the BC policy's, the screen the training episodes' mean
+    returns (no margin: returns have no common scale), and futility never stops (returns are
+    unbounded). Not with ``retest``."""
 
     episodes: int = 20
     alpha: float = 0.2
@@ -259,7 +280,11 @@ class ValidationHandover:
     evaluations: int = 0  # evaluations after phase 1 so far (``every`` counts them)
     validated_now: bool = False  # whether the last evaluation validated
     planner_train: deque = field(default_factory=deque)  # ``screen``: training successes
-    bc_train: deque = field(default_factory=deque)
+    bc_train: deque = field(default_factory=deque)  # (metric=return: returns)
+    metric: str = "success"  # success | return: what the two validations compare
+    bc_std: float = 0.0  # metric=return: the std of each validation's returns
+    planner_std: float = 0.0
+    best_std: float = 0.0
 
     def __post_init__(self) -> None:
         if self.keep not in ("last", "best"):
@@ -275,6 +300,10 @@ class ValidationHandover:
         if self.every < 1 or min(self.screen, self.stage, self.pilot) < 0:
             raise ValueError(f"every={self.every} must be >= 1, screen={self.screen}, "
                              f"stage={self.stage}, pilot={self.pilot} >= 0")  # fmt: skip
+        if self.metric not in ("success", "return"):
+            raise ValueError(f"metric={self.metric!r} must be success or return")
+        if self.metric == "return" and self.retest:
+            raise ValueError("retest pools success counts: metric='return' is not supported")
         if self.retest and (self.stage or self.pilot):
             raise ValueError("stage / pilot stop the planner's validation early; retest pools "
                              "the kept snapshot's validations: one or the other")  # fmt: skip
@@ -296,16 +325,27 @@ class ValidationHandover:
         are measured."""
         if self.bc is None or self.planner is None:
             return float("nan")
-        return planner_p_value(
-            self.planner[0], self.bc[0], self.planner_episodes or self.episodes, self.n_bc
-        )
+        return self._p(self.planner, self.planner_episodes or self.episodes, self.planner_std)
 
-    def record_training(self, *, bc: bool, success: bool) -> None:
-        """One phase-3 training episode's success and whether the BC controller acted it
-        (``screen``'s evidence)."""
+    def score(self, record: tuple[float, float]) -> float:
+        """What a validation record is compared by: its success rate, or (metric=return) its
+        mean return."""
+        return record[0] if self.metric == "success" else record[1]
+
+    def _p(self, record: tuple[float, float], episodes: int, std: float) -> float:
+        """The test's one-sided p of ``record`` (over ``episodes``, its returns' ``std``)
+        against the BC policy's validation."""
+        assert self.bc is not None
+        if self.metric == "return":
+            return return_p_value((record[1], std, episodes), (self.bc[1], self.bc_std, self.n_bc))
+        return planner_p_value(record[0], self.bc[0], episodes, self.n_bc)
+
+    def record_training(self, *, bc: bool, success: bool, episode_return: float = 0.0) -> None:
+        """One phase-3 training episode's success (metric=return: its return) and whether the
+        BC controller acted it (``screen``'s evidence)."""
         if self.screen:
             record = self.bc_train if bc else self.planner_train
-            record.append(float(success))
+            record.append(float(success) if self.metric == "success" else float(episode_return))
             while len(record) > self.screen:
                 record.popleft()
 
@@ -317,10 +357,15 @@ class ValidationHandover:
             return True
         if not self.planner_train:
             return False
-        ref = (sum(self.bc_train) / len(self.bc_train) if self.bc_train
-               else self.bc[0] if self.bc is not None else 0.0)  # fmt: skip
         planner = sum(self.planner_train) / len(self.planner_train)
-        return planner >= ref + self.screen_margin - 1e-9
+        if self.bc_train:
+            ref = sum(self.bc_train) / len(self.bc_train)
+        elif self.bc is not None:
+            ref = self.score(self.bc)
+        else:  # nothing to compare with yet: validate
+            return True
+        margin = self.screen_margin if self.metric == "success" else 0.0
+        return planner >= ref + margin - 1e-9
 
     def validates_now(self) -> bool:
         """Called once per evaluation after phase 1: whether this one validates (every
@@ -337,9 +382,18 @@ class ValidationHandover:
         if episodes >= self.episodes:
             return True
         assert self.bc is not None
+        if self.metric == "return":  # the trainer asks pilot_trails with the returns
+            return False
         if self.pilot and episodes == self.pilot and successes / episodes <= self.bc[0]:
             return True
         return bool(self.stage) and episodes % self.stage == 0 and self.futile(successes, episodes)
+
+    def pilot_trails(self, returns: list[float]) -> bool:
+        """metric=return: after the ``pilot``'s episodes, whether their mean return is not
+        above the BC policy's validation (then the validation stops)."""
+        assert self.bc is not None
+        return bool(self.pilot) and len(returns) == self.pilot and (
+            sum(returns) / len(returns) <= self.bc[1])  # fmt: skip
 
     def futile(self, successes: int, episodes: int) -> bool:
         """After ``successes`` of the planner's first ``episodes`` validation episodes, whether
@@ -347,22 +401,26 @@ class ValidationHandover:
         success, the planner would not pass the test against the BC policy, or (keep=best, a
         snapshot kept) its validation would stay below the snapshot's, so that it would not be
         deployed whatever they give."""
+        if self.metric == "return":  # returns are unbounded: the rest could always change it
+            return False
         rate = (successes + self.episodes - episodes) / self.episodes
         if not self._ahead_of_bc((rate, 0.0), self.episodes):
             return True
         return self.keep == "best" and self.best is not None and rate < self.best[0]
 
-    def _ahead_of_bc(self, record: tuple[float, float] | None, episodes: int) -> bool:
-        """Whether a planner's validation ``record`` over ``episodes`` passes the test against
-        the BC policy's (a tie keeps the BC policy)."""
-        if self.bc is None or record is None or record[0] <= self.bc[0]:
+    def _ahead_of_bc(
+        self, record: tuple[float, float] | None, episodes: int, std: float = 0.0
+    ) -> bool:
+        """Whether a planner's validation ``record`` over ``episodes`` (its returns' ``std``)
+        passes the test against the BC policy's (a tie keeps the BC policy)."""
+        if self.bc is None or record is None or self.score(record) <= self.score(self.bc):
             return False
-        return planner_p_value(record[0], self.bc[0], episodes, self.n_bc) <= self.alpha
+        return self._p(record, episodes, std) <= self.alpha
 
     def planner_better(self) -> bool:
         if self.stopped_early:  # stopped because it could no longer pass (futile)
             return False
-        return self._ahead_of_bc(self.planner, self.episodes)
+        return self._ahead_of_bc(self.planner, self.episodes, self.planner_std)
 
     def layouts_first(self) -> int:
         """The first validation episode of this round's planner validation: 0, or with
@@ -395,9 +453,12 @@ class ValidationHandover:
         assert self.planner is not None
         if self.best is not None:
             rival = self.kept_now if self.retest and self.kept_now is not None else self.best
-            if self.planner[0] < rival[0] and (not self.retest or self.kept_better()):
+            if self.score(self.planner) < self.score(rival) and (
+                not self.retest or self.kept_better()
+            ):
                 return False
         self.best, self.best_step, self.best_episodes = self.planner, step, self.episodes
+        self.best_std = self.planner_std
         return True
 
     def deploys_planner(self) -> bool:
@@ -448,7 +509,8 @@ class ValidationHandover:
                 "planner_episodes": self.planner_episodes,
                 "evaluations": self.evaluations, "validated_now": self.validated_now,
                 "planner_train": list(self.planner_train),
-                "bc_train": list(self.bc_train)}  # fmt: skip
+                "bc_train": list(self.bc_train), "bc_std": self.bc_std,
+                "planner_std": self.planner_std, "best_std": self.best_std}  # fmt: skip
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         def pair(value) -> tuple[float, float] | None:
@@ -467,6 +529,9 @@ class ValidationHandover:
         self.validated_now = bool(state.get("validated_now", self.planner is not None))
         self.planner_train = deque(float(x) for x in state.get("planner_train", ()))
         self.bc_train = deque(float(x) for x in state.get("bc_train", ()))
+        self.bc_std = float(state.get("bc_std", 0.0))
+        self.planner_std = float(state.get("planner_std", 0.0))
+        self.best_std = float(state.get("best_std", 0.0))
 
 
 @dataclass

@@ -7,7 +7,7 @@ from dataclasses import asdict, dataclass, field, fields, replace
 from typing import Any
 
 from modem.errors import ModemUserError
-from modem.suites import scored_by_success, suite_of
+from modem.suites import scored_by_success
 
 ALGOS = ("modem", "tdmpc", "tdmpc-demos", "bc", "bc-frozen", "dapg", "ferm")
 TDMPC_ALGOS = ("modem", "tdmpc", "tdmpc-demos")  # the algos that train the TD-MPC agent
@@ -323,10 +323,6 @@ PRESETS: dict[str, dict[str, Any]] = {
 # interaction step, which gained on the held-out tasks (docs/results.md section 5, "Two model
 # updates per interaction step"). updates_per_step=1 gives the quick runs archived before it.
 PRESET_WITH_REMEDIES: dict[str, dict[str, Any]] = {"paper": {}, "quick": {"updates_per_step": 2}}
-# A preset's remedies bundle on a task that is not judged by success (DMControl, whose
-# episodes never succeed, and gym: tasks, which may not report it): validation compares
-# success counts, so there the quick preset keeps the clock's bundle.
-PRESET_REMEDIES_BY_RETURN: dict[str, str] = {"quick": "anchored"}
 
 
 @dataclass(frozen=True)
@@ -379,16 +375,14 @@ REMEDIES: dict[str, dict[str, Any]] = {
 def apply_preset(cfg: TrainConfig, overrides: set[str]) -> TrainConfig:
     """The preset's values, then the ``remedies`` bundle's and, with a bundle, the preset's
     PRESET_WITH_REMEDIES, except for keys the user set explicitly. A preset's ``remedies``
-    applies to algo=modem only (the baselines of a quick sweep stay the baselines), and on a
-    task not judged by success it is PRESET_REMEDIES_BY_RETURN's; ``remedies`` set by hand is
-    checked like any setting."""
+    applies to algo=modem only (the baselines of a quick sweep stay the baselines); on a task
+    not judged by success its validation compares returns (ValidationHandover); ``remedies``
+    set by hand is checked like any setting."""
     if cfg.preset not in PRESETS:
         raise ModemUserError(f"preset={cfg.preset!r} is not allowed; use {', '.join(PRESETS)}")
     values = {k: v for k, v in PRESETS[cfg.preset].items() if k not in overrides}
     if "remedies" in values and cfg.algo != "modem":
         del values["remedies"]
-    if "remedies" in values and not scored_by_success(values.get("task", cfg.task)):
-        values["remedies"] = PRESET_REMEDIES_BY_RETURN.get(cfg.preset, values["remedies"])
     cfg = replace(cfg, **values)
     if cfg.remedies not in REMEDIES:
         raise ModemUserError(f"remedies={cfg.remedies!r} is not allowed; use {', '.join(REMEDIES)}")
@@ -685,11 +679,10 @@ def check_anchor(cfg: TrainConfig) -> None:
             "or leave handover_validation_alpha out"
         )
     if cfg.handover_validation > 0:
-        if suite_of(cfg.task) == "dmcontrol":
+        if not scored_by_success(cfg.task) and cfg.handover_validation_retest:
             raise ModemUserError(
-                f"handover_validation={cfg.handover_validation} compares the planner's and the "
-                f"BC policy's success counts, and task={cfg.task} (DMControl) has no success: "
-                "use remedies=anchored (or leave handover_validation out)"
+                f"handover_validation_retest=true pools success counts, and task={cfg.task} is "
+                "judged by its return (validation compares returns there): leave it out"
             )
         rival = [k for k in ("handover_gate", "handover_evidence") if getattr(cfg, k)]
         if rival:
