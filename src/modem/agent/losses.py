@@ -22,7 +22,9 @@ from modem.agent.world_model import WorldModel
 class Batch(NamedTuple):
     """A batch of sub-trajectories of length H (time first).
 
-    rgb:    uint8 [H+1, B, C, S, S] stacked frames o_0..o_H (already augmented), or None
+    rgb:    uint8 [H+1, B, C, S, S] stacked frames o_0..o_H (already augmented), or None;
+            from the buffer, a view of each sample's H+k distinct frames
+            (:mod:`modem.agent.frames`): read it, never write into it
     state:  float32 [H+1, B, Q], or None
     action: float32 [H, B, A]
     reward: float32 [H, B]
