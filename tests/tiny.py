@@ -45,3 +45,12 @@ def train_until_evaluated(
         time.sleep(0.1)
     assert proc.poll() is None, proc.stderr.read().decode()[-2000:]
     return proc
+
+
+def finished_run_evals(run: Path, settings: list[str]) -> list[dict[str, str]]:
+    """The eval.csv rows of ``modem train <settings> run_dir=<run>`` run to its end in a
+    subprocess: what a killed, stopped or failed run must end with once resumed."""
+    cmd = [sys.executable, "-m", "modem.cli", "train", *settings, f"run_dir={run}"]
+    proc = subprocess.run(cmd, capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    return rows(run / "eval.csv")

@@ -10,11 +10,12 @@ from __future__ import annotations
 import json
 import os
 import re
+import signal
 import sys
 import time
 from pathlib import Path
 
-from modem.errors import ModemUserError
+from modem.errors import ModemUserError, Preempted
 
 USAGE = """usage: modem <command> [args] [key=value ...]
 
@@ -494,6 +495,8 @@ def cmd_envs_smoke(args: list[str]) -> int:
 
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
+    if hasattr(signal, "SIGXFSZ"):  # a file-size limit (ulimit -f) fails a write, as a full
+        signal.signal(signal.SIGXFSZ, signal.SIG_IGN)  # disk does, instead of killing us
     if argv and argv[0] == "help" and len(argv) > 1:  # modem help train = modem train --help
         argv = [*argv[1:], "--help"]
     if not argv or argv[0] in ("-h", "--help", "help"):
@@ -538,6 +541,9 @@ def main(argv: list[str] | None = None) -> int:
     except ModemUserError as exc:
         print(f"modem: error: {exc}", file=sys.stderr)
         return 2
+    except Preempted as stop:  # checkpointed: a cluster's requeue (or you) resumes it
+        print(f"modem: {stop}", file=sys.stderr)
+        return 128 + stop.signum
     except KeyboardInterrupt:
         print("modem: interrupted", file=sys.stderr)
         return 130

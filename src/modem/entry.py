@@ -7,15 +7,19 @@ knows every runner.
 
 from __future__ import annotations
 
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import replace
 from pathlib import Path
+from typing import Any
 
 from modem.config.train import TrainConfig
 from modem.envs.workers import EnvWorkers
-from modem.errors import ModemUserError
-from modem.runlog import load_checkpoint, read_config, save_config
+from modem.errors import ModemUserError, Preempted
+from modem.runlog import load_checkpoint, read_config, run_lock, save_config
 from modem.runner import (
     LAYOUTS,
+    PREEMPT_SIGNALS,
     Runner,
     _number,
     _write,
@@ -39,16 +43,64 @@ def make_runner(cfg: TrainConfig, run_dir: Path, log=_write, *, resume: bool = F
     return cls(cfg, run_dir, log, resume=resume)
 
 
+@contextmanager
+def stop_on_signals(runner: Runner) -> Iterator[None]:
+    """While a run trains: PREEMPT_SIGNALS (SIGTERM, SIGUSR1, SIGUSR2) ask it to checkpoint at
+    the next episode's end and stop (``Runner.stop_if_signalled`` raises Preempted). Then the
+    handler the signal had before is called where it was a function (submitit's: it requeues
+    the job, which resumes the run), and Preempted goes on up (``modem train`` exits with
+    128 + the signal's number)."""
+    import signal
+
+    def ask_to_stop(signum, frame) -> None:
+        runner.stop_signal = signum
+
+    before: dict[int, Any] = {}
+    for name in PREEMPT_SIGNALS if runner.checks_stop_signal else ():
+        signum = getattr(signal, name, None)
+        if signum is None:
+            continue
+        try:
+            before[signum] = signal.signal(signum, ask_to_stop)
+        except ValueError:  # not the main thread: signals stay as they were
+            break
+    try:
+        yield
+    except Preempted as stop:
+        _restore(before)
+        previous = before.get(stop.signum)
+        if callable(previous):
+            previous(stop.signum, None)  # e.g. submitit's checkpoint_and_try_requeue
+        raise
+    finally:
+        _restore(before)
+
+
+def _restore(handlers: dict[int, Any]) -> None:
+    import signal
+
+    for signum, handler in handlers.items():
+        signal.signal(signum, signal.SIG_DFL if handler is None else handler)
+
+
 def train(cfg: TrainConfig, user_keys: frozenset[str] = frozenset(), log=_write) -> Path:
     """Run (or, with ``cfg.resume``, continue) a training run; returns its run directory."""
     from modem.config.train import apply_preset, check
-    from modem.runlog import COMPLETE_FILE, default_run_dir, read_complete
+    from modem.runlog import default_run_dir
 
     if cfg.resume:
         return resume_run(Path(cfg.resume), log=log)
     cfg = apply_preset(cfg, set(user_keys))
     check(cfg)
     run_dir = Path(cfg.run_dir) if cfg.run_dir else default_run_dir(cfg.task, cfg.algo, cfg.seed)
+    with run_lock(run_dir):  # one writer per run directory
+        return _train_new(cfg, run_dir, log)
+
+
+def _train_new(cfg: TrainConfig, run_dir: Path, log) -> Path:
+    """``train`` of a new run in ``run_dir``, whose lock the caller holds."""
+    from modem.runlog import COMPLETE_FILE, read_complete
+
     if (run_dir / "checkpoint.pt").exists():
         raise ModemUserError(
             f"{run_dir} already holds a run; continue it with resume={run_dir} "
@@ -67,7 +119,8 @@ def train(cfg: TrainConfig, user_keys: frozenset[str] = frozenset(), log=_write)
     save_config(cfg, run_dir)
     runner = make_runner(cfg, run_dir, log)
     try:
-        runner.run()
+        with stop_on_signals(runner):
+            runner.run()
     finally:
         runner.close()  # its environment workers (num_envs > 1)
     return _finish(run_dir, log)
@@ -75,7 +128,16 @@ def train(cfg: TrainConfig, user_keys: frozenset[str] = frozenset(), log=_write)
 
 def resume_run(run_dir: Path, log=_write) -> Path:
     """Continue a run from its last checkpoint (any kill, SIGKILL included). What was logged
-    after that checkpoint is dropped and redone, so the logs end as an uninterrupted run's."""
+    after that checkpoint is dropped and redone, so the logs end as an uninterrupted run's. A
+    directory another training process holds is refused (``run_lock``)."""
+    if not (run_dir / "config.yaml").is_file():
+        read_config(run_dir)  # the error for a directory that is not a run's
+    with run_lock(run_dir):
+        return _resume_locked(run_dir, log)
+
+
+def _resume_locked(run_dir: Path, log) -> Path:
+    """``resume_run`` of ``run_dir``, whose lock the caller holds."""
     from modem.runlog import mark_complete, read_complete
 
     cfg = read_config(run_dir)
@@ -98,7 +160,8 @@ def resume_run(run_dir: Path, log=_write) -> Path:
             f"resuming {run_dir} at step {step} (phase {runner.progress.phase} done); "
             f"{max(0, reached - step)} steps logged after the checkpoint are redone"
         )
-        runner.run()
+        with stop_on_signals(runner):
+            runner.run()
     finally:
         runner.close()  # its environment workers (num_envs > 1)
     return _finish(run_dir, log)

@@ -11,6 +11,7 @@
     <run_dir>/complete.json    written when the run is finished: its last step and evaluation
     <run_dir>/machine.json     where it ran: CPU, cores, torch threads, torch, device (one
                                record per machine it ran on, first the one of its phase 1)
+    <run_dir>/lock             the lock a training process holds on the run (``run_lock``)
 
 A finished run's results are its text files (``RESULT_FILES``): ``archive_run`` copies them
 out, e.g. into a repository, and a run directory holding them and no checkpoint still counts
@@ -24,7 +25,10 @@ import json
 import os
 import platform
 import shutil
+import socket
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager, suppress
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -36,8 +40,87 @@ if TYPE_CHECKING:
     from modem.config.train import TrainConfig
 
 
+LOCK_FILE = "lock"
+
+
+@contextmanager
+def run_lock(run_dir: Path) -> Iterator[None]:
+    """Hold the run directory for one writer: an advisory lock (``fcntl.flock``) on
+    ``run_dir/lock``, with the holder's host, pid and start time written in it, for as long as
+    the context lasts. A second training process on the same directory (a resume while the run
+    trains, a sweep launched twice, a requeued job whose first instance still runs) stops with
+    the holder named. The OS releases the lock when its holder's process ends, killed or not,
+    so a stale lock file is simply taken over. Readers (``modem eval``, ``modem report``) take
+    no lock. Where the OS has no ``fcntl`` (Windows) nothing is locked."""
+    try:
+        import fcntl
+    except ImportError:  # pragma: no cover
+        yield
+        return
+    run_dir.mkdir(parents=True, exist_ok=True)
+    path = run_dir / LOCK_FILE
+    fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            holder = os.pread(fd, 4096, 0).decode(errors="replace").strip() or "unknown"
+            raise ModemUserError(
+                f"{run_dir} is being written by another training process ({holder}); wait for "
+                "it to end or stop it (its lock goes with its process), then resume"
+            ) from None
+        started = time.strftime("%Y-%m-%d %H:%M:%S")
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, f"host {socket.gethostname()}, pid {os.getpid()}, since {started}\n"
+                  .encode(), 0)  # fmt: skip
+        yield
+    finally:
+        os.close(fd)  # releases the lock; the file stays (the next holder overwrites it)
+
+
+def free_space(path: Path) -> int | None:
+    """Bytes free to this user on the filesystem holding ``path`` (None where unknown)."""
+    try:
+        st = os.statvfs(path if path.is_dir() else path.parent)
+    except OSError:
+        return None
+    return st.f_bavail * st.f_frsize
+
+
+def _size(n: int | None) -> str:
+    if n is None:
+        return "unknown"
+    for unit in ("B", "KB", "MB", "GB", "TB"):
+        if n < 1024 or unit == "TB":
+            return f"{n:.0f} {unit}" if unit == "B" else f"{n:.1f} {unit}"
+        n /= 1024  # type: ignore[assignment]
+    return f"{n} B"  # pragma: no cover
+
+
+def write_failed(path: Path, exc: BaseException) -> ModemUserError:
+    """The one-line error of a write that failed (a full disk, a file-size limit, a quota):
+    which file, the OS's reason and the free space left, and what to do."""
+    reason = exc.strerror if isinstance(exc, OSError) and exc.strerror else str(exc)
+    code = f"[Errno {exc.errno}] " if isinstance(exc, OSError) and exc.errno else ""
+    return ModemUserError(
+        f"could not write {path}: {code}{reason} ({_size(free_space(path))} free there); the "
+        "run stopped with its last good checkpoint and logs consistent with it: make room, "
+        f"then continue it with resume={path.parent}"
+    )
+
+
+def warn_if_short_of_space(path: Path, needed: int, log) -> None:
+    """Warn (``log``) when the filesystem of ``path`` has less than ``needed`` bytes free, before
+    a large write (a checkpoint, the replay's frames)."""
+    free = free_space(path)
+    if free is not None and free < needed:
+        log(f"warning: {_size(free)} free for {path}, which needs about {_size(needed)}: the "
+            "write may fail (the run would stop with its last checkpoint kept)")  # fmt: skip
+
+
 class CsvLog:
-    """Append-only CSV; a row with new keys widens the header (the file is rewritten once)."""
+    """Append-only CSV; a row with new keys widens the header (the file is rewritten once). A
+    write that fails (a full disk) leaves the file as it was and raises ``write_failed``."""
 
     def __init__(self, path: Path) -> None:
         self.path = path
@@ -48,20 +131,35 @@ class CsvLog:
 
     def _rewrite(self, rows: list[dict[str, Any]]) -> None:
         tmp = self.path.with_suffix(".tmp")
-        with tmp.open("w", newline="") as f:
-            writer = csv.DictWriter(f, fieldnames=self.columns, extrasaction="ignore")
-            writer.writeheader()
-            writer.writerows(rows)
-        tmp.replace(self.path)
+        try:
+            with tmp.open("w", newline="") as f:
+                writer = csv.DictWriter(f, fieldnames=self.columns, extrasaction="ignore")
+                writer.writeheader()
+                writer.writerows(rows)
+            tmp.replace(self.path)
+        except OSError as exc:
+            tmp.unlink(missing_ok=True)
+            raise write_failed(self.path, exc) from None
 
     def write(self, row: dict[str, Any]) -> None:
         new_keys = [k for k in row if k not in self.columns]
         if new_keys:
             old_rows = self.rows()
+            columns = self.columns
             self.columns = self.columns + new_keys
-            self._rewrite(old_rows)
-        with self.path.open("a", newline="") as f:
-            csv.DictWriter(f, fieldnames=self.columns, extrasaction="ignore").writerow(row)
+            try:
+                self._rewrite(old_rows)
+            except ModemUserError:
+                self.columns = columns
+                raise
+        size = self.path.stat().st_size if self.path.exists() else 0
+        try:
+            with self.path.open("a", newline="") as f:
+                csv.DictWriter(f, fieldnames=self.columns, extrasaction="ignore").writerow(row)
+        except OSError as exc:  # a part of the row may be on disk: cut it off
+            with suppress(OSError):
+                os.truncate(self.path, size)
+            raise write_failed(self.path, exc) from None
 
     def rows(self) -> list[dict[str, str]]:
         if not self.path.exists():
@@ -122,14 +220,45 @@ class RunLog:
             self.wandb.finish()
 
 
+class _WriteRecorder:
+    """A binary file for ``torch.save`` that keeps the OS error of a failed write (torch's zip
+    writer reports it as "unexpected pos ...")."""
+
+    def __init__(self, f) -> None:
+        self.f = f
+        self.error: OSError | None = None
+
+    def write(self, data) -> int:
+        try:
+            return self.f.write(data)
+        except OSError as exc:
+            self.error = exc
+            raise
+
+    def flush(self) -> None:
+        self.f.flush()
+
+
 def save_checkpoint(path: Path, state: dict[str, Any]) -> None:
-    """Write atomically: a temporary file, fsync, then rename over the old checkpoint."""
+    """Write atomically: a temporary file, fsync, then rename over the old checkpoint. A failed
+    write (a full disk) removes the temporary file, keeps the old checkpoint and raises
+    ``write_failed``; with less free space than the last checkpoint's size, a warning first."""
+    if path.exists():
+        warn_if_short_of_space(path, 2 * path.stat().st_size, print)
     tmp = path.with_name(path.name + ".tmp")
-    with tmp.open("wb") as f:
-        torch.save(state, f)
-        f.flush()
-        os.fsync(f.fileno())
-    tmp.replace(path)
+    recorder = None
+    try:
+        with tmp.open("wb") as f:
+            recorder = _WriteRecorder(f)
+            torch.save(state, recorder)
+            f.flush()
+            os.fsync(f.fileno())
+        tmp.replace(path)
+    except (OSError, RuntimeError) as exc:
+        tmp.unlink(missing_ok=True)
+        if isinstance(exc, RuntimeError) and (recorder is None or recorder.error is None):
+            raise  # not a write that failed
+        raise write_failed(path, recorder.error if recorder and recorder.error else exc) from None
 
 
 def load_checkpoint(path: Path) -> dict[str, Any]:

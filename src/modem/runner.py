@@ -24,7 +24,7 @@ import torch
 from modem.config.train import TrainConfig, env_reward, to_dict
 from modem.envs import ModemEnv, make_env
 from modem.envs.workers import EnvGroup, EnvWorkers, LocalEnvs
-from modem.errors import ModemUserError
+from modem.errors import ModemUserError, Preempted
 from modem.runlog import RunLog, machine_record, mark_complete, record_machine, save_checkpoint
 
 EVAL_SEED_BASE = 10**9
@@ -50,6 +50,10 @@ def validation_episode_seed(seed: int, index: int) -> int:
 
 
 EVAL_ATTEMPTS = 3  # tries of a group of evaluation episodes whose environment workers fail
+# what a cluster sends before it stops a job: SIGTERM (SLURM's preemption and scancel),
+# SIGUSR1 (SLURM's --signal=USR1@T ahead of the time limit), SIGUSR2 (submitit's, ahead of
+# timeout_min and on preemption); the run checkpoints at the next episode's end and stops
+PREEMPT_SIGNALS = ("SIGTERM", "SIGUSR1", "SIGUSR2")
 
 
 def _write(message: str) -> None:
@@ -435,6 +439,18 @@ class Runner(ABC):
         self._start = time.perf_counter()
         self._steps_at_start = 0
         self.last_eval: dict[str, float] = {}
+        self.stop_signal: int | None = None  # set by a PREEMPT_SIGNALS handler (entry.py)
+
+    # whether ``run`` calls ``stop_if_signalled`` at its safe points (else the signals keep
+    # their default: they end the process, its last checkpoint kept)
+    checks_stop_signal: bool = False
+
+    def stop_if_signalled(self) -> None:
+        """At a safe point (an episode's end, its updates done): after a PREEMPT_SIGNALS
+        signal, checkpoint and raise :class:`Preempted`."""
+        if self.stop_signal is not None:
+            self.checkpoint()
+            raise Preempted(self.stop_signal, self.progress.step, self.run_dir)
 
     @abstractmethod
     def run(self) -> dict[str, float]:

@@ -232,6 +232,7 @@ def _job(cfg) -> None:
 
     from modem.config.train import from_dict
     from modem.entry import train
+    from modem.errors import Preempted
     from modem.runlog import read_complete
 
     hydra_cfg = HydraConfig.get()
@@ -256,6 +257,8 @@ def _job(cfg) -> None:
             print(f"{run_dir} is finished (its results, no checkpoint); skipped", flush=True)
             return
         train(from_dict(values), frozenset(user_keys | {"run_dir"}))
+    except Preempted:  # checkpointed: the job stops (submitit requeued it), not a failure
+        raise
     except Exception as exc:  # recorded for run_sweep, which names every failed run
         trace = traceback.format_exc()
         print(trace, file=sys.stderr, flush=True)

@@ -35,7 +35,7 @@ from modem.agent.planner import linear_schedule
 from modem.agent.pretrained import frozen_encoder_path
 from modem.config.train import TrainConfig, augment_images, derive, to_dict
 from modem.demos.training import add_demos, load_training_demos
-from modem.runlog import load_checkpoint
+from modem.runlog import load_checkpoint, write_failed
 from modem.runner import Runner, _Collected, _write, eval_episodes, eval_width, policy_noise
 
 SEED_POLICY_STD = 0.05  # phase 2: std of the BC policy's exploration noise (REFERENCE.md)
@@ -64,6 +64,8 @@ def _std(values: list[float]) -> float:
 class Trainer(Runner):
     """MoDem, TD-MPC (with or without demos) and end-to-end BC: the three phases."""
 
+    checks_stop_signal = True  # phases 2 and 3 stop at an episode's end after a stop signal
+
     def __init__(self, cfg: TrainConfig, run_dir: Path, log=_write, *, resume: bool = False):
         super().__init__(cfg, run_dir, log)
         spec = self.env.task_spec
@@ -87,9 +89,15 @@ class Trainer(Runner):
         frames_path = str(run_dir / "replay_frames.npy") if spec.has_rgb else None
         if self.d.phases.bc_only:  # phase 1 only: no interaction data to store
             capacity, frames_path = spec.episode_length, None
-        self.replay = EpisodeBuffer(
-            buffer_spec(cfg, self.env, capacity, frames_path), reopen=resume
-        )
+        try:  # the frames file's blocks are reserved now: a disk too small fails here
+            self.replay = EpisodeBuffer(
+                buffer_spec(cfg, self.env, capacity, frames_path), reopen=resume
+            )
+        except OSError as exc:
+            assert frames_path is not None
+            if not resume:  # a new run's frames file, not yet holding anything
+                Path(frames_path).unlink(missing_ok=True)
+            raise write_failed(Path(frames_path), exc) from None
         if self.d.phases.demos_in_replay and self.demos is not None and not resume:
             add_demos(self.replay, self.demos, cfg.obs)
         self.rng = np.random.default_rng(cfg.seed)
@@ -407,7 +415,10 @@ class Trainer(Runner):
         super().discard_unsaved_logs(drop_train=lambda r: unseeded and r["phase"] == "pretrain")
 
     def checkpoint(self) -> None:
-        self.replay.flush()
+        try:
+            self.replay.flush()
+        except OSError as exc:
+            raise write_failed(self.run_dir / "replay_frames.npy", exc) from None
         super().checkpoint()
 
     # -- the three phases ------------------------------------------------------------------
@@ -505,6 +516,7 @@ class Trainer(Runner):
             if self.progress.step - last_ckpt >= cfg.checkpoint_every:
                 self.checkpoint()
                 last_ckpt = self.progress.step
+            self.stop_if_signalled()
         if self.d.phases.bc_pretrain and not self.d.phases.bc_init:
             # BC seeding without BC initialisation: the BC policy only collected the seed data
             self.print("phase 2: the BC policy seeded; the agent starts afresh (bc_pretrain=false)")
@@ -564,6 +576,7 @@ class Trainer(Runner):
             if self.progress.step - last_ckpt >= cfg.checkpoint_every:
                 self.checkpoint()
                 last_ckpt = self.progress.step
+            self.stop_if_signalled()
 
     # -- num_envs > 1: batches of episodes side by side in the environment workers --------
     def _seed_side_by_side(self, until: int) -> None:

@@ -9,6 +9,8 @@
 
 from __future__ import annotations
 
+import errno
+import os
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -71,6 +73,23 @@ class BufferSpec:
     frames_path: str | None = None  # disk-backed frames (np.memmap) instead of RAM
 
 
+def reserve(path: Path) -> None:
+    """Allocate a new frames file's blocks now (``posix_fallocate``), so that a disk too small
+    for the run's replay fails here with ENOSPC (an OSError) instead of killing the process
+    later with SIGBUS when a page of the memory map is first written. Where the filesystem
+    cannot (EOPNOTSUPP, or no ``posix_fallocate``), nothing is reserved."""
+    if not hasattr(os, "posix_fallocate"):
+        return
+    fd = os.open(path, os.O_RDWR)
+    try:
+        os.posix_fallocate(fd, 0, os.fstat(fd).st_size)
+    except OSError as exc:
+        if exc.errno not in (errno.EOPNOTSUPP, errno.EINVAL, errno.ENOSYS):
+            raise
+    finally:
+        os.close(fd)
+
+
 class EpisodeBuffer:
     """Fixed-length episodes; transition i of episode e has global index e*T + t."""
 
@@ -96,6 +115,7 @@ class EpisodeBuffer:
                 self.frames = np.lib.format.open_memmap(
                     path, mode="w+", dtype=np.uint8, shape=shape
                 )
+                reserve(path)
             else:
                 self.frames = np.zeros(shape, dtype=np.uint8)
         self.states = (
