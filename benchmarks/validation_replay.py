@@ -306,11 +306,12 @@ def read_validated(run: Path) -> Validated:
             continue
         (bc if float(r["bc_episode"]) == 1.0 else planner).append(
             (int(float(r["step"])), float(r["episode_success"])))  # fmt: skip
-    from modem.report import _episode_length
+    from modem.budget import episode_length_of
 
     bc_count = next(round(float(r["validation_bc"]) * n) for r in rows
                     if r.get("validation_bc") not in (None, ""))  # fmt: skip
-    return Validated(run, read.task, read.seed, int(saved.steps), _episode_length(read.task) or 100,
+    length = episode_length_of(read.task) or 100
+    return Validated(run, read.task, read.seed, int(saved.steps), length,
                      n, float(bc_rows[0]["success"]), bc_count, evals, planner, bc,
                      read.config)  # fmt: skip
 

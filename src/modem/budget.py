@@ -33,6 +33,14 @@ AXES = {
 }
 
 
+def check_axis(x: str) -> None:
+    """Refuse an ``x`` that is not one of AXES, naming the allowed ones."""
+    if x not in AXES:
+        from modem.errors import ModemUserError
+
+        raise ModemUserError(f"x={x!r} is not an axis; use one of {', '.join(AXES)}")
+
+
 def _cell(row: dict[str, str], key: str) -> float | None:
     """A CSV cell as a number; None where it is missing, empty or NaN."""
     try:

@@ -67,8 +67,9 @@ def stop_on_signals(runner: Runner) -> Iterator[None]:
     try:
         yield
     except Preempted as stop:
-        _restore(before)
         previous = before.get(stop.signum)
+        _restore(before)
+        before.clear()  # restored: nothing left for ``finally``
         if callable(previous):
             previous(stop.signum, None)  # e.g. submitit's checkpoint_and_try_requeue
         raise

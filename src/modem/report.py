@@ -60,7 +60,7 @@ def read_run(path: Path, metric: str | None = None, x: str = "train") -> Run | N
     made before eval.csv had them)."""
     from omegaconf import OmegaConf
 
-    from modem.budget import AXES, budget_rows, episode_length_of
+    from modem.budget import budget_rows, check_axis, episode_length_of
     from modem.config.train import augment_images, flat_dict, from_dict
     from modem.runlog import machine_label, read_machines, run_reward_type
 
@@ -82,11 +82,10 @@ def read_run(path: Path, metric: str | None = None, x: str = "train") -> Run | N
         config["demos"] = 0  # plain TD-MPC ignores demos: not a distinguishing setting
     task = str(config["task"])
     if config.get("bc_updates") is None:  # null = 2 x demos x episode length, as trained
-        length = _episode_length(task)
+        length = episode_length_of(task)
         if length is not None:
             config["bc_updates"] = 2 * int(config["demos"]) * length
-    if x not in AXES:
-        raise ModemUserError(f"x={x!r} is not an axis; use one of {', '.join(AXES)}")
+    check_axis(x)
     metric = metric or scored_metric(task, rows, run_reward_type(cfg))
     bc = [float(r[metric]) for r in rows if r["phase"] == "bc"]
     try:
@@ -119,15 +118,6 @@ def scored_metric(task: str, rows: list[dict[str, str]], reward_type: str) -> st
     succeeded = any(float(r.get("success") or 0) > 0 for r in rows)
     gym_success = suite_of(task) == "gym" and (reward_type == "sparse" or succeeded)
     return "success" if gym_success else "return"
-
-
-def _episode_length(task: str) -> int | None:
-    """A benchmark task's interaction steps per episode, from its name alone (no suite is
-    imported: archived runs are read without them); None for gym: tasks, whose length is
-    their env's."""
-    from modem.budget import episode_length_of
-
-    return episode_length_of(task)
 
 
 def run_dirs(path: Path) -> list[Path]:
@@ -636,10 +626,9 @@ def write_report(
 ) -> str:
     """Tables (markdown + CSV) and curves for the runs under ``paths``, their steps on the axis
     ``x`` (modem.budget.AXES); returns the markdown."""
-    from modem.budget import AXES
+    from modem.budget import AXES, check_axis
 
-    if x not in AXES:
-        raise ModemUserError(f"x={x!r} is not an axis; use one of {', '.join(AXES)}")
+    check_axis(x)  # before any run directory is read
     runs = find_runs(paths, x)
     steps = steps or default_steps(runs)
     tasks = task_table(runs, steps)
@@ -702,7 +691,7 @@ def eval_summary(run_dir: Path) -> str | None:
     after phase 1, the first evaluation after it (right after phase 2), the last one and the
     controller it acted with (where the run validates), the lowest after phase 1, and the
     budget: training and validation steps (modem.budget)."""
-    from modem.budget import budget_text, run_budget
+    from modem.budget import budget_rows, budget_text, episode_length_of
     from modem.runlog import CsvLog, read_config, run_reward_type
 
     rows = CsvLog(run_dir / "eval.csv").rows()
@@ -733,7 +722,7 @@ def eval_summary(run_dir: Path) -> str | None:
             end += " with the BC policy"
         parts += [end, f"lowest {value(lowest):.2f} ({at(lowest)})"]
     try:
-        last_budget = run_budget(run_dir)[-1]
+        last_budget = budget_rows(rows, cfg, episode_length_of(cfg.task, run_dir))[-1]
         parts.append(budget_text(last_budget["train_steps"], last_budget["validation_steps"]))
     except ValueError:  # a validated gym: run whose episode length is unknown
         pass
@@ -753,7 +742,7 @@ def plot_eval(run_dir: Path) -> Path | None:
     """eval.csv -> eval.png (success, or return where ``scored_metric`` says, with the 95% CI)
     against training steps; where the run validated, interaction steps (training +
     validation, modem.budget) on the top axis."""
-    from modem.budget import AXES, run_budget
+    from modem.budget import AXES, budget_rows, episode_length_of
     from modem.runlog import CsvLog, read_config, run_reward_type
 
     rows = CsvLog(run_dir / "eval.csv").rows()
@@ -766,6 +755,10 @@ def plot_eval(run_dir: Path) -> Path | None:
 
     cfg = read_config(run_dir)
     key = scored_metric(cfg.task, rows, run_reward_type(cfg))
+    try:
+        budget = budget_rows(rows, cfg, episode_length_of(cfg.task, run_dir))
+    except ValueError:  # a validated gym: run whose episode length is unknown
+        budget = []
     bc_rows = [r for r in rows if r["phase"] == "bc"]
     rows = [r for r in rows if r["phase"] != "bc"]
     fig, ax = plt.subplots(figsize=(6, 4))
@@ -783,10 +776,6 @@ def plot_eval(run_dir: Path) -> Path | None:
     ax.set_xlabel(AXES["train"])
     ax.set_ylabel(f"eval {key}")
     title = f"{cfg.task}, algo={cfg.algo}, seed {cfg.seed}"
-    try:
-        budget = run_budget(run_dir)
-    except ValueError:  # a validated gym: run whose episode length is unknown
-        budget = []
     train = np.array([0] + [b["train_steps"] for b in budget], dtype=np.float64)
     total = np.array([0] + [b["interaction_steps"] for b in budget], dtype=np.float64)
     if len(budget) and total[-1] > train[-1] and np.all(np.diff(train) >= 0):

@@ -401,6 +401,15 @@ class _Collected:
     success: bool = False
     dropped: str | None = None
 
+    def add_to(self, replay: Any) -> None:
+        """Put the episode into ``replay`` (an :class:`~modem.agent.buffer.EpisodeBuffer`)."""
+        replay.add_episode(
+            np.stack(self.frames) if self.frames else None,
+            np.stack(self.states) if self.states else None,
+            np.stack(self.actions),
+            np.asarray(self.rewards, dtype=np.float32),
+        )
+
     def observe(self, obs: dict[str, np.ndarray]) -> bool:
         """Keep the newest frame and the state; False for a non-finite state."""
         if "rgb" in obs:
@@ -625,12 +634,7 @@ class Runner(ABC):
         for rec in records:
             step += len(rec.actions)
             if rec.dropped is None:
-                self.replay.add_episode(
-                    np.stack(rec.frames) if rec.frames else None,
-                    np.stack(rec.states) if rec.states else None,
-                    np.stack(rec.actions),
-                    np.asarray(rec.rewards, dtype=np.float32),
-                )
+                rec.add_to(self.replay)
             ret = float(sum(rec.rewards))
             out.append(EpisodeResult(rec.index, len(rec.actions), step, ret, rec.success,
                                      rec.dropped))  # fmt: skip

@@ -153,7 +153,9 @@ class Trainer(Runner):
         with ``handover_validation``, after phase 1, the validation first (``validate``)."""
         gate = self.agent.gate
         validated = isinstance(gate, ValidationHandover) and plan and phase != "bc"
-        own_stream = self.cfg.handover_validation_cost != "full" or self.training_on_validation
+        own_stream = (
+            self.cfg.handover_validation_cost != "full" or self.cfg.handover_validation_train
+        )
         if not validated or not own_stream:  # the evaluation draws after the validation, as before
             with self.evaluation_streams(step):
                 if not validated:
@@ -187,23 +189,12 @@ class Trainer(Runner):
         if isinstance(gate, ValidationHandover) and bc_acted is not None:
             gate.record_training(bc=bc_acted, success=success, episode_return=episode_return)
 
-    @property
-    def training_on_validation(self) -> bool:
-        """``handover_validation_train``: validation episodes are training episodes."""
-        return self.cfg.handover_validation_train
-
     def add_validation_episode(self, episode: _Collected) -> None:
         """A validation episode that is training data: into the replay (unless its simulator
         became unstable) and counted in ``progress.step``, with a train.csv row."""
-        steps = len(episode.actions)
-        self.progress.step += steps
+        self.progress.step += len(episode.actions)
         if episode.dropped is None:
-            self.replay.add_episode(
-                np.stack(episode.frames) if episode.frames else None,
-                np.stack(episode.states) if episode.states else None,
-                np.stack(episode.actions),
-                np.asarray(episode.rewards, dtype=np.float32),
-            )
+            episode.add_to(self.replay)
         self.log_episode(float(sum(episode.rewards)), episode.success, "validation", {})
 
     @contextmanager
@@ -258,18 +249,18 @@ class Trainer(Runner):
         where it is due and a win possible, the planner's episodes stopped once the decision
         is made. Returns the episodes' transitions where they are training data
         (``handover_validation_train``), else nothing; their steps count in the budget."""
-        recorded: list[_Collected] | None = [] if self.training_on_validation else None
+        recorded: list[_Collected] | None = [] if self.cfg.handover_validation_train else None
         length = self.env.task_spec.episode_length
         left = self.cfg.steps - self.progress.step  # validation as training: within the budget
         n_bc = gate.n_bc if gate.bc is None else 0
         first_stage = min(gate.stage or gate.episodes, gate.pilot or gate.episodes)
+        due = gate.validates_now()  # counts this evaluation (``every``)
         if recorded is not None and left < (n_bc + first_stage) * length:
-            gate.evaluations += 1
             gate.validated_now = False
             self.print(f"validation at step {step}: none (the run's {self.cfg.steps} steps are "
                        "spent); evaluation acts with the last validation's choice")  # fmt: skip
             return []
-        if not gate.validates_now():
+        if not due:
             self.print(f"validation at step {step}: none (not due, or the training episodes "
                        "make no win possible); evaluation acts with the last validation's "
                        "choice")  # fmt: skip
