@@ -75,6 +75,7 @@ import numpy as np
 from modem.agent.handover import ValidationHandover, planner_p_value
 from modem.report import (
     HEAD_START_COLUMNS,
+    Run,
     head_start_table,
     markdown,
     read_run,
@@ -460,7 +461,8 @@ def value_at_total(totals: np.ndarray, values: np.ndarray, bc: float, budget: fl
 
 
 def cost_report(found: list[Path], against: list[Path], rules: list[str], alpha: float,
-                budgets: list[int] | None, detail: bool) -> int:  # fmt: skip
+                budgets: list[int] | None, detail: bool, estimate: bool = False
+                ) -> int:  # fmt: skip
     """``--rule``: per rule and per run length, validation's cost and the replayed curves on
     the total-steps axis against ``against``'s runs (their total: their training)."""
     runs, left_out = [], []
@@ -482,6 +484,12 @@ def cost_report(found: list[Path], against: list[Path], rules: list[str], alpha:
     if not runs:
         return 2
     baseline = [r for p in against if (r := read_run(p)) is not None and r.bc_value is not None]
+    if estimate:  # the validated runs' own anchored estimate instead
+        baseline = [anchored_estimate(r) for r in runs]
+        print(
+            "baseline: remedies=anchored estimated from the validated runs (p(step) x "
+            "validation_planner + (1 - p) x BC; anchored_estimate)"
+        )
     lengths = sorted({r.steps for r in runs})
     for rule_spec in rules:
         rule = Rule.parse(rule_spec, runs[0].episodes)
@@ -608,6 +616,29 @@ def axis_tables(group: list[Validated], replayed: dict, baseline: list, budgets:
     return "\n".join([*lines, *training_differences(group, baseline)])
 
 
+def anchored_estimate(run: Validated) -> Run:
+    """``--anchored-estimate``: what ``remedies=anchored`` trained alike would evaluate, read
+    from a keep=best run (whose training is anchored's: the bundle's clock, its updates per
+    step). Anchored's evaluation acts, episode by episode, with the planner with the clock's
+    probability p(step) and with the BC side otherwise; the run's validation of the planner at
+    that step (``validation_planner``: the latest planner, noise-free, on N fresh layouts) is
+    an unbiased estimate of the planner's share, and the BC level of the other's, so the
+    estimate is p * validation_planner + (1 - p) * BC. Approximate: anchored's BC-side
+    episodes are the BC-centred planner's with IBRL's choice, not the frozen policy alone,
+    and N validation episodes are another draw than the evaluation's (same expectation)."""
+    mix_start = int(run.config["seed_steps"])
+    mix_steps = int(run.config.get("mix_steps") or max(1, run.steps - mix_start))
+    steps, values = [], []
+    for e in run.evals:
+        p = min(max((e["step"] - mix_start) / mix_steps, 0.0), 1.0)
+        steps.append(e["step"])
+        values.append(p * e["count"] / run.episodes + (1.0 - p) * run.bc_level)
+    return Run(path=run.path, task=run.task, suite="", algo="modem", seed=run.seed,
+               config={**run.config, "remedies": "anchored (estimated)"}, metric="success",
+               steps=np.array(steps, dtype=float), values=np.array(values),
+               bc_value=run.bc_level)  # fmt: skip
+
+
 def trains_alike(run: Validated, base) -> bool:
     """Whether a baseline run trains with the validated run's settings (TRAINING_KEYS)."""
     return all(str(run.config.get(k)) == str(base.config.get(k)) for k in TRAINING_KEYS)
@@ -659,6 +690,9 @@ def main(argv: list[str] | None = None) -> int:
                         help="--rule: the total-steps budgets compared (default: the baseline's "
                         "evaluation steps)")  # fmt: skip
     parser.add_argument("--detail", action="store_true", help="--rule: every run's evaluations")
+    parser.add_argument("--anchored-estimate", action="store_true",
+                        help="--rule: the baseline is remedies=anchored estimated from the "
+                        "validated runs' own planner validations (anchored_estimate)")  # fmt: skip
     args = parser.parse_args(argv)
     if args.rule is not None:
         found = found_runs(args.runs)
@@ -666,7 +700,8 @@ def main(argv: list[str] | None = None) -> int:
         if not found:
             return 2
         return cost_report(found, against, args.rule, args.alpha[0] if len(args.alpha) == 1
-                           else 0.2, args.total_steps, args.detail)  # fmt: skip
+                           else 0.2, args.total_steps, args.detail,
+                           args.anchored_estimate)  # fmt: skip
     if not all(0.0 < a <= 1.0 for a in args.alpha):
         parser.error("use --alpha values in (0, 1]")
     if args.bc_episodes is not None and args.bc_episodes < 1:

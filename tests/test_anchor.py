@@ -546,7 +546,8 @@ def test_remedies_anchored_sets_the_bundle_under_your_own_settings():
     assert validated == replace(cfg, remedies="validated", handover_validation=20)
     check(validated)
     best = apply_preset(TrainConfig(remedies="validated-best", steps=6000, seed_steps=1000), set())
-    assert best == replace(validated, remedies="validated-best", handover_validation_keep="best")
+    assert best == replace(validated, remedies="validated-best", handover_validation_keep="best",
+                           handover_validation_cost="lean")  # fmt: skip
     check(best)
     # one default for the explore share: the config's, the agent's and the rule's
     from modem.agent.handover import EvidenceHandover
@@ -1185,11 +1186,12 @@ def test_a_validated_image_run_validates_on_pixels_and_eval_repeats_it(tmp_path,
     from tiny import rows
 
     demos = point_reach_demos(tmp_path / "demos.hdf5", n=2, image_size=32)
-    keys = {"remedies", "handover_validation"}
+    keys = {"remedies", "handover_validation", "handover_validation_cost"}  # at every evaluation
     pixels = {"task": "gym:ModemTestPointReach-v0", "obs": "rgb+state", "steps": 200}
     cfg = TrainConfig(**{**TINY, **pixels}, remedies="validated-best", handover_validation=2,
-                      demo_dir=str(demos), demo_source="scripted", image_size=32,
-                      num_channels=4, run_dir=str(tmp_path / "r"))  # fmt: skip
+                      handover_validation_cost="full", demo_dir=str(demos),
+                      demo_source="scripted", image_size=32, num_channels=4,
+                      run_dir=str(tmp_path / "r"))  # fmt: skip
     cfg = apply_preset(cfg, keys)
     assert cfg.handover_validation_keep == "best"
     lines: list[str] = []

@@ -286,3 +286,21 @@ def test_reference_speed_runs_at_tiny_size(tmp_path):
     result = json.loads(out.read_text())
     params = result["sizes"][0]["params"]
     assert params["reference"] == params["ours"]  # the same networks on both sides
+
+
+def test_the_anchored_estimate_mixes_the_planners_validation_by_the_clock(tmp_path):
+    """validation_replay --anchored-estimate: remedies=anchored's expected evaluation from a
+    keep=best run trained alike, p(step) x the planner's validation + (1 - p) x the BC level."""
+    sys.path.insert(0, str(BENCH))
+    try:
+        from validation_replay import Validated, anchored_estimate
+    finally:
+        sys.path.remove(str(BENCH))
+    evals = [dict(step=s, count=c, own=0.0, deployed=None) for s, c in
+             [(1000, 10), (3000, 16), (5000, 20)]]  # fmt: skip
+    run = Validated(tmp_path, "mw-reach", 1, 5000, 100, 20, 0.4, 8, evals, [], [],
+                    {"seed_steps": 1000, "mix_steps": 4000, "steps": 5000})  # fmt: skip
+    estimate = anchored_estimate(run)
+    assert list(estimate.steps) == [1000, 3000, 5000] and estimate.bc_value == 0.4
+    # p = 0 at 1000 (the BC level), 0.5 at 3000, 1 at 5000 (the planner's validation)
+    assert estimate.values == pytest.approx([0.4, 0.5 * 0.8 + 0.5 * 0.4, 1.0])

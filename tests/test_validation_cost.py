@@ -1,6 +1,6 @@
 """What validation costs (issue 47): handover_validation_cost=lean (validate every 2nd
-evaluation where the training episodes make a win possible, stop once the decision is made) and
-handover_validation_train (validation episodes are training episodes), and their budget."""
+evaluation where the training episodes make a win possible, stop once the decision is made),
+the recommended bundle's, and its budget."""
 
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ from modem.agent.handover import VALIDATION_COSTS, ValidationHandover
 from modem.config.train import TrainConfig, check
 from modem.errors import ModemUserError
 from modem.runner import EvalEpisodes
-from tiny import TINY_RUN, rows
+from tiny import TINY_RUN
 
 TINY = {**TINY_RUN, "eval_episodes": 2}
 
@@ -68,7 +68,7 @@ def test_bad_validation_cost_settings_say_what_to_do():
     with pytest.raises(ModemUserError, match="handover_validation_cost='cheap' is not allowed"):
         check(TrainConfig(handover_validation_cost="cheap"))
     with pytest.raises(ModemUserError, match="set handover_validation=N too"):
-        check(TrainConfig(handover_validation_train=True))
+        check(TrainConfig(handover_validation_cost="lean"))
     with pytest.raises(ModemUserError, match="handover_validation_retest=true pools"):
         check(TrainConfig(remedies="validated-best", handover_validation=20,
                           handover_validation_keep="best", handover_validation_retest=True,
@@ -88,13 +88,14 @@ def test_a_lean_validation_runs_in_stages_and_stops_once_decided(tmp_path, demo_
     gate = trainer.agent.gate
     calls = []
 
-    def fake_eval(agent, envs, cfg, step, episodes, *, layouts, first, record, **_):
+    def fake_eval(agent, envs, cfg, step, episodes, *, layouts, first, **_):
         calls.append((gate.forced, first, episodes))
         wins = 0.5 if gate.forced == "bc" else 0.2
         return EvalEpisodes([wins] * episodes, [-50.0] * episodes, [], 100 * episodes)
 
     monkeypatch.setattr(modem.trainer, "eval_episodes", fake_eval)
-    assert trainer.validate(100, gate) == [] and calls == []  # no planner episodes yet
+    trainer.validate(100, gate)
+    assert calls == []  # no planner episodes yet
     for _ in range(5):
         gate.record_training(bc=False, success=True)
     trainer.validate(200, gate)  # the 2nd evaluation: not due
@@ -106,38 +107,20 @@ def test_a_lean_validation_runs_in_stages_and_stops_once_decided(tmp_path, demo_
     assert gate.eval_columns()["validated"] == 1.0
 
 
-def test_validation_episodes_that_are_training_data_count_once(tmp_path, demo_cache):
-    """handover_validation_train: each validation episode goes into the replay and counts in
-    the run's steps, with a train.csv row; nothing is counted on top (validation_steps 0), and
-    the run ends at its steps."""
-    from modem.config.train import apply_preset
-    from modem.entry import train
-    from modem.runlog import load_checkpoint
+def test_the_recommended_bundle_validates_lean_and_old_runs_read_as_they_ran():
+    """remedies=validated-best (the quick preset's) pays the lean rule's cost; a run saved
+    before the setting existed read the full rule, and reads as it ran."""
+    from modem.config.train import apply_preset, from_dict, to_dict
 
-    keys = {
-        "remedies",
-        "handover_validation",
-        "handover_validation_bc",
-        "handover_validation_train",
-    }
-    cfg = TrainConfig(**{**TINY, "steps": 600}, remedies="validated-best", handover_validation=1,
-                      handover_validation_bc=1, handover_validation_train=True,
-                      run_dir=str(tmp_path / "r"))  # fmt: skip
-    lines: list[str] = []
-    run = train(apply_preset(cfg, keys), frozenset(keys), log=lines.append)
-    evals = rows(run / "eval.csv")
-    train_rows = rows(run / "train.csv")
-    validation = [r for r in train_rows if r["phase"] == "validation" and r["episode_return"]]
-    assert validation  # the BC policy's and the planner's episodes, 100 steps each
-    assert all(r["validation_steps"] == "0" for r in evals)
-    assert all(r["interaction_steps"] == r["step"] for r in evals)
-    episodes = [r for r in train_rows if r.get("episode_return")]
-    steps = [int(r["step"]) for r in episodes]
-    assert steps == sorted(steps) and steps[-1] == 600  # one budget: training, validation in it
-    assert len(episodes) == 6  # 600 steps of 100-step episodes, the validation ones among them
-    state = load_checkpoint(run / "checkpoint.pt")
-    assert state["replay"]["num_episodes"] == 6  # every episode is in the replay
-    assert "budget 600 training + 0 validation = 600 interaction steps" in lines[-2]
+    cfg = apply_preset(TrainConfig(remedies="validated-best"), {"remedies"})
+    assert cfg.handover_validation_cost == "lean"
+    assert apply_preset(TrainConfig(preset="quick"), {"preset"}).handover_validation_cost == "lean"
+    assert apply_preset(TrainConfig(remedies="validated-best", handover_validation_cost="full"),
+                        {"remedies", "handover_validation_cost"}
+                        ).handover_validation_cost == "full"  # fmt: skip
+    saved = to_dict(cfg)
+    del saved["handover_validation_cost"]
+    assert from_dict(saved).handover_validation_cost == "full"
 
 
 def test_validation_by_return_is_welchs_test_on_the_mean_returns():

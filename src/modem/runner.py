@@ -195,7 +195,6 @@ def eval_episodes(
     noise: float = 0.0,
     layouts: str = "eval",
     first: int = 0,
-    record: list[_Collected] | None = None,
 ) -> EvalEpisodes:
     """Evaluation episodes on fixed seeds (episode j: ``EVAL_SEED_BASE + 1000 seed + j``;
     ``layouts="training"``: the seeds of the run's training episodes ``first``, ``first + 1``
@@ -207,9 +206,7 @@ def eval_episodes(
     is run again on a new worker. ``noise`` > 0 adds clipped Gaussian noise of that std to
     every action (``policy_noise``), to see what noisy training episodes act like. Returns
     successes, returns, the frames of the first episode when ``video``, and the interaction
-    steps taken (every env's step, a failed group's included: they happened). ``record``
-    (a list) gets each episode's transitions (``_Collected``, in episode order; a group run
-    again gives its second run's), for validation episodes that are training data."""
+    steps taken (every env's step, a failed group's included: they happened)."""
     group = envs if isinstance(envs, EnvWorkers) else LocalEnvs(envs)
     width = len(group) if width is None else min(width, len(group))
     successes: list[float] = []
@@ -223,11 +220,9 @@ def eval_episodes(
         )
         seeds = [seed_of(cfg.seed, first + j) for j in range(first_episode, last)]
         for _ in range(EVAL_ATTEMPTS):
-            collected = None if record is None else [_Collected(j) for j in range(len(seeds))]
             result = _eval_group(
-                agent, group, seeds, step, plan, video and first_episode == 0, noise, taken,
-                collected,
-            )  # fmt: skip
+                agent, group, seeds, step, plan, video and first_episode == 0, noise, taken
+            )
             failed = dict(group.failed)
             for k, why in group.restart_failed():
                 log(f"evaluation at step {step}: environment worker {k} replaced ({why})")
@@ -243,10 +238,6 @@ def eval_episodes(
                 f"a row ({'; '.join(failed.values())})"
             )
         success, ret, group_frames = result
-        if record is not None and collected is not None:
-            for j, episode in enumerate(collected):
-                episode.index, episode.success = first + first_episode + j, bool(success[j])
-            record += collected
         successes += [float(x) for x in success]
         returns += ret
         frames = frames or group_frames
@@ -262,18 +253,12 @@ def _eval_group(
     video: bool,
     noise: float = 0.0,
     taken: list[int] | None = None,
-    collected: list[_Collected] | None = None,
 ) -> tuple[list[bool], list[float], list[np.ndarray]] | None:
     """One group of evaluation episodes side by side (env k reset with ``seeds[k]``); None when
-    a worker failed on the way. ``taken[0]`` grows by each env step taken; ``collected[k]``
-    gets env k's transitions (dropped where its simulator became unstable)."""
+    a worker failed on the way. ``taken[0]`` grows by each env step taken."""
     obs = group.reset(seeds)
     if any(o is None for o in obs):
         return None
-    if collected is not None:
-        for k, o in enumerate(obs):
-            if not collected[k].observe(o):
-                collected[k].dropped = "simulator instability at step 0"
     n = len(seeds)
     ret, success, done = [0.0] * n, [False] * n, [False] * n
     frames: list[np.ndarray] = []
@@ -289,12 +274,6 @@ def _eval_group(
             if taken is not None:
                 taken[0] += 1
             obs[k], reward, _, truncated, info = result
-            if collected is not None and collected[k].dropped is None:
-                rec = collected[k]
-                rec.actions.append(np.clip(np.asarray(actions[k], dtype=np.float32), -1, 1))
-                rec.rewards.append(reward)
-                if info["unstable"] or not rec.observe(obs[k]):
-                    rec.dropped = f"simulator instability at step {len(rec.actions)}"
             ret[k] += reward
             success[k] = bool(info["success"])
             done[k] = truncated

@@ -36,7 +36,7 @@ from modem.agent.pretrained import frozen_encoder_path
 from modem.config.train import TrainConfig, augment_images, derive, to_dict
 from modem.demos.training import add_demos, load_training_demos
 from modem.runlog import load_checkpoint, write_failed
-from modem.runner import Runner, _Collected, _write, eval_episodes, eval_width, policy_noise
+from modem.runner import Runner, _write, eval_episodes, eval_width, policy_noise
 
 SEED_POLICY_STD = 0.05  # phase 2: std of the BC policy's exploration noise (REFERENCE.md)
 EVAL_STREAM = 7  # the evaluation streams' key in their seed sequence (seed, step, EVAL_STREAM)
@@ -153,9 +153,7 @@ class Trainer(Runner):
         with ``handover_validation``, after phase 1, the validation first (``validate``)."""
         gate = self.agent.gate
         validated = isinstance(gate, ValidationHandover) and plan and phase != "bc"
-        own_stream = (
-            self.cfg.handover_validation_cost != "full" or self.cfg.handover_validation_train
-        )
+        own_stream = self.cfg.handover_validation_cost != "full"
         if not validated or not own_stream:  # the evaluation draws after the validation, as before
             with self.evaluation_streams(step):
                 if not validated:
@@ -164,23 +162,14 @@ class Trainer(Runner):
                 columns = gate.eval_columns()
                 with self.deployed_planner(gate):
                     return self.evaluate_agent(self.agent, step, phase, plan=plan, columns=columns)
-        # handover_validation_cost=lean / handover_validation_train: the evaluation draws from a
-        # stream of its own, whatever the validation took; validation episodes that are training
-        # data move the step on and are trained on after the evaluation
+        # handover_validation_cost=lean: the evaluation draws from a stream of its own, whatever
+        # the validation took
         assert isinstance(gate, ValidationHandover)
         with self.evaluation_streams(step):
-            episodes = self.validate(step, gate)
-        start = self.progress.step
-        for episode in episodes:
-            self.add_validation_episode(episode)
-        step = self.progress.step
+            self.validate(step, gate)
         columns = gate.eval_columns()
         with self.evaluation_streams(step, EVAL_STREAM + 1), self.deployed_planner(gate):
-            row = self.evaluate_agent(self.agent, step, phase, plan=plan, columns=columns)
-        if step > start:  # updates_per_step for every step of the validation episodes
-            logs = self.updates(step - start, start)
-            self.runlog.log("train", {"step": step, "phase": "validation", **logs})
-        return row
+            return self.evaluate_agent(self.agent, step, phase, plan=plan, columns=columns)
 
     def record_training(self, bc_acted: bool | None, success: bool, episode_return: float) -> None:
         """A phase-3 training episode's success and return for handover_validation_cost=lean's
@@ -188,14 +177,6 @@ class Trainer(Runner):
         gate = self.agent.gate
         if isinstance(gate, ValidationHandover) and bc_acted is not None:
             gate.record_training(bc=bc_acted, success=success, episode_return=episode_return)
-
-    def add_validation_episode(self, episode: _Collected) -> None:
-        """A validation episode that is training data: into the replay (unless its simulator
-        became unstable) and counted in ``progress.step``, with a train.csv row."""
-        self.progress.step += len(episode.actions)
-        if episode.dropped is None:
-            episode.add_to(self.replay)
-        self.log_episode(float(sum(episode.rewards)), episode.success, "validation", {})
 
     @contextmanager
     def deployed_planner(self, gate: ValidationHandover) -> Iterator[None]:
@@ -240,47 +221,31 @@ class Trainer(Runner):
             finally:
                 generator.set_state(saved)
 
-    def validate(self, step: int, gate: ValidationHandover) -> list[_Collected]:
+    def validate(self, step: int, gate: ValidationHandover) -> None:
         """``handover_validation``: the frozen BC policy (once: it does not change) and the
         learned planner, each noise-free on validation layouts (the same ones, or with
         ``handover_validation_retest`` / ``fresh_layouts`` this round's own, where a kept
         snapshot is validated again beside the planner); the better one is the controller the
         next evaluations act with (ValidationHandover). With handover_validation_cost=lean only
         where it is due and a win possible, the planner's episodes stopped once the decision
-        is made. Returns the episodes' transitions where they are training data
-        (``handover_validation_train``), else nothing; their steps count in the budget."""
-        recorded: list[_Collected] | None = [] if self.cfg.handover_validation_train else None
-        length = self.env.task_spec.episode_length
-        left = self.cfg.steps - self.progress.step  # validation as training: within the budget
-        n_bc = gate.n_bc if gate.bc is None else 0
-        first_stage = min(gate.stage or gate.episodes, gate.pilot or gate.episodes)
-        due = gate.validates_now()  # counts this evaluation (``every``)
-        if recorded is not None and left < (n_bc + first_stage) * length:
-            gate.validated_now = False
-            self.print(f"validation at step {step}: none (the run's {self.cfg.steps} steps are "
-                       "spent); evaluation acts with the last validation's choice")  # fmt: skip
-            return []
-        if not due:
+        is made. Their steps count in the budget."""
+        if not gate.validates_now():  # counts this evaluation (``every``)
             self.print(f"validation at step {step}: none (not due, or the training episodes "
                        "make no win possible); evaluation acts with the last validation's "
                        "choice")  # fmt: skip
-            return []
+            return
         gate.kept_now = None
         if gate.bc is None:
-            successes, returns = self._validation_episodes(step, gate, "bc", n_bc, 0, recorded)
+            successes, returns = self._validation_episodes(step, gate, "bc", gate.n_bc, 0)
             gate.bc = (float(np.mean(successes)), float(np.mean(returns)))
             gate.bc_std = _std(returns)
-        limit = gate.episodes
-        if recorded is not None:
-            used = sum(len(e.actions) for e in recorded)
-            limit = min(limit, (left - used) // length)
         successes, returns = [], []
-        while len(successes) < limit:
-            count = min(gate.stage or gate.episodes, limit - len(successes))
+        while len(successes) < gate.episodes:
+            count = min(gate.stage or gate.episodes, gate.episodes - len(successes))
             if gate.pilot and len(successes) < gate.pilot:
                 count = min(count, gate.pilot - len(successes))
             first = gate.layouts_first() + len(successes)
-            more = self._validation_episodes(step, gate, "planner", count, first, recorded)
+            more = self._validation_episodes(step, gate, "planner", count, first)
             successes += more[0]
             returns += more[1]
             if gate.stop_after(round(sum(successes)), len(successes)) or (
@@ -292,7 +257,7 @@ class Trainer(Runner):
         gate.planner_episodes = len(successes)
         if gate.retest and self.deployed_weights is not None:
             kept = self._validation_episodes(step, gate, "kept", gate.episodes,
-                                             gate.layouts_first(), recorded)  # fmt: skip
+                                             gate.layouts_first())  # fmt: skip
             gate.kept_now = (float(np.mean(kept[0])), float(np.mean(kept[1])))
         (bc, bc_ret), (pl, pl_ret) = gate.bc, gate.planner
         if gate.metric == "return":  # the returns are compared: say them first
@@ -318,7 +283,6 @@ class Trainer(Runner):
             f"{bc:.2f} ({bc_ret:.1f}) over {sides} episodes{stopped}, p = {gate.p_value():.3f} "
             f"(alpha {gate.alpha:g}, {gate.metric}): evaluation acts with the {chosen}"
         )
-        return recorded or []
 
     def _validation_episodes(
         self,
@@ -327,24 +291,21 @@ class Trainer(Runner):
         controller: str,
         count: int,
         first: int,
-        recorded: list[_Collected] | None,
     ) -> tuple[list[float], list[float]]:
         """``count`` noise-free validation episodes from layout ``first`` on with the frozen BC
         policy, the current planner or the kept snapshot (``controller``); their steps go to
-        the budget's ``validation_steps``, or with ``recorded`` (training data) their
-        transitions into it. Returns successes and returns."""
+        the budget's ``validation_steps``. Returns successes and returns."""
         gate.forced = "bc" if controller == "bc" else "planner"
         try:
             with self.kept_weights(controller == "kept"):
                 successes, returns, _, taken = eval_episodes(
                     self.agent, self.evaluation_envs, self.cfg, step, count, plan=True,
                     log=self.print, width=eval_width(self.cfg), layouts="validation",
-                    first=first, record=recorded,
+                    first=first,
                 )  # fmt: skip
         finally:
             gate.forced = None
-        if recorded is None:
-            self.progress.validation_steps += taken  # part of the budget (modem.budget)
+        self.progress.validation_steps += taken  # part of the budget (modem.budget)
         return successes, returns
 
     # -- checkpoints -----------------------------------------------------------------------

@@ -243,10 +243,6 @@ class TrainConfig:
     # stopped once the decision cannot change or when the first 5 do not beat the BC policy's
     # validation, each round on layouts of its own (handover.py VALIDATION_COSTS)
     handover_validation_cost: str = "full"
-    # ours: validation episodes are training episodes: added to the replay, counted in
-    # `steps` (not on top of it), trained on (updates_per_step each); a run never validates
-    # beyond its `steps`, so its last evaluations may deploy an earlier validation's choice
-    handover_validation_train: bool = False
     # MoDem-V2's ensemble: q_pairs pairs of Q heads (each bootstraps from its own target pair;
     # the policy maximises their mean of pair minima); the planner scores a sequence by
     # value_min_w * min + value_mean_w * mean + value_std_w * std over every head's return
@@ -368,6 +364,7 @@ REMEDIES: dict[str, dict[str, Any]] = {
     "validated": {**_ANCHORED, "handover_validation": 20},
     "validated-best": {
         **_ANCHORED, "handover_validation": 20, "handover_validation_keep": "best",
+        "handover_validation_cost": "lean",
     },
 }  # fmt: skip
 
@@ -656,13 +653,10 @@ def check_anchor(cfg: TrainConfig) -> None:
             f"handover_validation_cost={cfg.handover_validation_cost!r} is not allowed: use full "
             "(N planner episodes at every evaluation) or lean (fewer, where a win is possible)"
         )
-    if cfg.handover_validation == 0 and (
-        cfg.handover_validation_cost != "full" or cfg.handover_validation_train
-    ):
-        key = "handover_validation_train=true" if cfg.handover_validation_train else (
-            f"handover_validation_cost={cfg.handover_validation_cost}")  # fmt: skip
+    if cfg.handover_validation == 0 and cfg.handover_validation_cost != "full":
         raise ModemUserError(
-            f"{key} is about handover_validation's episodes: set handover_validation=N too (or "
+            f"handover_validation_cost={cfg.handover_validation_cost} is about "
+            "handover_validation's episodes: set handover_validation=N too (or "
             "remedies=validated-best), or leave it out"
         )
     if cfg.handover_validation_retest and cfg.handover_validation_cost != "full":
