@@ -530,25 +530,18 @@ def test_remedies_anchored_sets_the_bundle_under_your_own_settings():
         apply_preset(TrainConfig(remedies="best"), {"remedies"})
     with pytest.raises(ModemUserError, match="remedies=anchored is for algo=modem"):
         apply_preset(TrainConfig(remedies="anchored", algo="tdmpc"), {"remedies", "algo"})
-    evidence = apply_preset(TrainConfig(remedies="evidence", steps=6000, seed_steps=1000), set())
-    assert evidence == replace(cfg, remedies="evidence", handover_evidence=True,
-                               handover_bc_all=True, bc_noise=0.05)  # fmt: skip
-    check(evidence)
-    guarded = apply_preset(TrainConfig(remedies="guarded", steps=6000, seed_steps=1000), set())
-    assert guarded == replace(evidence, remedies="guarded", handover_training="clock")
-    check(guarded)
-    vetted = apply_preset(TrainConfig(remedies="vetted", steps=6000, seed_steps=1000), set())
-    # the bundle's training as it is (its BC noise, the windowed evidence), plus the evidence
-    assert vetted == replace(cfg, remedies="vetted", handover_evidence=True,
-                             handover_training="clock", handover_explore=0.0)  # fmt: skip
-    check(vetted)
-    validated = apply_preset(TrainConfig(remedies="validated", steps=6000, seed_steps=1000), set())
-    assert validated == replace(cfg, remedies="validated", handover_validation=20)
-    check(validated)
     best = apply_preset(TrainConfig(remedies="validated-best", steps=6000, seed_steps=1000), set())
-    assert best == replace(validated, remedies="validated-best", handover_validation_keep="best",
+    assert best == replace(cfg, remedies="validated-best", handover_validation=20,
+                           handover_validation_keep="best",
                            handover_validation_cost="lean")  # fmt: skip
     check(best)
+    # the retired bundles: a new run refuses them in one line; their settings stay readable
+    from modem.config.train import RETIRED_REMEDIES
+
+    for name in ("evidence", "guarded", "vetted", "validated"):
+        with pytest.raises(ModemUserError, match=f"remedies={name} is retired.*validated-best"):
+            apply_preset(TrainConfig(remedies=name), {"remedies"})
+        check(replace(cfg, remedies=name, **RETIRED_REMEDIES[name]))  # an old run resumes
     # one default for the explore share: the config's, the agent's and the rule's
     from modem.agent.handover import EvidenceHandover
 
@@ -1082,7 +1075,7 @@ def test_a_validated_run_validates_before_each_evaluation_and_acts_with_the_bett
     from tiny import rows
 
     keys = {"remedies", "handover_validation", "handover_validation_bc"}
-    cfg = TrainConfig(**TINY, remedies="validated", handover_validation=2,
+    cfg = TrainConfig(**TINY, remedies="anchored", handover_validation=2,
                       handover_validation_bc=3, run_dir=str(tmp_path / "r"))  # fmt: skip
     lines: list[str] = []
     run = train(apply_preset(cfg, keys), frozenset(keys), log=lines.append)
@@ -1232,11 +1225,11 @@ def test_evaluating_never_changes_training(tmp_path, demo_cache):
 
     anchored = training("anchored")
     assert any(r["phase"] == "interact" and r["value_loss"] for r in anchored)
-    assert training("validated", remedies="validated", handover_validation=2) == anchored
-    kept = training("kept", remedies="validated", handover_validation=2,
+    assert training("validated", remedies="anchored", handover_validation=2) == anchored
+    kept = training("kept", remedies="anchored", handover_validation=2,
                     handover_validation_keep="best")  # fmt: skip
     assert kept == anchored
-    retested = training("retested", remedies="validated", handover_validation=2,
+    retested = training("retested", remedies="anchored", handover_validation=2,
                         handover_validation_keep="best",
                         handover_validation_retest=True)  # fmt: skip
     assert retested == anchored
@@ -1265,7 +1258,7 @@ def test_modem_eval_of_a_keep_best_run_acts_with_the_kept_planner(tmp_path, demo
     from modem.runlog import load_checkpoint
 
     keys = {"remedies", "handover_validation", "handover_validation_keep"}
-    cfg = TrainConfig(**TINY, remedies="validated", handover_validation=1,
+    cfg = TrainConfig(**TINY, remedies="anchored", handover_validation=1,
                       handover_validation_keep="best", run_dir=str(tmp_path / "r"))  # fmt: skip
     run = train(apply_preset(cfg, keys), frozenset(keys), log=lambda _: None)
     state = load_checkpoint(run / "checkpoint.pt")

@@ -172,3 +172,19 @@ def test_train_piped_to_a_file_has_progress_lines_and_no_carriage_return(tmp_pat
     order = [line.split(":")[0].split(" (")[0] for line in log.splitlines()]
     assert order.index("progress") < order.index("eval at step 100") < order.index("phase 3")
     assert order[-1] == "done"
+
+
+def test_steps_counted_at_once_right_after_a_line_keep_the_last_speed():
+    """num_envs > 1: a batch's steps are counted together after its updates; when they arrive
+    a moment after an evaluation's line the speed is that line's, not steps / microseconds (a
+    64 px run printed 45998165.4 steps/s)."""
+    out, clock = io.StringIO(), FakeClock()
+    bar = PlainProgress(1000, file=out, clock=clock)
+    bar.set_postfix(phase="interact", success="0.10")
+    clock.now += 100.0
+    bar.update(100)  # 1 step/s
+    clock.now += 90.0
+    bar.set_postfix(phase="interact", success="0.60")  # the evaluation's line
+    clock.now += 1e-5
+    bar.update(100)  # the next batch, counted at once
+    assert out.getvalue().splitlines()[-1].endswith("success 0.60, 1.0 steps/s, ETA 13m20s")

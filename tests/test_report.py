@@ -304,7 +304,7 @@ def test_report_takes_sweep_run_dirs_whose_names_hold_equals_signs(tmp_path, cap
 
 
 def test_a_remedies_bundle_is_named_once_in_labels(tmp_path):
-    from modem.config.train import REMEDIES
+    from modem.config.train import KNOWN_REMEDIES as REMEDIES
 
     bundle = {**REMEDIES["anchored"], "mix_steps": 5000, "steps": 6000, "seed_steps": 1000}
     make_run(tmp_path, "paper", [(1000, 0.0)], steps=6000, seed_steps=1000)

@@ -124,7 +124,7 @@ def test_a_run_folder_of_other_settings_is_refused(tmp_path):
     with pytest.raises(ModemUserError, match=r"bc_noise=null, .* \(bc_noise=null,0.05\)"):
         check_same_run(tmp_path, {**same, "bc_noise": 0.05}, {"bc_noise"})
     # remedies=evidence given by name, on a run made with its settings one by one: the same run
-    from modem.config.train import REMEDIES
+    from modem.config.train import KNOWN_REMEDIES as REMEDIES
 
     by_hand = {**REMEDIES["evidence"], "remedies": "anchored", "algo": "modem", "steps": 6000,
                "seed_steps": 1000, "mix_steps": 5000}  # fmt: skip

@@ -147,6 +147,25 @@ def test_quick_preset_keeps_explicit_overrides():
     assert cfg.updates_per_step == 2
 
 
+def test_the_visual_quick_preset_is_the_quick_method_on_64_px_frames():
+    from modem.config.train import resolve
+
+    cfg = resolve(["preset=quick-rgb"])
+    assert (cfg.obs, cfg.image_size, cfg.steps, cfg.samples) == ("rgb+state", 64, 20000, 128)
+    assert cfg.remedies == "validated-best" and cfg.handover_validation_cost == "lean"
+    assert cfg.task == "mw-coffee-push"
+    assert (cfg.updates_per_step, cfg.batch_size, cfg.bc_batch_size, cfg.num_envs) == (
+        1,
+        32,
+        128,
+        2,
+    )
+    assert (cfg.eval_every, cfg.eval_episodes, cfg.mix_steps) == (2000, 10, 19000)
+    paper = resolve(["preset=quick-rgb", "remedies=none"])  # the paper's MoDem at its sizes
+    assert paper.handover_validation == 0 and not paper.ibrl and paper.updates_per_step == 1
+    assert resolve(["preset=quick-rgb", "image_size=84"]).image_size == 84  # yours win
+
+
 def test_quick_preset_validates_on_every_suite_by_success_or_by_return():
     from modem.agent.build import build_agent  # noqa: F401  (the metric is chosen there)
 
@@ -160,7 +179,7 @@ def test_quick_preset_validates_on_every_suite_by_success_or_by_return():
         assert cfg.remedies == "validated-best" and cfg.handover_validation == 20
         assert cfg.updates_per_step == 2
     with pytest.raises(ModemUserError, match=r"judged by its return .* leave it out"):
-        quick("walker-run", handover_validation_retest=True)
+        quick("walker-run", handover_validation_retest=True, handover_validation_cost="full")
 
 
 def test_quick_preset_updates_twice_per_step_only_with_a_remedies_bundle():
@@ -168,9 +187,7 @@ def test_quick_preset_updates_twice_per_step_only_with_a_remedies_bundle():
         check(cfg := apply_preset(TrainConfig(preset="quick", **settings), {"preset", *settings}))
         return cfg.updates_per_step
 
-    assert quick() == quick(remedies="guarded") == quick(remedies="evidence") == 2
-    assert quick(remedies="vetted") == quick(remedies="anchored") == 2
-    assert quick(remedies="validated") == 2
+    assert quick() == quick(remedies="validated-best") == quick(remedies="anchored") == 2
     assert quick(remedies="none") == 1  # the paper's algorithm at the preset's sizes
     for algo in ("tdmpc", "tdmpc-demos", "bc"):  # the baselines stay the baselines
         assert quick(algo=algo) == 1

@@ -150,3 +150,24 @@ def test_validation_by_return_is_welchs_test_on_the_mean_returns():
     assert gate.screen_passes()  # 60 >= 50 (no margin on returns)
     with pytest.raises(ValueError, match="metric='return' is not supported"):
         ValidationHandover(metric="return", keep="best", retest=True)
+
+
+def test_a_run_saved_with_the_retired_validation_as_training_reads_and_refuses_to_run(tmp_path):
+    """handover_validation_train (retired 2026-12-23): at its off value a saved run reads as
+    if it never existed; one that used it reads for report and eval, and resuming it says
+    why not in one line."""
+    from modem.config.train import from_dict, to_dict
+    from modem.runlog import read_config
+
+    saved = to_dict(TrainConfig())
+    assert from_dict({**saved, "handover_validation_train": False}) == TrainConfig()
+    used = {**saved, "handover_validation_train": True}
+    with pytest.raises(ModemUserError, match="used handover_validation_train, a setting retired"):
+        from_dict(used)
+    assert from_dict(used, retired="drop") == TrainConfig()
+    from omegaconf import OmegaConf
+
+    OmegaConf.save(OmegaConf.create(used), tmp_path / "config.yaml")
+    assert read_config(tmp_path, retired="drop") == TrainConfig()
+    with pytest.raises(ModemUserError, match="resumes only with a checkout from before"):
+        read_config(tmp_path)

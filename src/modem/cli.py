@@ -23,7 +23,8 @@ commands:
   train [k=v ..]           train MoDem (or algo=tdmpc|tdmpc-demos|bc|bc-frozen|dapg|ferm);
                            resume=RUN_DIR continues
                            e.g. task=mw-assembly seed=1 demos=5 steps=100000 image_size=224
-                                preset=quick (CPU-sized) | paper (default), obs=state, device=auto
+                                preset=quick (CPU-sized) | quick-rgb (the same on 64 px) | paper
+                                (default), obs=state, device=auto
   eval checkpoint=PATH [episodes=30] [video=true] [video_format=gif] [plan=false] [noise=0]
        [layouts=training first=N | layouts=validation] [controller=bc|planner]
                            evaluate a run's checkpoint: success and return with 95% CIs;

@@ -218,7 +218,7 @@ def evaluate_checkpoint(
 
     run_dir = path.parent if path.is_file() else path
     ckpt = path if path.is_file() else path / "checkpoint.pt"
-    cfg = read_config(run_dir)
+    cfg = read_config(run_dir, retired="drop")  # evaluating a run never runs it again
     state = load_checkpoint(ckpt)
     if video and "rgb" not in cfg.obs:
         raise ModemUserError(f"video=true needs an image run; {run_dir} has obs={cfg.obs}")

@@ -137,10 +137,12 @@ class PlainProgress:
             self.print_line()
 
     def _speed(self) -> float:
-        """Steps per second since the last line; with no step since, the last line's speed."""
-        if self.n == self._last_n:
-            return self._last_rate
+        """Steps per second since the last line; with no step since, or steps that arrived at
+        once within a second of it (``num_envs``: a batch's episodes are counted together
+        after its updates, right after an evaluation's line), the last line's speed."""
         elapsed = self.clock() - self._last_time
+        if self.n == self._last_n or (elapsed < 1.0 and math.isfinite(self._last_rate)):
+            return self._last_rate
         return (self.n - self._last_n) / elapsed if elapsed > 0 else float("nan")
 
     def line(self, rate: float) -> str:

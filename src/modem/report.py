@@ -68,7 +68,7 @@ def read_run(path: Path, metric: str | None = None, x: str = "train") -> Run | N
     # settings added since the run was made take their defaults (older layouts are mapped),
     # and "null = default" values are resolved, so that old and new runs of one method compare
     # equal; a baseline's settings group appears as <group>.<key>
-    cfg = from_dict(saved)
+    cfg = from_dict(saved, retired="drop")
     config = flat_dict(cfg)
     config["augment"] = augment_images(cfg)
     eval_csv = path / "eval.csv"
@@ -239,11 +239,11 @@ def _explained_by(name: str, config: dict) -> tuple[set[str], set[str]]:
     else the default)."""
     from dataclasses import fields
 
-    from modem.config.train import REMEDIES, TrainConfig
+    from modem.config.train import KNOWN_REMEDIES, TrainConfig
 
     defaults = {f.name: f.default for f in fields(TrainConfig)}
-    keys = {k for bundle in REMEDIES.values() for k in bundle} | {"mix_steps"}
-    expected = {k: defaults[k] for k in keys} | REMEDIES[name]
+    keys = {k for bundle in KNOWN_REMEDIES.values() for k in bundle} | {"mix_steps"}
+    expected = {k: defaults[k] for k in keys} | KNOWN_REMEDIES[name]
     if name != "none":
         expected["mix_steps"] = max(1, int(config["steps"]) - int(config["seed_steps"]))
     return keys, {k for k in keys if str(config.get(k, defaults[k])) == str(expected[k])}
@@ -253,11 +253,11 @@ def _as_bundle(config: dict) -> dict:
     """``config`` with ``remedies`` set to the bundle whose every setting it has, if one has:
     a run given a bundle's settings one by one is that bundle's method (e.g. remedies=anchored
     with handover_evidence, handover_bc_all and bc_noise=0.05 is remedies=evidence)."""
-    from modem.config.train import REMEDIES
+    from modem.config.train import KNOWN_REMEDIES
 
     if str(config.get("algo", "modem")) != "modem" or "steps" not in config:
         return config
-    for name in REMEDIES:
+    for name in KNOWN_REMEDIES:
         keys, explained = _explained_by(name, config)
         if explained == keys:
             return {**config, "remedies": name}
@@ -267,10 +267,10 @@ def _as_bundle(config: dict) -> dict:
 def _bundled(config: dict) -> set[str]:
     """The settings of a run that its ``remedies`` bundle explains (they take the bundle's
     values, or the defaults for remedies=none): ``remedies=...`` names them in a label."""
-    from modem.config.train import REMEDIES
+    from modem.config.train import KNOWN_REMEDIES
 
     name = str(config.get("remedies", "none"))
-    return _explained_by(name, config)[1] if name in REMEDIES else set()
+    return _explained_by(name, config)[1] if name in KNOWN_REMEDIES else set()
 
 
 def method_labels(runs: list[Run]) -> list[str]:

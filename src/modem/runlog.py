@@ -297,8 +297,9 @@ def run_reward_type(cfg: TrainConfig) -> str:
     return env_reward(cfg) or suite_reward_type(cfg.task)
 
 
-def read_config(run_dir: Path) -> TrainConfig:
-    """The config a run directory was started with (older layouts are mapped by from_dict)."""
+def read_config(run_dir: Path, retired: str = "refuse") -> TrainConfig:
+    """The config a run directory was started with (older layouts are mapped by from_dict;
+    ``retired="drop"`` reads a run that used a retired setting, for looking at it)."""
     from omegaconf import OmegaConf
 
     from modem.config.train import from_dict
@@ -306,7 +307,7 @@ def read_config(run_dir: Path) -> TrainConfig:
     path = run_dir / "config.yaml"
     if not path.is_file():
         raise ModemUserError(f"{run_dir} is not a run directory (no config.yaml)")
-    return from_dict(OmegaConf.to_container(OmegaConf.load(path), resolve=True))
+    return from_dict(OmegaConf.to_container(OmegaConf.load(path), resolve=True), retired)
 
 
 COMPLETE_FILE = "complete.json"

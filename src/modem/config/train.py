@@ -90,17 +90,14 @@ class TrainConfig:
     algo: str = "modem"  # modem | tdmpc | tdmpc-demos | bc | bc-frozen | dapg | ferm
     seed: int = 1
     steps: int = 100_000  # interaction steps, seeding included
-    preset: str = "paper"  # paper | quick (applied before your overrides)
-    # none (the paper's MoDem) | anchored (the remedies of issue 11 that keep the demos' head
-    # start: freeze_pretrain, plan_centre=policy, bc_weight=10, ibrl, and the handover to the
-    # planner, episode by episode, over the rest of the run; docs/training.md) | evidence
-    # (anchored, with the handover following the evidence: handover_evidence,
-    # handover_bc_all, bc_noise=0.05) | guarded (evidence, but training keeps the clock and
-    # the evidence picks only evaluation's controller: handover_training=clock) | vetted
-    # (anchored's training exactly, the evidence picking only evaluation's controller:
-    # handover_evidence, handover_training=clock, handover_explore=0) | validated (anchored's
-    # training exactly, evaluation's controller chosen by 20 validation episodes:
-    # handover_validation=20). Your own settings of those win.
+    preset: str = "paper"  # paper | quick | quick-rgb (applied before your overrides)
+    # none (the paper's MoDem) | anchored (keeps the demos' head start: freeze_pretrain,
+    # plan_centre=policy, bc_weight=10, ibrl, and the handover to the planner, episode by
+    # episode, over the rest of the run; docs/training.md) | validated-best (recommended, the
+    # quick preset's: anchored's training, and evaluation acts with the frozen BC policy until
+    # a planner beats it beyond noise on validation episodes, handover_validation=20 keep=best
+    # cost=lean). Your own settings of those win. Retired (old runs only): evidence, guarded,
+    # vetted, validated.
     remedies: str = "none"
     # observations
     obs: str = "rgb+state"  # rgb+state | rgb | state
@@ -119,6 +116,7 @@ class TrainConfig:
     # the three phases (null = on for algo=modem, off otherwise)
     bc_pretrain: bool | None = None  # phase 1: BC initialisation of encoder + policy
     bc_updates: int | None = None  # null = 2 * demos * episode_length
+    bc_batch_size: int | None = None  # phase 1's BC batch; null = batch_size
     bc_seeding: bool | None = None  # phase 2: seed with a BC policy (else uniform random); with
     # bc_pretrain=false the BC policy only seeds and the agent is re-initialised after seeding
     seed_steps: int = 5000
@@ -313,12 +311,25 @@ PRESETS: dict[str, dict[str, Any]] = {
         checkpoint_every=1000, remedies="validated-best",
     ),
 }  # fmt: skip
+# The visual quick start (issue 48): the quick preset on 64 px frames and proprio, on
+# coffee-push (whose 64 px BC policy works: door-unlock's succeeds 0.00 at 64 px), sized so that
+# a 20K-step run takes under 2 h alone on 2 cores: one model update per step on a batch of 32
+# (the update dominates phase 3: 0.36 s per step at 64, 0.23 at 32), phase 1's BC on 128 (0.65
+# against 0.20 at 32), 10 evaluation episodes every 2000 steps, two environment workers
+# (rendering dominates seeding, evaluation and validation). docs/training.md, "Presets".
+PRESETS["quick-rgb"] = {
+    **PRESETS["quick"], "task": "mw-coffee-push", "obs": "rgb+state", "image_size": 64,
+    "steps": 20000, "eval_every": 2000, "eval_episodes": 10, "checkpoint_every": 2000,
+    "batch_size": 32, "bc_batch_size": 128, "num_envs": 2,
+}  # fmt: skip
 # What a preset sets for MoDem with a remedies bundle only, after the bundle, so that
 # `preset=quick remedies=none` stays the paper's algorithm at the preset's sizes (and the
 # baselines of a quick sweep stay the baselines): the quick preset's second model update per
 # interaction step, which gained on the held-out tasks (docs/results.md section 5, "Two model
 # updates per interaction step"). updates_per_step=1 gives the quick runs archived before it.
-PRESET_WITH_REMEDIES: dict[str, dict[str, Any]] = {"paper": {}, "quick": {"updates_per_step": 2}}
+PRESET_WITH_REMEDIES: dict[str, dict[str, Any]] = {
+    "paper": {}, "quick": {"updates_per_step": 2}, "quick-rgb": {},
+}  # fmt: skip
 
 
 @dataclass(frozen=True)
@@ -333,17 +344,13 @@ class Phases:
 
 # remedies=anchored (issue 11): what keeps MoDem at or above its BC policy at small budgets
 # (docs/results.md section 5): a frozen BC policy beside the planner, a clock handover from
-# one to the other. remedies=evidence: the same, with the handover following the evidence
-# (EvidenceHandover over every BC episode, at a fixed noise of 0.05) instead of the clock.
-# remedies=guarded: evidence's rule, but training keeps the clock (handover_training=clock):
-# the evidence only picks the controller that evaluation acts with. remedies=vetted: the
-# bundle's training exactly (the clock's own share, to 1; its BC noise; the evidence over the
-# last 20 episodes of each controller), and the evidence only picks evaluation's controller:
-# the planner evaluates once its training episodes are the more likely better ones.
-# remedies=validated: the bundle's training exactly, and evaluation acts with the controller
-# that did better on 20 noise-free validation episodes at that evaluation.
-# remedies=validated-best: validated's training and test, and evaluation deploys the
-# best-validated planner so far instead of the last one (handover_validation_keep=best).
+# one to the other. remedies=validated-best: the bundle's training exactly, and evaluation
+# acts with the best planner so far that beat the frozen BC policy beyond noise on noise-free
+# validation episodes (handover_validation=20, handover_validation_keep=best), validated as
+# handover_validation_cost=lean pays (issue 47). The retired bundles below: evidence (the
+# handover follows the training episodes' evidence, EvidenceHandover), guarded (evidence's
+# rule for evaluation only), vetted (the same over the last 20 episodes), validated (the last
+# validated planner instead of the best).
 # mix_steps, unless set, is the rest of the run after seeding.
 _ANCHORED: dict[str, Any] = dict(
     freeze_pretrain=True, plan_centre="policy", bc_weight=10.0, ibrl=True, bc_centre_std=0.0,
@@ -355,6 +362,15 @@ _EVIDENCE: dict[str, Any] = {
 REMEDIES: dict[str, dict[str, Any]] = {
     "none": {},
     "anchored": _ANCHORED,
+    "validated-best": {
+        **_ANCHORED, "handover_validation": 20, "handover_validation_keep": "best",
+        "handover_validation_cost": "lean",
+    },
+}  # fmt: skip
+# Bundles whose experiment is over (issue 49, 2026-12-23; docs/results.md section 5 has their
+# results): a new run refuses them; runs made with them keep their name in `modem report`,
+# evaluate and resume as they ran (their settings are saved one by one).
+RETIRED_REMEDIES: dict[str, dict[str, Any]] = {
     "evidence": _EVIDENCE,
     "guarded": {**_EVIDENCE, "handover_training": "clock"},
     "vetted": {
@@ -362,11 +378,8 @@ REMEDIES: dict[str, dict[str, Any]] = {
         "handover_explore": 0.0,
     },
     "validated": {**_ANCHORED, "handover_validation": 20},
-    "validated-best": {
-        **_ANCHORED, "handover_validation": 20, "handover_validation_keep": "best",
-        "handover_validation_cost": "lean",
-    },
 }  # fmt: skip
+KNOWN_REMEDIES = {**REMEDIES, **RETIRED_REMEDIES}  # every name a run may carry
 
 
 def apply_preset(cfg: TrainConfig, overrides: set[str]) -> TrainConfig:
@@ -381,6 +394,12 @@ def apply_preset(cfg: TrainConfig, overrides: set[str]) -> TrainConfig:
     if "remedies" in values and cfg.algo != "modem":
         del values["remedies"]
     cfg = replace(cfg, **values)
+    if cfg.remedies in RETIRED_REMEDIES:
+        raise ModemUserError(
+            f"remedies={cfg.remedies} is retired (its experiment is over: docs/results.md "
+            "section 5); use remedies=validated-best (recommended), anchored or none. Runs made "
+            "with it still report, evaluate and resume"
+        )
     if cfg.remedies not in REMEDIES:
         raise ModemUserError(f"remedies={cfg.remedies!r} is not allowed; use {', '.join(REMEDIES)}")
     if cfg.remedies != "none" and cfg.algo != "modem":
@@ -446,6 +465,11 @@ def check(cfg: TrainConfig) -> None:
     for key in ("demos", "seed_steps", "seed", "demo_fraction_steps", "horizon_warmup"):
         if getattr(cfg, key) < 0:
             raise ModemUserError(f"{key}={getattr(cfg, key)} is not allowed; it must be >= 0")
+    if cfg.bc_batch_size is not None and cfg.bc_batch_size < 1:
+        raise ModemUserError(
+            f"bc_batch_size={cfg.bc_batch_size} is not allowed; it must be >= 1 (or null: "
+            "batch_size)"
+        )
     if cfg.elites > cfg.samples:
         raise ModemUserError(f"elites={cfg.elites} must not exceed samples={cfg.samples}")
     for key in ("demo_fraction_start", "demo_fraction_end"):
@@ -789,14 +813,32 @@ def to_dict(cfg: TrainConfig) -> dict[str, Any]:
     return values
 
 
-def from_dict(values: dict[str, Any]) -> TrainConfig:
+# Settings retired since runs were saved with them, and the value that meant "off": a saved run
+# with that value reads as if the setting never existed; one that used it is refused where it
+# would run again (resume, a sweep continued), and read where it is only looked at (retired="drop":
+# modem report, modem eval).
+RETIRED_SETTINGS: dict[str, tuple[Any, str]] = {
+    # validation episodes as training data: no room to validate at the quick budget (issue 47)
+    "handover_validation_train": (False, "2026-12-23, commit 1503708"),
+}
+
+
+def from_dict(values: dict[str, Any], retired: str = "refuse") -> TrainConfig:
     """A config from saved or composed values: a group as a nested dict (``{"dapg": {...}}``)
     or as ``<group>.<key>`` entries (``flat_dict``); the flat ``dapg_<key>`` / ``ferm_<key>``
     of run directories from before the groups are mapped to them; a missing group takes its
     defaults. A validated run saved before ``handover_validation_alpha`` ran the plain
     comparison: it reads as ``handover_validation_alpha=1`` (resumed, evaluated and continued
-    in a sweep as the method it was)."""
+    in a sweep as the method it was). A ``RETIRED_SETTINGS`` key at its "off" value is dropped;
+    at another value it is refused in one line naming it, unless ``retired="drop"``."""
     values = dict(values)
+    for key, (off, when) in RETIRED_SETTINGS.items():
+        if key in values and values.pop(key) != off and retired != "drop":
+            raise ModemUserError(
+                f"this run used {key}, a setting retired on {when.split(',')[0]} "
+                f"({when}); it reads in modem report and modem eval, and resumes only with "
+                "a checkout from before"
+            )
     names = {f.name for f in fields(TrainConfig)}
     groups: dict[str, dict[str, Any]] = {}
     for group, cls in GROUPS.items():
