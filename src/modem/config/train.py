@@ -295,13 +295,13 @@ class TrainConfig:
 
 # The reduced-compute preset: state input, smaller planner and networks, short seeding, so a
 # 2-core CPU finishes a run in minutes; its task (unless you name one) is Meta-World door-unlock,
-# where 5 scripted demos give a BC policy of about 58% success that MoDem with the preset's
-# remedies lifts to 0.95 in 6000 steps (3 seeds) while the paper's MoDem falls to 0 right
-# after phase 2 (docs/training.md; coffee-push until 2026-12-22). It uses
-# remedies=validated-best (for algo=modem; remedies=anchored before 2026-12-21), which stays
-# within 0.08 of the BC policy's level at this budget on the 11 tasks measured with 3 seeds
-# (docs/results.md section 5), with two model updates per interaction step; remedies=none
-# gives the paper's algorithm (one update per step). Every other value stays the paper's.
+# where 5 scripted demos give a BC policy of about 50% success and the paper's MoDem falls to 0
+# right after phase 2. It uses remedies=validated-best (for algo=modem; validating lean since
+# 2026-12-23), which never fell below the BC policy's level at this budget on the 15 tasks
+# replayed with 3 seeds and decides late: the main job ends at 0.62 from BC's 0.47 (3 seeds,
+# one of them deploying the planner; docs/results.md), with two model updates per interaction
+# step; remedies=none gives the paper's algorithm (one update per step). Every other value
+# stays the paper's.
 PRESETS: dict[str, dict[str, Any]] = {
     "paper": {},
     "quick": dict(
