@@ -164,6 +164,8 @@ def test_the_visual_quick_preset_is_the_quick_method_on_64_px_frames():
     paper = resolve(["preset=quick-rgb", "remedies=none"])  # the paper's MoDem at its sizes
     assert paper.handover_validation == 0 and not paper.ibrl and paper.updates_per_step == 1
     assert resolve(["preset=quick-rgb", "image_size=84"]).image_size == 84  # yours win
+    with pytest.raises(ModemUserError, match="bc_batch_size=0 is not allowed"):
+        check(TrainConfig(bc_batch_size=0))
 
 
 def test_quick_preset_validates_on_every_suite_by_success_or_by_return():
@@ -299,3 +301,21 @@ def test_side_by_side_evaluation_equals_one_episode_at_a_time(tmp_path):
     assert results[1] == results[3] and len(results[1][0]) == 5
     planned = eval_episodes(trainer.agent, make_eval_envs(cfg), cfg, 0, 5, plan=True)
     assert len(planned[0]) == 5 and all(s in (0.0, 1.0) for s in planned[0])
+
+
+def test_phase_1_draws_its_bc_batches_of_bc_batch_size(tmp_path, monkeypatch):
+    import modem.trainer
+    from modem.trainer import Trainer
+
+    sizes: list[int] = []
+    real = modem.trainer.sample_mixed
+
+    def recording(replay, demos, batch_size, *args, **kwargs):
+        sizes.append(batch_size)
+        return real(replay, demos, batch_size, *args, **kwargs)
+
+    trainer = Trainer(TrainConfig(**{**TINY, "bc_updates": 3}, bc_batch_size=7), tmp_path / "r",
+                      log=lambda _: None)  # fmt: skip
+    monkeypatch.setattr(modem.trainer, "sample_mixed", recording)
+    trainer.phase_1_pretrain_policy()
+    assert sizes == [7, 7, 7] and trainer.cfg.batch_size != 7
