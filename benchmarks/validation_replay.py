@@ -483,13 +483,14 @@ def cost_report(found: list[Path], against: list[Path], rules: list[str], alpha:
         print(f"left out {len(left_out)}: {'; '.join(left_out)}")
     if not runs:
         return 2
-    baseline = [r for p in against if (r := read_run(p)) is not None and r.bc_value is not None]
-    if estimate:  # the validated runs' own anchored estimate instead
+    if estimate:  # the validated runs' own anchored estimate instead of --against's runs
         baseline = [anchored_estimate(r) for r in runs]
         print(
             "baseline: remedies=anchored estimated from the validated runs (p(step) x "
             "validation_planner + (1 - p) x BC; anchored_estimate)"
         )
+    else:
+        baseline = [r for p in against if (r := read_run(p)) is not None and r.bc_value is not None]
     lengths = sorted({r.steps for r in runs})
     for rule_spec in rules:
         rule = Rule.parse(rule_spec, runs[0].episodes)

@@ -374,11 +374,6 @@ class Trainer(Runner):
         super().checkpoint()
 
     # -- the three phases ------------------------------------------------------------------
-    @property
-    def bc_batch_size(self) -> int:
-        """Phase 1's BC batch (``bc_batch_size``, else ``batch_size``)."""
-        return self.cfg.bc_batch_size or self.cfg.batch_size
-
     def phase_1_pretrain_policy(self) -> None:
         """BC of encoder + policy on the demos; the EMA target is copied afterwards."""
         if self.d.phases.bc_pretrain:
@@ -390,7 +385,7 @@ class Trainer(Runner):
                 logs = {}
                 for i in range(self.d.bc_updates):
                     batch, _ = sample_mixed(  # BC uses (o_0, a_0) only: gather one step
-                        None, self.demo_buffer, self.bc_batch_size, 1.0, self.rng, self.device, 1
+                        None, self.demo_buffer, self.d.bc_batch_size, 1.0, self.rng, self.device, 1
                     )
                     logs = self.agent.bc_update(batch)
                     self.check_finite(logs, i)
@@ -427,9 +422,9 @@ class Trainer(Runner):
         all_states = torch.cat(states).to(self.device) if states else None
         all_actions = torch.cat(actions).to(self.device)
         logs: dict[str, float] = {}
-        ones = torch.ones(self.bc_batch_size, device=self.device)
+        ones = torch.ones(self.d.bc_batch_size, device=self.device)
         for i in range(self.d.bc_updates):
-            pick = torch.from_numpy(self.rng.integers(0, len(all_feats), self.bc_batch_size))
+            pick = torch.from_numpy(self.rng.integers(0, len(all_feats), self.d.bc_batch_size))
             pick = pick.to(self.device)
             batch = Batch(
                 rgb=None,

@@ -819,7 +819,7 @@ def to_dict(cfg: TrainConfig) -> dict[str, Any]:
 # modem report, modem eval).
 RETIRED_SETTINGS: dict[str, tuple[Any, str]] = {
     # validation episodes as training data: no room to validate at the quick budget (issue 47)
-    "handover_validation_train": (False, "2026-12-23, commit 1503708"),
+    "handover_validation_train": (False, "on 2026-12-23, commit 1503708"),
 }
 
 
@@ -835,9 +835,8 @@ def from_dict(values: dict[str, Any], retired: str = "refuse") -> TrainConfig:
     for key, (off, when) in RETIRED_SETTINGS.items():
         if key in values and values.pop(key) != off and retired != "drop":
             raise ModemUserError(
-                f"this run used {key}, a setting retired on {when.split(',')[0]} "
-                f"({when}); it reads in modem report and modem eval, and resumes only with "
-                "a checkout from before"
+                f"this run used {key}, a setting retired {when}; it reads in modem report "
+                "and modem eval, and resumes only with a checkout from before"
             )
     names = {f.name for f in fields(TrainConfig)}
     groups: dict[str, dict[str, Any]] = {}
@@ -880,6 +879,7 @@ class Derived:
     latent_dim: int
     demo_fraction_start: float
     bc_updates: int
+    bc_batch_size: int  # phase 1's BC batch
     pretrain_updates: int
     phases: Phases
 
@@ -899,6 +899,7 @@ def derive(cfg: TrainConfig, suite: str, episode_length: int) -> Derived:
         ),
         bc_updates=cfg.bc_updates if cfg.bc_updates is not None
         else 2 * cfg.demos * episode_length,
+        bc_batch_size=cfg.bc_batch_size or cfg.batch_size,
         pretrain_updates=cfg.pretrain_updates if cfg.pretrain_updates is not None
         else cfg.seed_steps,
         phases=phases(cfg),
