@@ -13,6 +13,7 @@ from pathlib import Path
 import pytest
 
 BENCH = Path(__file__).resolve().parents[1] / "benchmarks"
+PROBES = BENCH / "probes"  # one-off probes and replays of archived runs
 TINY_TRAIN = ["task=mw-reach", "steps=150", "seed_steps=100", "pretrain_updates=5", "demos=1",
               "bc_updates=5", "batch_size=16", "samples=16", "elites=4", "iterations=1",
               "mlp_dim=32", "enc_dim=16", "latent_dim=8", "eval_every=100", "eval_episodes=1",
@@ -39,7 +40,7 @@ SPEED_ARGS = ["--baseline", "HEAD", "--sizes", "0", "--rounds", "1", "--repeats"
         ("replay_memory.py", ["--steps", "1000", "--sizes", "32", "--repeats", "2"], "| 32 |"),
         ("train_loop.py", TINY_TRAIN, "| part | seconds | share |"),
         ("speed_vs_commit.py", SPEED_ARGS, "| state | update |"),
-        ("phase3_drift_probe.py", [*TINY_TRAIN, "updates=10"], "| encoder frozen, policy trains |"),
+        ("probes/phase3_drift_probe.py", [*TINY_TRAIN, "updates=10"], "| encoder frozen, policy"),
         ("num_envs.py", NUM_ENVS_ARGS, "| seeding | 40 |"),
         ("reset_share.py", RESET_ARGS, "| mw-reach |"),
         ("profile_agent.py", ["--sizes", "0", "--repeats", "1", "--threads", "1"], "| state |"),
@@ -54,7 +55,7 @@ def test_benchmark_runs_at_tiny_size(script, args, table, tmp_path):
         "replay_memory.py": ["--out", str(out), "--dir", str(tmp_path)],
         "train_loop.py": [],
         "speed_vs_commit.py": [],
-        "phase3_drift_probe.py": [],
+        "probes/phase3_drift_probe.py": [],
         "num_envs.py": [],
         "reset_share.py": [],
         "profile_agent.py": [],
@@ -68,7 +69,7 @@ def test_benchmark_runs_at_tiny_size(script, args, table, tmp_path):
     assert table in proc.stdout
     if script in (
         "speed_vs_commit.py",
-        "phase3_drift_probe.py",
+        "probes/phase3_drift_probe.py",
         "reset_share.py",
         "profile_agent.py",
     ):  # they print a table only
@@ -85,7 +86,7 @@ def test_controller_episodes_prints_a_table_per_run(tmp_path):
     (run / "eval.csv").write_text("step,phase,success\n0,bc,0.5\n")
     (run / "train.csv").write_text("step,phase,episode_success,bc_episode\n"
                                    "100,interact,1.0,1.0\n200,interact,0.0,0.0\n")  # fmt: skip
-    script = str(BENCH / "controller_episodes.py")
+    script = str(PROBES / "controller_episodes.py")
     proc = subprocess.run([sys.executable, script, str(tmp_path / "sweep"), "--window", "1000"],
                           capture_output=True, text=True, timeout=120)  # fmt: skip
     assert proc.returncode == 0, proc.stderr[-3000:]
@@ -107,42 +108,13 @@ def test_value_trace_reads_q_back_from_the_policy_loss_and_marks_impossible_valu
         "1000,interact,1.0,15.0,-20.0,-21.0\n"  # Q -10
         "1500,interact,3.0,-3.0,-2.0,-1.0\n"  # Q +2: above what -1/0 rewards allow
     )
-    script = str(BENCH / "value_trace.py")
+    script = str(PROBES / "value_trace.py")
     proc = subprocess.run([sys.executable, script, str(tmp_path / "sweep"), "--window", "1000"],
                           capture_output=True, text=True, timeout=120)  # fmt: skip
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert "values allowed: [-100, 0]" in proc.stdout
     assert "| 0-1000 | 1.0 | -10.0 | -20.0 | -21.0 | 0.25 |" in proc.stdout
     assert "| 1000-2000 | 3.0 | 2.0 ! | -2.0 | -1.0 | 0.25 |" in proc.stdout
-
-
-def test_handover_replay_keeps_the_bc_level_until_the_planner_is_the_better_one(tmp_path):
-    run = tmp_path / "sweep" / "seed=1,task=mw-reach"
-    run.mkdir(parents=True)
-    (run / "config.yaml").write_text("task: mw-reach\n")
-    (run / "eval.csv").write_text("step,phase,success\n0,bc,0.5\n1000,interact,0.1\n"
-                                  "2000,interact,0.9\n")  # fmt: skip
-    bc_then_planner = [(1.0, -50.0), (0.0, -100.0)] * 5 + [(0.0, -10.0)] * 5  # to 1500
-    rows = [f"{100 * (i + 1)},interact,{ret},{bc}" for i, (bc, ret) in enumerate(bc_then_planner)]
-    (run / "train.csv").write_text("step,phase,episode_return,bc_episode\n"
-                                   + "\n".join([*rows, "1600,interact,,"]) + "\n")  # fmt: skip
-    script = str(BENCH / "handover_replay.py")
-    args = [sys.executable, script, str(tmp_path / "sweep"), "--windowed", "--window", "5"]
-    proc = subprocess.run(args, capture_output=True, text=True, timeout=120)
-    assert proc.returncode == 0, proc.stderr[-3000:]
-    assert "1K 0.00 0.10->0.50" in proc.stdout  # the planner was worse: BC's level instead
-    assert "2K 1.00 0.90->0.90" in proc.stdout  # its last 5 beat BC's: its own evaluation
-    assert "mw-reach (1 seeds): BC 0.50, lowest +0.00, 2000: 0.90 / 0.90" in proc.stdout
-    # --bc-level: the planner's training success (here 0 of its first 5, 5 of its last 5,
-    # from episode_success) against BC's evaluated 0.5
-    train = "step,phase,episode_return,episode_success,bc_episode\n" + "\n".join(
-        f"{100 * (i + 1)},interact,{ret},{float(ret > -20)},{bc}"
-        for i, (bc, ret) in enumerate(bc_then_planner)
-    )
-    (run / "train.csv").write_text(train + "\n")
-    level = subprocess.run([*args, "--bc-level"], capture_output=True, text=True, timeout=120)
-    assert level.returncode == 0, level.stderr[-3000:]
-    assert "1K 0.00 0.10->0.50" in level.stdout and "2K 1.00 0.90->0.90" in level.stdout
 
 
 def validated_run(tmp_path: Path, eval_csv: str) -> Path:
@@ -163,7 +135,7 @@ def test_validation_bias_averages_the_deployed_validation_minus_the_evaluation(t
         "2000,interact,0.60,0.40,0.90,1.0,0.90\n"  # kept: +0.30, the current one +0.30
         "3000,interact,0.70,0.40,0.50,1.0,0.90\n",  # still 2K's: +0.20; the current -0.20
     )
-    script = str(BENCH / "validation_bias.py")
+    script = str(PROBES / "validation_bias.py")
     proc = subprocess.run([sys.executable, script, str(tmp_path / "sweep")],
                           capture_output=True, text=True, timeout=120)  # fmt: skip
     assert proc.returncode == 0, proc.stderr[-3000:]
@@ -185,7 +157,7 @@ def test_validation_replay_keeps_bc_where_the_test_does_not_put_the_planner_ahea
         "2000,interact,0.80,0.40,0.90,1.0\n"  # p = 0.001: the planner at any level
         "3000,interact,0.35,0.40,0.30,0.0\n",  # the run kept BC: its level at every one
     )
-    script = str(BENCH / "validation_replay.py")
+    script = str(PROBES / "validation_replay.py")
     proc = subprocess.run([sys.executable, script, str(tmp_path / "sweep"), "--alpha", "1", "0.2"],
                           capture_output=True, text=True, timeout=120)  # fmt: skip
     assert proc.returncode == 0, proc.stderr[-3000:]
@@ -236,11 +208,11 @@ def test_validation_replay_keeps_bc_where_the_test_does_not_put_the_planner_ahea
 
 
 def test_validation_power_is_the_rule_applied_to_binomial_counts(tmp_path):
-    sys.path.insert(0, str(BENCH))
+    sys.path.insert(0, str(PROBES))
     try:
         from validation_power import deploy_probability
     finally:
-        sys.path.remove(str(BENCH))
+        sys.path.remove(str(PROBES))
     # the plain rule with equal rates: P(more successes) = (1 - P(tie)) / 2; one episode a side
     # at 0.5: the planner succeeds and BC does not, 1/4
     assert deploy_probability(0.5, 0.5, 1, 1.0) == pytest.approx(0.25)
@@ -252,7 +224,7 @@ def test_validation_power_is_the_rule_applied_to_binomial_counts(tmp_path):
     assert deploy_probability(0.3, 0.0, 4, 1.0) == 0.0  # a planner that never succeeds
     # one planner episode, two BC episodes: the planner's success against BC's 0 or 1 of 2
     assert deploy_probability(0.5, 0.5, 1, 1.0, bc_episodes=2) == pytest.approx(0.5 * 0.75)
-    proc = subprocess.run([sys.executable, str(BENCH / "validation_power.py"), "--episodes", "4",
+    proc = subprocess.run([sys.executable, str(PROBES / "validation_power.py"), "--episodes", "4",
                            "--alpha", "1", "0.2", "--pairs", "0.5:0.5"],
                           capture_output=True, text=True, timeout=120)  # fmt: skip
     assert proc.returncode == 0, proc.stderr[-3000:]
@@ -291,11 +263,11 @@ def test_reference_speed_runs_at_tiny_size(tmp_path):
 def test_the_anchored_estimate_mixes_the_planners_validation_by_the_clock(tmp_path):
     """validation_replay --anchored-estimate: remedies=anchored's expected evaluation from a
     keep=best run trained alike, p(step) x the planner's validation + (1 - p) x the BC level."""
-    sys.path.insert(0, str(BENCH))
+    sys.path.insert(0, str(PROBES))
     try:
         from validation_replay import Validated, anchored_estimate
     finally:
-        sys.path.remove(str(BENCH))
+        sys.path.remove(str(PROBES))
     evals = [dict(step=s, count=c, own=0.0, deployed=None) for s, c in
              [(1000, 10), (3000, 16), (5000, 20)]]  # fmt: skip
     run = Validated(tmp_path, "mw-reach", 1, 5000, 100, 20, 0.4, 8, evals, [], [],

@@ -98,11 +98,10 @@ FEATURES = {  # (AgentConfig settings, planner settings, compare options)
     "images": ({}, {}, dict(images=True, envs=2)),
     "bf16": (dict(precision="bf16"), {}, dict(images=True, rtol=1e-3, atol=1e-4)),
     "frozen encoder": ({}, {}, dict(images=True, frozen=True)),
-    # IBRL, an ensemble, both BC terms, and the BC-centred planner (eager) handing over to the
+    # IBRL, the BC term, and the BC-centred planner (eager) handing over to the
     # policy-centred learned planner
     "anchored": (
-        dict(q_pairs=2, anchor=AnchorConfig(bc_weight=1.0, bc_encoder=0.5, ibrl=True,
-                                            mix_steps=10)),
+        dict(anchor=AnchorConfig(bc_weight=1.0, ibrl=True, mix_steps=10)),
         dict(centre="policy"),
         dict(n_demo=3, envs=2),
     ),
@@ -122,11 +121,11 @@ def test_cuda_graphs_only_for_static_shapes_on_cuda():
     assert compile_mode(torch.device("cuda"), static_shapes=True) == "reduce-overhead"
     assert compile_mode(torch.device("cuda"), static_shapes=False) == "default"
     assert compile_mode(torch.device("cpu"), static_shapes=True) == "default"
-    # the demo rows of bc_encoder / bc_weight follow the demo-fraction schedule: no CUDA graphs
-    anchored = AgentConfig(anchor=AnchorConfig(bc_weight=1.0, bc_encoder=1.0))
+    # the demo rows of bc_weight follow the demo-fraction schedule: no CUDA graphs there
+    anchored = AgentConfig(anchor=AnchorConfig(bc_weight=1.0))
     modes = dict(hot_paths(anchored, torch.device("cuda")).modes)  # compiled lazily: no GPU
     assert modes == {
-        "tdmpc_terms": "default",
+        "tdmpc_terms": "reduce-overhead",
         "policy_terms": "default",
         "rollout_value": "reduce-overhead",
         "policy_rollout": "reduce-overhead",

@@ -280,7 +280,7 @@ def test_resume_after_a_crash_continues_to_the_same_result(point_demos, tmp_path
     ("changes", "message"),
     [
         ({"obs": "state"}, "algo=ferm learns from pixels"),
-        ({"demos": 0}, "needs demonstrations"),
+        ({"demos": 0}, "learns from demonstrations"),
         ({"ferm.batch_size": 1}, "ferm.batch_size=1 is not allowed"),
         ({"ferm.critic_tau": 0.0}, "ferm.critic_tau=0.0 is not allowed"),
         ({"ferm.gamma": 1.0}, "ferm.gamma=1.0 is not allowed"),

@@ -14,7 +14,6 @@ from modem.agent.losses import (
     ema_update,
     policy_loss,
     tdmpc_loss,
-    value_range,
 )
 from modem.agent.world_model import ModelSizes, WorldModel
 
@@ -56,55 +55,6 @@ def test_value_and_reward_terms_by_hand():
     assert logs["reward_loss"] == pytest.approx(float(expected_reward), rel=1e-5)
     assert logs["value_loss"] == pytest.approx(2 * float(expected_reward), rel=1e-5)
     torch.testing.assert_close(prio, 2 * (r[0].abs() + 0.5 * r[1].abs()))
-
-
-def test_value_clip_clamps_the_td_target_by_hand():
-    # fresh model: Q outputs 0, so the TD target is r_t itself, clipped to the range (HER's
-    # clip_return); the value loss and the logged target follow the clipped r, the reward loss
-    # the raw r
-    model = make_model()
-    batch = random_batch(h=2, b=4)
-    w = LossWeights(value_range=(-0.5, 0.25))
-    _, _, _, logs = tdmpc_loss(model, copy.deepcopy(model), batch, w)
-    r, clipped = batch.reward, batch.reward.clamp(-0.5, 0.25)
-    assert float(r.min()) < -0.5 and float(r.max()) > 0.25  # the clip does something here
-    expected_value = 2 * (clipped[0] ** 2 + 0.5 * clipped[1] ** 2).mean()
-    assert logs["value_loss"] == pytest.approx(float(expected_value), rel=1e-5)
-    assert logs["target_mean"] == pytest.approx(float(clipped.mean()), rel=1e-5)
-    assert logs["reward_loss"] == pytest.approx(float((r[0] ** 2 + 0.5 * r[1] ** 2).mean()))
-    assert logs["value_mean"] == 0.0  # Q of the replayed actions, still zero-initialised
-    unclipped = tdmpc_loss(model, copy.deepcopy(model), batch)[3]
-    assert unclipped["target_mean"] == pytest.approx(float(r.mean()), rel=1e-5)
-
-
-def test_conservative_penalty_trains_only_the_q_heads_and_lowers_the_policys_q():
-    # CQL's penalty alone (every other weight 0): Q(z, pi(z)) - Q(z, a) over the rollout
-    model = make_model()
-    target = copy.deepcopy(model)
-    batch = random_batch(h=3, b=16)
-    w = LossWeights(consistency=0.0, reward=0.0, value=0.0, conservative=1.0)
-    loss, _, _, logs = tdmpc_loss(model, target, batch, w)
-    assert logs["conservative_gap"] == 0.0  # zero-initialised Q heads: no gap yet
-    loss.backward()
-    grads = {n for n, p in model.named_parameters() if p.grad is not None and p.grad.any()}
-    assert grads and all(n.startswith(("q1.", "q2.")) for n in grads), grads
-    optim = torch.optim.SGD(model.parameters(), lr=0.05)
-    gaps = []
-    for _ in range(20):
-        loss, _, _, logs = tdmpc_loss(model, target, batch, w)
-        optim.zero_grad()
-        loss.backward()
-        optim.step()
-        gaps.append(logs["conservative_gap"])
-    assert gaps[-1] < gaps[5] < gaps[1] < 0  # the policy's actions rated lower and lower
-    assert "conservative_gap" not in tdmpc_loss(model, target, batch)[3]  # off by default
-
-
-def test_value_range_of_sparse_rewards():
-    assert value_range("sparse", 0.99) == pytest.approx((-100.0, 0.0))
-    assert value_range("sparse", 0.9) == pytest.approx((-10.0, 0.0))
-    with pytest.raises(ValueError, match="dense"):
-        value_range("dense", 0.99)
 
 
 def test_importance_weights_scale_the_loss():

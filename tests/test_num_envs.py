@@ -273,7 +273,6 @@ def test_a_sigkilled_run_leaves_no_workers_and_resumes(tmp_path):
         ({"num_envs": -2}, "num_envs=-2 is not allowed; it must be >= 1"),
         ({"num_envs": 2, "algo": "dapg"}, "num_envs=2 is not supported by algo=dapg: .*dapg.work"),
         ({"num_envs": 2, "algo": "ferm", "obs": "rgb+state"}, "not supported by algo=ferm"),
-        ({"num_envs": 2, "handover_gate": True}, "handover_gate=true needs num_envs=1"),
     ],
 )  # fmt: skip
 def test_bad_num_envs(changes, message):

@@ -533,12 +533,13 @@ def test_archived_runs_are_read_with_their_validation_counted(tmp_path, capsys):
 
 
 def test_a_retest_counts_the_kept_planners_validation_too(tmp_path):
-    """With handover_validation_retest, an evaluation whose row has a retest_kept value
-    validated the kept snapshot beside the planner: N more episodes."""
+    """Archived runs of the retired handover_validation_retest: an evaluation whose row has a
+    retest_kept value validated the kept snapshot beside the planner: N more episodes (and
+    such a run may have validated the BC policy on more episodes, ``bc_episodes``)."""
     from modem.budget import budget_rows
     from modem.config.train import TrainConfig
 
-    cfg = TrainConfig(handover_validation=20, handover_validation_bc=30)
+    cfg = TrainConfig(handover_validation=20)
     rows = [{"step": "0", "phase": "bc", "episodes": "20"},
             {"step": "1000", "phase": "seed", "episodes": "20", "validation_planner": "0.4",
              "retest_kept": "nan"},
@@ -546,7 +547,7 @@ def test_a_retest_counts_the_kept_planners_validation_too(tmp_path):
              "retest_kept": "0.6"},
             {"step": "3000", "phase": "interact", "episodes": "20", "validation_planner": "0.5",
              "retest_kept": ""}]  # fmt: skip
-    budget = budget_rows(rows, cfg, 100)
+    budget = budget_rows(rows, cfg, 100, bc_episodes=30)
     assert [b["validation_steps"] for b in budget] == [0, 5000, 9000, 11000]
     assert [b["interaction_steps"] for b in budget] == [0, 6000, 11000, 14000]
     with pytest.raises(ValueError, match="episode length is unknown"):

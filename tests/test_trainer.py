@@ -116,7 +116,7 @@ def test_updates_per_step_multiplies_phase_3_updates_only(tmp_path, monkeypatch)
         ({"algo": "sac"}, "algo='sac' is not allowed"),
         ({"updates_per_step": 0}, "updates_per_step=0 is not allowed"),
         ({"updates_per_step": 2, "algo": "bc"}, "updates_per_step=2 sets phase 3's"),
-        ({"algo": "modem", "demos": 0}, "needs demonstrations"),
+        ({"algo": "modem", "demos": 0}, "MoDem learns from demonstrations: give demos >= 1"),
         ({"elites": 64, "samples": 16}, "elites=64 must not exceed samples=16"),
         ({"steps": 0}, "steps=0 is not allowed"),
         ({"demo_fraction_start": 1.5}, "demo_fraction_start=1.5"),
@@ -180,8 +180,6 @@ def test_quick_preset_validates_on_every_suite_by_success_or_by_return():
         cfg = quick(task)
         assert cfg.remedies == "validated-best" and cfg.handover_validation == 20
         assert cfg.updates_per_step == 2
-    with pytest.raises(ModemUserError, match=r"judged by its return .* leave it out"):
-        quick("walker-run", handover_validation_retest=True, handover_validation_cost="full")
 
 
 def test_quick_preset_updates_twice_per_step_only_with_a_remedies_bundle():

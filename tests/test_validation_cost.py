@@ -69,11 +69,6 @@ def test_bad_validation_cost_settings_say_what_to_do():
         check(TrainConfig(handover_validation_cost="cheap"))
     with pytest.raises(ModemUserError, match="set handover_validation=N too"):
         check(TrainConfig(handover_validation_cost="lean"))
-    with pytest.raises(ModemUserError, match="handover_validation_retest=true pools"):
-        check(TrainConfig(remedies="validated-best", handover_validation=20,
-                          handover_validation_keep="best", handover_validation_retest=True,
-                          handover_validation_cost="lean", mix_steps=100,
-                          bc_centre_std=0.0))  # fmt: skip
 
 
 def test_a_lean_validation_runs_in_stages_and_stops_once_decided(tmp_path, demo_cache,
@@ -148,8 +143,6 @@ def test_validation_by_return_is_welchs_test_on_the_mean_returns():
     gate.record_training(bc=False, success=False, episode_return=60.0)
     gate.record_training(bc=True, success=False, episode_return=50.0)
     assert gate.screen_passes()  # 60 >= 50 (no margin on returns)
-    with pytest.raises(ValueError, match="metric='return' is not supported"):
-        ValidationHandover(metric="return", keep="best", retest=True)
 
 
 def test_a_run_saved_with_the_retired_validation_as_training_reads_and_refuses_to_run(tmp_path):

@@ -14,9 +14,9 @@ this evaluation's own episodes included, ``validation_steps``, ``eval_steps`` an
 for, so its steps are in that row. Runs made before these columns are read with their
 validation counted from their validation columns (:func:`budget_rows`): each evaluation row
 with a ``validation_planner`` value ran ``handover_validation`` planner episodes, the first of
-them also the BC policy's ``handover_validation_bc`` (0: the same N), a ``retest_kept`` value
-N more; every episode the task's full length (episodes end early only when the simulator
-diverges, which those runs logged as rare).
+them also the BC policy's (N, or what the run's config says: modem.config.retired), a
+``retest_kept`` value N more; every episode the task's full length (episodes end early only
+when the simulator diverges, which those runs logged as rare).
 """
 
 from __future__ import annotations
@@ -70,11 +70,14 @@ def episode_length_of(task: str, run_dir: Path | None = None) -> int | None:
     return None
 
 
-def validation_episodes_of(rows: list[dict[str, str]], cfg: Any) -> list[int]:
+def validation_episodes_of(
+    rows: list[dict[str, str]], cfg: Any, bc_episodes: int | None = None
+) -> list[int]:
     """Per eval.csv row, the validation episodes run right before it, read from its validation
-    columns and ``cfg`` (the run's TrainConfig): for runs made before eval.csv counted them."""
+    columns, ``cfg`` (the run's TrainConfig) and ``bc_episodes`` (the BC policy's, None: the
+    planner's N): for runs made before eval.csv counted them."""
     planner = int(getattr(cfg, "handover_validation", 0) or 0)
-    bc = int(getattr(cfg, "handover_validation_bc", 0) or 0) or planner
+    bc = bc_episodes or planner
     out, seen_bc = [], False
     for row in rows:
         if row.get("phase") == "bc" or _cell(row, "validation_planner") is None:
@@ -91,14 +94,18 @@ def validation_episodes_of(rows: list[dict[str, str]], cfg: Any) -> list[int]:
 
 
 def budget_rows(
-    rows: list[dict[str, str]], cfg: Any, episode_length: int | None
+    rows: list[dict[str, str]],
+    cfg: Any,
+    episode_length: int | None,
+    bc_episodes: int | None = None,
 ) -> list[dict[str, int]]:
     """Per eval.csv row: ``train_steps`` (its ``step``), ``validation_steps``, ``eval_steps`` and
     ``interaction_steps`` so far. A row's own columns where it has them; else counted from the
-    validation columns and ``episodes`` (times ``episode_length``), continuing from the row
-    before. ``reconstructed`` is 1 for a counted row. Raises ValueError for a run that
-    validated where ``episode_length`` is unknown (None)."""
-    validation_eps = validation_episodes_of(rows, cfg)
+    validation columns and ``episodes`` (times ``episode_length``; ``bc_episodes`` as in
+    validation_episodes_of), continuing from the row before. ``reconstructed`` is 1 for a
+    counted row. Raises ValueError for a run that validated where ``episode_length`` is
+    unknown (None)."""
+    validation_eps = validation_episodes_of(rows, cfg, bc_episodes)
     out: list[dict[str, int]] = []
     validation, evaluation = 0, 0
     for row, val_eps in zip(rows, validation_eps, strict=True):

@@ -16,7 +16,7 @@ from typing import Any
 from modem.config.train import TrainConfig
 from modem.envs.workers import EnvWorkers
 from modem.errors import ModemUserError, Preempted
-from modem.runlog import load_checkpoint, read_config, run_lock, save_config
+from modem.runlog import load_checkpoint, read_config, run_lock, save_config, saved_config
 from modem.runner import (
     LAYOUTS,
     PREEMPT_SIGNALS,
@@ -214,11 +214,16 @@ def evaluate_checkpoint(
     from modem.agent.build import build_eval_agent
     from modem.agent.handover import ValidationHandover
     from modem.baselines import runner_class
+    from modem.config.retired import used_retired
     from modem.config.train import derive
 
     run_dir = path.parent if path.is_file() else path
     ckpt = path if path.is_file() else path / "checkpoint.pt"
     cfg = read_config(run_dir, retired="drop")  # evaluating a run never runs it again
+    retired = used_retired(saved_config(run_dir))
+    if retired:
+        log(f"note: {run_dir} used {', '.join(retired)}, retired since (modem.config.retired): "
+            "it is evaluated as the same method without them")  # fmt: skip
     state = load_checkpoint(ckpt)
     if video and "rgb" not in cfg.obs:
         raise ModemUserError(f"video=true needs an image run; {run_dir} has obs={cfg.obs}")
@@ -269,7 +274,16 @@ def evaluate_checkpoint(
         else:
             spec = spec_env.task_spec
             d = derive(cfg, spec.suite, spec.episode_length)
-            agent = build_eval_agent(cfg, d, spec_env, device, state)
+            try:
+                agent = build_eval_agent(cfg, d, spec_env, device, state)
+            except RuntimeError as exc:  # a model with parts this version does not build
+                if not retired or "state_dict" not in str(exc):
+                    raise
+                raise ModemUserError(
+                    f"{run_dir}'s model has parts this version no longer builds (it used "
+                    f"{', '.join(retired)}): evaluate it with a checkout from before they "
+                    "were retired"
+                ) from None
         # the controllers of the handover: a frozen BC policy beside the planner, consulted
         has_handover = (
             cls is None and agent.bc_model is not None and agent.cfg.anchor.needs_bc_model

@@ -61,15 +61,17 @@ def read_run(path: Path, metric: str | None = None, x: str = "train") -> Run | N
     from omegaconf import OmegaConf
 
     from modem.budget import budget_rows, check_axis, episode_length_of
+    from modem.config.retired import bc_validation_episodes, saved_retired
     from modem.config.train import augment_images, flat_dict, from_dict
     from modem.runlog import machine_label, read_machines, run_reward_type
 
     saved = OmegaConf.to_container(OmegaConf.load(path / "config.yaml"), resolve=True)
     # settings added since the run was made take their defaults (older layouts are mapped),
     # and "null = default" values are resolved, so that old and new runs of one method compare
-    # equal; a baseline's settings group appears as <group>.<key>
+    # equal; a baseline's settings group appears as <group>.<key>; the retired settings as
+    # the run had them (their "off" values where it did not name them)
     cfg = from_dict(saved, retired="drop")
-    config = flat_dict(cfg)
+    config = flat_dict(cfg) | saved_retired(saved)
     config["augment"] = augment_images(cfg)
     eval_csv = path / "eval.csv"
     if not eval_csv.is_file():
@@ -89,7 +91,8 @@ def read_run(path: Path, metric: str | None = None, x: str = "train") -> Run | N
     metric = metric or scored_metric(task, rows, run_reward_type(cfg))
     bc = [float(r[metric]) for r in rows if r["phase"] == "bc"]
     try:
-        budget = budget_rows(rows, cfg, episode_length_of(task, path))
+        length = episode_length_of(task, path)
+        budget = budget_rows(rows, cfg, length, bc_validation_episodes(saved))
     except ValueError as exc:
         raise ModemUserError(f"{path}: {exc}; read it with x=train") from None
     curve = sorted(  # by step; at equal steps the later row (e.g. "final") wins in value_at
@@ -239,9 +242,10 @@ def _explained_by(name: str, config: dict) -> tuple[set[str], set[str]]:
     else the default)."""
     from dataclasses import fields
 
+    from modem.config.retired import retired_defaults
     from modem.config.train import KNOWN_REMEDIES, TrainConfig
 
-    defaults = {f.name: f.default for f in fields(TrainConfig)}
+    defaults = {f.name: f.default for f in fields(TrainConfig)} | retired_defaults()
     keys = {k for bundle in KNOWN_REMEDIES.values() for k in bundle} | {"mix_steps"}
     expected = {k: defaults[k] for k in keys} | KNOWN_REMEDIES[name]
     if name != "none":
@@ -252,7 +256,7 @@ def _explained_by(name: str, config: dict) -> tuple[set[str], set[str]]:
 def _as_bundle(config: dict) -> dict:
     """``config`` with ``remedies`` set to the bundle whose every setting it has, if one has:
     a run given a bundle's settings one by one is that bundle's method (e.g. remedies=anchored
-    with handover_evidence, handover_bc_all and bc_noise=0.05 is remedies=evidence)."""
+    with handover_validation=20 is remedies=validated, a retired bundle)."""
     from modem.config.train import KNOWN_REMEDIES
 
     if str(config.get("algo", "modem")) != "modem" or "steps" not in config:
@@ -384,7 +388,7 @@ def head_start_table(runs: list[Run], seed: int = 0) -> list[dict]:
     BC's (None for one seed, whose "CI" over seeds is a point and says nothing about the
     spread). The seeds' evaluations are matched by training step (every seed evaluates at the
     same ones); a step reported is on the report's axis, the largest of the seeds' there (on
-    the interaction axis seeds may differ by the validation a retest adds)."""
+    the interaction axis seeds may differ by their validation)."""
     rng = np.random.default_rng(seed)
     groups: dict[tuple[str, str], list[Run]] = {}
     for run, label in zip(runs, method_labels(runs), strict=True):
@@ -592,7 +596,7 @@ def controller_episodes(run_dir: Path, window: int) -> list[dict]:
     controller acted succeeded, and those the learned planner acted (training noise
     included; which acted: :func:`bc_acted`). ``p_end`` is the evidence rule's
     last logged P(the planner is better) (train.csv's ``handover_p_better``) at or before the
-    window's end, None where the run logged none (``handover_evidence=false``)."""
+    window's end, None where the run logged none (the retired evidence rule's runs logged it)."""
     from modem.runlog import CsvLog
 
     logged = CsvLog(run_dir / "train.csv").rows()

@@ -297,17 +297,22 @@ def run_reward_type(cfg: TrainConfig) -> str:
     return env_reward(cfg) or suite_reward_type(cfg.task)
 
 
-def read_config(run_dir: Path, retired: str = "refuse") -> TrainConfig:
-    """The config a run directory was started with (older layouts are mapped by from_dict;
-    ``retired="drop"`` reads a run that used a retired setting, for looking at it)."""
+def saved_config(run_dir: Path) -> dict[str, Any]:
+    """A run directory's config.yaml as it was saved (a plain dict)."""
     from omegaconf import OmegaConf
-
-    from modem.config.train import from_dict
 
     path = run_dir / "config.yaml"
     if not path.is_file():
         raise ModemUserError(f"{run_dir} is not a run directory (no config.yaml)")
-    return from_dict(OmegaConf.to_container(OmegaConf.load(path), resolve=True), retired)
+    return OmegaConf.to_container(OmegaConf.load(path), resolve=True)
+
+
+def read_config(run_dir: Path, retired: str = "refuse") -> TrainConfig:
+    """The config a run directory was started with (older layouts are mapped by from_dict;
+    ``retired="drop"`` reads a run that used a retired setting, for looking at it)."""
+    from modem.config.train import from_dict
+
+    return from_dict(saved_config(run_dir), retired)
 
 
 COMPLETE_FILE = "complete.json"

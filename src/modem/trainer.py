@@ -29,7 +29,7 @@ import torch
 
 from modem.agent.buffer import EpisodeBuffer, sample_mixed, stack_indices
 from modem.agent.build import buffer_spec, build_agent
-from modem.agent.handover import ValidationHandover
+from modem.agent.handover import CHECKPOINT_KEY, ValidationHandover
 from modem.agent.losses import Batch
 from modem.agent.planner import linear_schedule
 from modem.agent.pretrained import frozen_encoder_path
@@ -182,15 +182,7 @@ class Trainer(Runner):
     def deployed_planner(self, gate: ValidationHandover) -> Iterator[None]:
         """``handover_validation_keep=best``: the agent acts with the kept snapshot's weights
         (model and target) inside, and with training's own again afterwards."""
-        use = gate.keep == "best" and gate.deploys_planner()
-        with self.kept_weights(use):
-            yield
-
-    @contextmanager
-    def kept_weights(self, use: bool) -> Iterator[None]:
-        """``handover_validation_retest``: the agent acts with the kept snapshot's weights
-        inside (``use``), and with training's own again afterwards."""
-        if not use or self.deployed_weights is None:
+        if gate.keep != "best" or not gate.deploys_planner() or self.deployed_weights is None:
             yield
             return
         current = acting_weights(self.agent)
@@ -224,9 +216,8 @@ class Trainer(Runner):
     def validate(self, step: int, gate: ValidationHandover) -> None:
         """``handover_validation``: the frozen BC policy (once: it does not change) and the
         learned planner, each noise-free on validation layouts (the same ones, or with
-        ``handover_validation_retest`` / ``fresh_layouts`` this round's own, where a kept
-        snapshot is validated again beside the planner); the better one is the controller the
-        next evaluations act with (ValidationHandover). With handover_validation_cost=lean only
+        ``fresh_layouts`` this round's own); the better one is the controller the next
+        evaluations act with (ValidationHandover). With handover_validation_cost=lean only
         where it is due and a win possible, the planner's episodes stopped once the decision
         is made. Their steps count in the budget."""
         if not gate.validates_now():  # counts this evaluation (``every``)
@@ -234,9 +225,8 @@ class Trainer(Runner):
                        "make no win possible); evaluation acts with the last validation's "
                        "choice")  # fmt: skip
             return
-        gate.kept_now = None
         if gate.bc is None:
-            successes, returns = self._validation_episodes(step, gate, "bc", gate.n_bc, 0)
+            successes, returns = self._validation_episodes(step, gate, "bc", gate.episodes, 0)
             gate.bc = (float(np.mean(successes)), float(np.mean(returns)))
             gate.bc_std = _std(returns)
         successes, returns = [], []
@@ -255,10 +245,6 @@ class Trainer(Runner):
         gate.planner = (float(np.mean(successes)), float(np.mean(returns)))
         gate.planner_std = _std(returns)
         gate.planner_episodes = len(successes)
-        if gate.retest and self.deployed_weights is not None:
-            kept = self._validation_episodes(step, gate, "kept", gate.episodes,
-                                             gate.layouts_first())  # fmt: skip
-            gate.kept_now = (float(np.mean(kept[0])), float(np.mean(kept[1])))
         (bc, bc_ret), (pl, pl_ret) = gate.bc, gate.planner
         if gate.metric == "return":  # the returns are compared: say them first
             bc, bc_ret, pl, pl_ret = bc_ret, bc, pl_ret, pl
@@ -268,14 +254,11 @@ class Trainer(Runner):
             chosen = "BC policy"
         elif gate.keep == "best":
             assert gate.best is not None
-            pooled = f" over {gate.best_episodes} episodes" if gate.retest else ""
-            chosen = f"planner of step {gate.best_step} (validated {gate.best[0]:.2f}{pooled})"
+            chosen = f"planner of step {gate.best_step} (validated {gate.best[0]:.2f})"
         else:
             chosen = "planner"
-        if gate.kept_now is not None:
-            chosen += f"; the kept planner validated {gate.kept_now[0]:.2f} on this round's layouts"
         ran = gate.planner_episodes
-        sides = ran if gate.n_bc == ran else f"{ran} / {gate.n_bc}"
+        sides = ran if gate.episodes == ran else f"{ran} / {gate.episodes}"
         stopped = f" (stopped after {ran} of {gate.episodes})" if gate.stopped_early else ""
         other = "return" if gate.metric == "success" else "success"
         self.print(
@@ -293,16 +276,14 @@ class Trainer(Runner):
         first: int,
     ) -> tuple[list[float], list[float]]:
         """``count`` noise-free validation episodes from layout ``first`` on with the frozen BC
-        policy, the current planner or the kept snapshot (``controller``); their steps go to
-        the budget's ``validation_steps``. Returns successes and returns."""
-        gate.forced = "bc" if controller == "bc" else "planner"
+        policy or the current planner (``controller``); their steps go to the budget's
+        ``validation_steps``. Returns successes and returns."""
+        gate.forced = controller
         try:
-            with self.kept_weights(controller == "kept"):
-                successes, returns, _, taken = eval_episodes(
-                    self.agent, self.evaluation_envs, self.cfg, step, count, plan=True,
-                    log=self.print, width=eval_width(self.cfg), layouts="validation",
-                    first=first,
-                )  # fmt: skip
+            successes, returns, _, taken = eval_episodes(
+                self.agent, self.evaluation_envs, self.cfg, step, count, plan=True,
+                log=self.print, width=eval_width(self.cfg), layouts="validation", first=first,
+            )  # fmt: skip
         finally:
             gate.forced = None
         self.progress.validation_steps += taken  # part of the budget (modem.budget)
@@ -326,9 +307,8 @@ class Trainer(Runner):
             "replay": self.replay.state_dict(),
             "demo_buffer": None if self.demo_buffer is None else self.demo_buffer.state_dict(),
             "bc_model": None if a.bc_model is None else a.bc_model.state_dict(),
-            "handover_gate": None if a.gate is None else a.gate.state_dict(),
+            CHECKPOINT_KEY: None if a.gate is None else a.gate.state_dict(),
             "deployed_weights": self.deployed_weights,
-            "episode_draws": None if a.episode_draws is None else a.episode_draws.state_dict(),
         }
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
@@ -340,11 +320,9 @@ class Trainer(Runner):
         a.bc_optim.load_state_dict(state["bc_optim"])
         if state.get("bc_model") is not None:  # checkpoints before issue 11 have none
             a.snapshot_bc().load_state_dict(state["bc_model"])
-        if a.gate is not None and state.get("handover_gate") is not None:
-            a.gate.load_state_dict(state["handover_gate"])
+        if a.gate is not None and state.get(CHECKPOINT_KEY) is not None:
+            a.gate.load_state_dict(state[CHECKPOINT_KEY])
         self.deployed_weights = state.get("deployed_weights")
-        if a.episode_draws is not None and state.get("episode_draws") is not None:
-            a.episode_draws.load_state_dict(state["episode_draws"])
         a.updates = int(state["agent_updates"])
         a.generator.set_state(state["agent_rng"])
         torch.set_rng_state(state["torch_rng"])
@@ -509,7 +487,6 @@ class Trainer(Runner):
                     return action
 
                 ret, success = self.run_episode(act)
-                self.agent.record_episode(ret)  # evidence for handover_gate / handover_evidence
                 self.record_training(self.agent.bc_acted_episode, success, ret)
                 logs = self.updates(self.progress.step - start_step, start_step)
                 if bc_shares:  # the share of this episode's actions that were the BC policy's
@@ -518,8 +495,6 @@ class Trainer(Runner):
                     logs["ibrl_bc_share"] = float(np.mean(ibrl_shares))
                 if self.agent.bc_acted_episode is not None:  # mix_unit=episode: which acted
                     logs["bc_episode"] = float(self.agent.bc_acted_episode)
-                if self.agent.gate is not None:  # handover_gate / handover_evidence
-                    logs.update(self.agent.gate.log_values())
                 bar.update(self.progress.step - bar.n)
                 self.log_episode(ret, success, "interact", logs)
                 if self.eval_due():

@@ -14,13 +14,7 @@ import torch
 
 from modem.agent.augment import random_shift_steps, shift_pad
 from modem.agent.compiled import HotPaths, eager_notes, hot_paths
-from modem.agent.handover import (
-    VALIDATION_COSTS,
-    EvidenceHandover,
-    HandoverGate,
-    SystematicDraws,
-    ValidationHandover,
-)
+from modem.agent.handover import VALIDATION_COSTS, ValidationHandover
 from modem.agent.heap import retain_freed_memory
 from modem.agent.losses import (
     Batch,
@@ -50,72 +44,35 @@ class AnchorConfig:
 
     - ``bc_weight`` > 0: a BC term on the demo part of every batch in phases 2-3, TD3+BC's
       form (Fujimoto & Gu 2021): -Q / mean|Q| + bc_weight * ||pi(z_demo) - a_demo||^2 (TD3+BC's
-      alpha = 2.5 is bc_weight = 0.4); ``bc_encoder`` > 0 adds that weight times the BC error
-      to the world-model loss as well, so the encoder keeps what phase 1 taught it.
-      ``bc_batch="all"``: the policy's BC term covers every row of the batch (the replayed
-      actions too), as TD3+BC does on its offline dataset, not only the demos.
+      alpha = 2.5 is bc_weight = 0.4).
     - ``ibrl``: IBRL's rule (hengyuan-hu/ibrl rl/q_agent.py ``_act_ibrl``, ``update_critic``):
-      the frozen BC policy proposes an action beside the planner's (and, with
-      ``ibrl_bootstrap``, beside pi(z') in the TD target); the one with the higher min-Q of the
-      EMA target is taken (with an ensemble, ``q_pairs`` > 1: in acting, the planner's value of
-      every head, :meth:`ibrl_value`). ``ibrl_bootstrap=False``: acting only, the TD target
-      bootstraps from pi(z') alone (IBRL's ``act_method=ibrl`` with ``bootstrap_method=rl``).
+      the frozen BC policy proposes an action beside the planner's and beside pi(z') in the TD
+      target; the one with the higher min-Q of the EMA target is taken.
     - ``mix_start`` / ``mix_steps``: MoDem-V2's handover (``mix_schedule``): each decision uses
       the learned planner with probability rising linearly 0 -> 1 from ``mix_start`` over
       ``mix_steps`` interaction steps, else the BC-centred planner (samples around the frozen
       BC policy's action, std ``bc_centre_std``, picked by min-Q; 0 = the BC action itself).
       ``mix_steps=0`` = off. ``mix_unit=episode``: one draw per episode (drawn at its first
       step), so an episode is acted by one of the two from start to end, not alternately.
-      ``mix_draw="systematic"`` (ours): training episodes get their controller by
-      systematic sampling of the running P(planner) (:class:`modem.agent.handover.
-      SystematicDraws`, from a stream of its own), so the planner's share follows the clock to
-      within one episode; evaluation episodes keep independent draws.
       In training the BC controller's action gets Gaussian noise of std ``bc_noise``, or of
       the planner's ``min_std`` schedule when None (MoDem-V2).
-    - ``handover_gate`` (ours, :mod:`modem.agent.handover`; needs ``mix_unit=episode``): while
-      the planner's recent training episodes return less than the BC policy's, evaluation acts
-      with the BC policy and training gives the planner at most half of the episodes.
-    - ``handover_evidence`` (ours, :class:`modem.agent.handover.EvidenceHandover`; needs
-      ``mix_unit=episode``): P(planner) is the probability that the planner's recent training
-      episodes return more than the BC policy's (kept in [0.2, 0.8] in training; evaluation
-      acts with the more likely better one), instead of the schedule. ``handover_bc_all``: the
-      BC side of that comparison is every BC episode, not its last 20 (for a BC controller
-      that does not change: ``bc_centre_std=0`` and a fixed ``bc_noise``).
-      ``handover_training="clock"``: the evidence picks only evaluation's controller; training
-      keeps the schedule's share of planner episodes, in [0.2, 0.8].
-      ``handover_explore``: that 0.2 (each controller's least share in training); 0 with
-      ``handover_training="clock"`` is the schedule's share exactly.
     - ``handover_validation`` = N > 0 (ours, :class:`modem.agent.handover.ValidationHandover`):
       training keeps the schedule's share; evaluation acts with the controller that did better
       on N noise-free validation episodes (the trainer runs them at each evaluation), the
       planner only where a one-sided test puts it ahead at level ``handover_validation_alpha``;
-      the frozen BC policy's side is measured once, on ``handover_validation_bc`` episodes
-      (0 = N).
+      the frozen BC policy's side is measured once.
     """
 
     bc_weight: float = 0.0
-    bc_encoder: float = 0.0
-    bc_batch: str = "demos"  # the rows bc_weight's term covers: demos | all (TD3+BC's own)
     ibrl: bool = False
-    ibrl_bootstrap: bool = True  # with ibrl: the rule in the TD target too (IBRL's default)
     mix_start: int = 0
     mix_steps: int = 0
     mix_unit: str = "step"  # step (MoDem-V2: a new draw every decision) | episode
-    # with mix_unit=episode, how training episodes get their controller: random (independent
-    # draws from the agent's generator) | systematic (ours: handover.SystematicDraws)
-    mix_draw: str = "random"
     bc_centre_std: float = 0.1
     bc_noise: float | None = None  # the BC controller's training noise; None = min_std
-    handover_gate: bool = False  # ours: hold the handover while the planner trails BC (handover.py)
-    handover_evidence: bool = False  # ours: P(planner) from the evidence, not the clock (same)
-    handover_bc_all: bool = False  # ours: the evidence's BC side is every BC episode (same)
-    handover_training: str = "evidence"  # ours: training's split, evidence | clock (same)
-    handover_explore: float = EvidenceHandover.explore  # ours: least share in training (same)
-    handover_validation: int = 0  # ours: deploy by N validation episodes (0 = off; same)
+    handover_validation: int = 0  # ours: deploy by N validation episodes (0 = off; handover.py)
     handover_validation_alpha: float = ValidationHandover.alpha  # ours: its test's level (same)
-    handover_validation_bc: int = 0  # ours: the BC side's episodes (0 = the same N; same)
     handover_validation_keep: str = "last"  # ours: last | best, the planner deployed (same)
-    handover_validation_retest: bool = False  # ours: keep=best's snapshot validated again (same)
     handover_validation_cost: str = "full"  # ours: full | lean, what validation pays (same)
     handover_validation_metric: str = "success"  # ours: success | return, what it compares
 
@@ -141,7 +98,6 @@ class AgentConfig:
     augment: bool = True
     precision: str = "fp32"  # fp32 | bf16 (autocast of convolutions and MLP hidden layers)
     sizes: ModelSizes = field(default_factory=ModelSizes)
-    q_pairs: int = 1  # pairs of Q heads: 1 = TD-MPC; more = MoDem-V2's ensemble
     losses: LossWeights = field(default_factory=LossWeights)
     planner: PlannerConfig = field(default_factory=PlannerConfig)
     anchor: AnchorConfig = field(default_factory=AnchorConfig)
@@ -178,7 +134,6 @@ class TDMPCAgent:
             sizes=config.sizes,
             bf16=config.precision == "bf16",
             frozen=frozen,
-            q_pairs=config.q_pairs,
         ).to(self.device)
         self.copy_target()
         self.pad = shift_pad(image_size) if (image_size and config.augment) else 0
@@ -211,30 +166,16 @@ class TDMPCAgent:
         # scored by Q with bc_centre_std > 0, IBRL's choice)
         self.act_frozen_bc = False
         self._episode_bc: torch.Tensor | None = None  # mix_unit=episode: this episode's draw
-        # mix_draw=systematic: the training episodes' controllers, spread along the clock
-        self.episode_draws: SystematicDraws | None = (
-            SystematicDraws.from_seed(seed) if config.anchor.mix_draw == "systematic" else None
-        )
-        # the rule that adjusts (gate) or replaces (evidence) the handover schedule, or None
-        self.gate: HandoverGate | EvidenceHandover | ValidationHandover | None = (
+        # handover_validation: the rule that picks evaluation's controller, or None
+        self.gate: ValidationHandover | None = (
             ValidationHandover(
                 episodes=config.anchor.handover_validation,
                 alpha=config.anchor.handover_validation_alpha,
-                bc_episodes=config.anchor.handover_validation_bc or None,
                 keep=config.anchor.handover_validation_keep,
-                retest=config.anchor.handover_validation_retest,
                 metric=config.anchor.handover_validation_metric,
                 **VALIDATION_COSTS[config.anchor.handover_validation_cost],
             )
             if config.anchor.handover_validation > 0
-            else HandoverGate()
-            if config.anchor.handover_gate
-            else EvidenceHandover(
-                keep_all_bc=config.anchor.handover_bc_all,
-                training=config.anchor.handover_training,
-                explore=config.anchor.handover_explore,
-            )
-            if config.anchor.handover_evidence
             else None
         )
 
@@ -268,11 +209,6 @@ class TDMPCAgent:
         if self.cfg.anchor.mix_unit != "episode" or self._episode_bc is None:
             return None
         return [bool(b) for b in self._episode_bc]
-
-    def record_episode(self, episode_return: float) -> None:
-        """After a training episode (one environment): its return, for the handover's rule."""
-        if self.gate is not None and self._episode_bc is not None and len(self._episode_bc) == 1:
-            self.gate.record(bc=bool(self._episode_bc[0]), episode_return=episode_return)
 
     # -- acting ------------------------------------------------------------------------------
     def _obs_tensors(
@@ -359,9 +295,6 @@ class TDMPCAgent:
             and len(self._episode_bc) == n
         ):
             use_bc = self._episode_bc
-        elif per_episode and first and not eval_mode and self.episode_draws is not None:
-            planner = self.episode_draws.planner_episodes(min(max(p_plan, 0.0), 1.0), n)
-            use_bc = torch.tensor([not p for p in planner], dtype=torch.bool, device=z.device)
         elif p_plan < 1.0:
             draw = torch.rand(n, device=z.device, generator=self._generator_on(z.device))
             use_bc = draw >= p_plan
@@ -392,12 +325,8 @@ class TDMPCAgent:
 
     def ibrl_value(self, z: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
         """The target network's value of ``actions`` (N, A) at ``z`` in IBRL's choice (N,):
-        min(Q1, Q2) (IBRL, TD-MPC), or with an ensemble the planner's combination of every
-        head (``value_min_w`` / ``value_mean_w`` / ``value_std_w``), so that IBRL's choice
-        is as pessimistic as the planner's scores."""
-        pc = self.cfg.planner
-        weights = (pc.value_min_w, pc.value_mean_w, pc.value_std_w)
-        return head_value(self.target, z, actions, weights)[:, 0]
+        min(Q1, Q2) (IBRL, TD-MPC)."""
+        return head_value(self.target, z, actions)[:, 0]
 
     @torch.no_grad()
     def bc_centred(
@@ -475,9 +404,7 @@ class TDMPCAgent:
                 self.target,
                 batch,
                 self.cfg.losses,
-                bc_model=self.bc_model if anchor.ibrl and anchor.ibrl_bootstrap else None,
-                bc_rows=n_demo if (anchor.bc_encoder > 0 and train_encoder) else 0,
-                bc_weight=anchor.bc_encoder,
+                bc_model=self.bc_model if anchor.ibrl else None,
                 image_features=image_features,
                 terms=self.paths.tdmpc_terms,
             )
@@ -493,9 +420,8 @@ class TDMPCAgent:
 
         if train_policy:
             demo = None
-            rows = batch.action.shape[1] if anchor.bc_batch == "all" else n_demo
-            if anchor.bc_weight > 0 and rows > 0:
-                demo = (latents[0][:rows], batch.action[0, :rows])
+            if anchor.bc_weight > 0 and n_demo > 0:
+                demo = (latents[0][:n_demo], batch.action[0, :n_demo])
             pi_loss, pi_logs = policy_loss(
                 self.model, latents, self.cfg.losses.rho, demo=demo, bc_weight=anchor.bc_weight,
                 terms=self.paths.policy_terms,

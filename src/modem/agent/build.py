@@ -3,14 +3,13 @@ a task's spec: what MoDem's trainer, FERM, ``modem eval`` and ``modem diagnose``
 
 from __future__ import annotations
 
-from dataclasses import replace
 from typing import TYPE_CHECKING, Any
 
 import torch
 
 from modem.agent.agent import AgentConfig, AnchorConfig, TDMPCAgent
 from modem.agent.buffer import BufferSpec
-from modem.agent.losses import LossWeights, value_range
+from modem.agent.handover import CHECKPOINT_KEY
 from modem.agent.planner import PlannerConfig
 from modem.agent.pretrained import (
     FrozenImageEncoder,
@@ -21,12 +20,10 @@ from modem.agent.pretrained import (
 )
 from modem.agent.world_model import ModelSizes
 from modem.config.train import Derived, TrainConfig, augment_images
-from modem.errors import ModemUserError
 from modem.suites import scored_by_success
 
 if TYPE_CHECKING:
     from modem.envs import ModemEnv
-    from modem.envs.base import TaskSpec
 
 
 def load_frozen_encoder(
@@ -47,20 +44,6 @@ def load_frozen_encoder(
         if log is not None:
             log(f"frozen image encoder: {description}")
     return FrozenImageEncoder(resnet, env.task_spec.frame_stack)
-
-
-def loss_weights(cfg: TrainConfig, spec: TaskSpec) -> LossWeights:
-    """The paper's loss weights, with ``conservative``, and ``value_clip``'s range from the
-    task's reward type (``spec.reward_type``)."""
-    weights = LossWeights(conservative=cfg.conservative)
-    if not cfg.value_clip:
-        return weights
-    if spec.reward_type != "sparse":
-        raise ModemUserError(
-            f"value_clip=true clips TD targets to the values sparse rewards allow; {spec.task} "
-            f"has {spec.reward_type} rewards, whose range is not known: leave value_clip=false"
-        )
-    return replace(weights, value_range=value_range(spec.reward_type, weights.gamma))
 
 
 def build_agent(
@@ -88,8 +71,6 @@ def build_agent(
             enc_dim=cfg.enc_dim,
             num_channels=cfg.num_channels,
         ),
-        losses=loss_weights(cfg, spec),
-        q_pairs=cfg.q_pairs,
         planner=PlannerConfig(
             samples=cfg.samples,
             elites=cfg.elites,
@@ -98,32 +79,18 @@ def build_agent(
             horizon_warmup=cfg.horizon_warmup,
             centre=cfg.plan_centre,
             centre_std=cfg.plan_centre_std,
-            value_min_w=cfg.value_min_w,
-            value_mean_w=cfg.value_mean_w,
-            value_std_w=cfg.value_std_w,
         ),
         anchor=AnchorConfig(
             bc_weight=cfg.bc_weight,
-            bc_encoder=cfg.bc_encoder,
-            bc_batch=cfg.bc_batch,
             ibrl=cfg.ibrl,
-            ibrl_bootstrap=cfg.ibrl_bootstrap,
             mix_start=cfg.seed_steps if cfg.mix_start is None else cfg.mix_start,
             mix_steps=cfg.mix_steps,
             mix_unit=cfg.mix_unit,
-            mix_draw=cfg.mix_draw,
             bc_centre_std=cfg.bc_centre_std,
             bc_noise=cfg.bc_noise,
-            handover_gate=cfg.handover_gate,
-            handover_evidence=cfg.handover_evidence,
-            handover_bc_all=cfg.handover_bc_all,
-            handover_training=cfg.handover_training,
-            handover_explore=cfg.handover_explore,
             handover_validation=cfg.handover_validation,
             handover_validation_alpha=cfg.handover_validation_alpha,
-            handover_validation_bc=cfg.handover_validation_bc,
             handover_validation_keep=cfg.handover_validation_keep,
-            handover_validation_retest=cfg.handover_validation_retest,
             handover_validation_cost=cfg.handover_validation_cost,
             # validation compares success counts where episodes report success, else returns
             handover_validation_metric="success" if scored_by_success(cfg.task) else "return",
@@ -154,16 +121,16 @@ def build_eval_agent(
     cfg: TrainConfig, d: Derived, env: ModemEnv, device: torch.device, state: dict[str, Any]
 ) -> TDMPCAgent:
     """The agent of a saved run (``state``: its checkpoint) as it evaluated: its model, its
-    frozen BC model, its target network (IBRL's choice reads the target's Q) and its handover
-    rule's evidence (``handover_gate`` / ``handover_evidence`` / ``handover_validation``
-    choose from it the controller that evaluation acts with; without it evaluation would act
-    with the BC policy). What ``modem eval`` and ``modem diagnose`` load."""
+    frozen BC model, its target network (IBRL's choice reads the target's Q) and its
+    validation record (``handover_validation`` chooses from it the controller that evaluation
+    acts with; without it evaluation would act with the BC policy). What ``modem eval`` and
+    ``modem diagnose`` load."""
     agent = build_agent(
         cfg, d, env, device, model_state=state["model"], bc_state=state.get("bc_model")
     )
     agent.target.load_state_dict(state["target"])
-    if agent.gate is not None and state.get("handover_gate") is not None:
-        agent.gate.load_state_dict(state["handover_gate"])
+    if agent.gate is not None and state.get(CHECKPOINT_KEY) is not None:
+        agent.gate.load_state_dict(state[CHECKPOINT_KEY])
     return agent
 
 

@@ -14,9 +14,9 @@ graphs, as TD-MPC2's ``compile`` flag does for its update and planner: nicklasha
 tdmpc2.py); each call then begins a new CUDA-graph step and copies its outputs out of the graphs'
 memory pool, so that no tensor held outside is overwritten by the next replay. The planner's
 shapes take a few values (the horizon grows over ``horizon_warmup``; training and evaluation
-plan for different numbers of environments): one graph each. With ``bc_encoder`` /
-``bc_weight`` > 0 the number of demo rows in a batch follows the demo-fraction schedule, so those
-two losses get the default mode, as does everything on the CPU.
+plan for different numbers of environments): one graph each. With ``bc_weight`` > 0 the number
+of demo rows in a batch follows the demo-fraction schedule, so the policy loss gets the default
+mode, as does everything on the CPU.
 
 Eager (``eager_notes``): phase-1 BC updates, the optimiser steps and the EMA, acting with the
 policy, the frozen image encoder's one ResNet pass per update (its features are an input of the
@@ -62,7 +62,7 @@ def hot_paths(config: AgentConfig, device: torch.device) -> HotPaths:
 
     anchor = config.anchor
     modes = {
-        "tdmpc_terms": compile_mode(device, static_shapes=anchor.bc_encoder == 0),
+        "tdmpc_terms": compile_mode(device, static_shapes=True),
         "policy_terms": compile_mode(device, static_shapes=anchor.bc_weight == 0),
         "rollout_value": compile_mode(device, static_shapes=True),
         "policy_rollout": compile_mode(device, static_shapes=True),
@@ -95,7 +95,7 @@ def eager_notes(config: AgentConfig, frozen_encoder: bool) -> list[str]:
     if config.anchor.ibrl:
         notes.append(
             "compile: IBRL's choice between the planner's and the BC action runs eager (two Q "
-            "passes); its TD-target bootstrap (ibrl_bootstrap) is in the compiled loss"
+            "passes); its TD-target bootstrap is in the compiled loss"
         )
     return notes
 

@@ -53,22 +53,6 @@ class LossWeights:
     gamma: float = 0.99
     clamp: float = 1e4
     policy_std: float = 0.05  # noise of pi(z') in the TD target (TD-MPC: min_std)
-    # (low, high): TD targets clipped to the values the task's rewards allow (HER's
-    # clip_return; :func:`value_range`); None = not clipped (TD-MPC)
-    value_range: tuple[float, float] | None = None
-    # CQL's penalty (Kumar et al. 2020, eq. 3 with the current policy as mu): this weight times
-    # Q(z, pi(z)) - Q(z, a) over the latent rollout, into the Q heads only; 0 = off (TD-MPC)
-    conservative: float = 0.0
-
-
-def value_range(reward_type: str, gamma: float) -> tuple[float, float]:
-    """The values a discounted return can take on a task with ``reward_type``: sparse rewards
-    are -1 or 0 per step (``ModemEnv.step``), so [-1/(1-gamma), 0]; HER clips its critic's
-    targets to the same range (openai/baselines her/ddpg.py: clip_return, clip_pos_returns).
-    Dense rewards have no known bound: a ValueError."""
-    if reward_type != "sparse":
-        raise ValueError(f"no known value range for {reward_type!r} rewards (sparse only)")
-    return (-1.0 / (1.0 - gamma), 0.0)
 
 
 def frozen_image_features(model: WorldModel, batch: Batch) -> torch.Tensor | None:
@@ -129,8 +113,6 @@ def tdmpc_loss(
     w: LossWeights = LossWeights(),
     *,
     bc_model: WorldModel | None = None,
-    bc_rows: int = 0,
-    bc_weight: float = 0.0,
     image_features: torch.Tensor | None = None,
     terms: Callable[..., tuple] | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor, list[torch.Tensor], dict[str, float]]:
@@ -140,9 +122,7 @@ def tdmpc_loss(
     The loss is weighted by ``batch.weight`` and its gradient is scaled by 1/H.
 
     ``bc_model`` (IBRL's bootstrap): the next action of the TD target is whichever of pi(z')
-    and the frozen BC policy's action has the higher target min-Q. ``bc_rows`` > 0: the first
-    ``bc_rows`` samples are demos, and ``bc_weight`` times the BC error of pi(z_0) on them is
-    added (its gradient reaches the encoder; the policy is not in this loss's optimiser).
+    and the frozen BC policy's action has the higher target min-Q.
 
     ``image_features`` (:func:`frozen_image_features`): the frozen image encoder's features of
     o_0..o_H, used by every network here instead of running its own copy of the ResNet.
@@ -154,8 +134,8 @@ def tdmpc_loss(
     h, b, a = batch.action.shape
     noise = policy_noise(h * b, a, w.policy_std, batch.action)
     loss, priority, latents, stats = (terms or tdmpc_terms)(
-        model, target, batch, w, bc_model=bc_model, bc_rows=bc_rows, bc_weight=bc_weight,
-        image_features=image_features, pi_noise=noise,
+        model, target, batch, w, bc_model=bc_model, image_features=image_features,
+        pi_noise=noise,
     )  # fmt: skip
     if loss.requires_grad:
         loss.register_hook(lambda grad: grad * (1.0 / h))
@@ -169,8 +149,6 @@ def tdmpc_terms(
     w: LossWeights,
     *,
     bc_model: WorldModel | None,
-    bc_rows: int,
-    bc_weight: float,
     image_features: torch.Tensor | None,
     pi_noise: torch.Tensor | None,
 ) -> tuple[torch.Tensor, torch.Tensor, list[torch.Tensor], dict[str, torch.Tensor]]:
@@ -192,8 +170,6 @@ def tdmpc_terms(
             bc_next = bc_model.pi(bc_z.flatten(0, 1))
             q_next = torch.maximum(q_next, _pair_min(target.q_all(flat_next, bc_next)))
         td_target = batch.reward + w.gamma * q_next.view(pairs, horizon, -1)  # (P, H, B)
-        if w.value_range is not None:
-            td_target = td_target.clamp(*w.value_range)
 
     z = _encode_steps(model, batch, slice(0, 1), feats)[0]
     rollout = [z]  # z_0..z_H; the latent rollout first, then every head once on all steps
@@ -208,14 +184,6 @@ def tdmpc_terms(
     reward_loss = (rho * (r_hat - batch.reward) ** 2).sum(0)
     q_error = q - td_target.repeat_interleave(2, dim=0)  # head k's target: its pair's
     value_loss = (rho * q_error.pow(2).sum(0)).sum(0)  # summed over heads (MoDem-V2 sums ACs)
-    gap = None
-    if w.conservative > 0:  # CQL: push Q of the policy's actions down, of the data's up
-        zs = torch.stack(rollout[:-1]).detach()  # the penalty trains the Q heads only
-        za_pi = torch.cat([zs, model.pi(zs).detach()], dim=-1)
-        za_data = torch.cat([zs, batch.action], dim=-1)
-        q_pi = torch.stack([head(za_pi).squeeze(-1) for head in model.q_heads])
-        q_data = torch.stack([head(za_data).squeeze(-1) for head in model.q_heads])
-        gap = (q_pi - q_data).mean(0)  # (H, B), mean over heads
     priority = (rho * q_error.abs().sum(0)).sum(0) / pairs  # one pair's scale
     latents = [z.detach() for z in rollout]
 
@@ -225,12 +193,6 @@ def tdmpc_terms(
         + w.value * value_loss.clamp(max=w.clamp)
     )
     loss = (total * batch.weight).mean()
-    if gap is not None:
-        loss = loss + w.conservative * ((rho * gap).sum(0) * batch.weight).mean()
-    bc_error = None
-    if bc_rows > 0 and bc_weight > 0:
-        bc_error = F.mse_loss(model.pi(z[:bc_rows]), batch.action[0, :bc_rows])
-        loss = loss + bc_weight * bc_error
     stats = {
         "consistency_loss": consistency.detach().mean(),
         "reward_loss": reward_loss.detach().mean(),
@@ -241,10 +203,6 @@ def tdmpc_terms(
         "value_mean": q.detach().mean(),
         "target_mean": td_target.mean(),
     }
-    if bc_error is not None:
-        stats["encoder_bc_loss"] = bc_error.detach()
-    if gap is not None:
-        stats["conservative_gap"] = gap.detach().mean()
     return loss, priority.detach().clamp(max=w.clamp), latents, stats
 
 

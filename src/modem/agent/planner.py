@@ -54,13 +54,6 @@ class PlannerConfig:
     # to the elites as usual.
     centre: str = "zero"
     centre_std: float = 0.1
-    # The value of a sequence from the Q heads at its end: TD-MPC takes min(Q1, Q2) (weights
-    # 1, 0, 0); with an ensemble (several pairs of Q heads) MoDem-V2 scores every head's return
-    # G_k and takes min_w * min_k G_k + mean_w * mean_k G_k + std_w * std_k G_k (its scripts:
-    # 0, 1, -10: an uncertainty penalty).
-    value_min_w: float = 1.0
-    value_mean_w: float = 0.0
-    value_std_w: float = 0.0
 
     def horizon_at(self, step: int) -> int:
         return int(min(self.horizon, linear_schedule(1, self.horizon, self.horizon_warmup, step)))
@@ -77,49 +70,33 @@ def rollout_value(
     *,
     gamma: float,
     policy_std: float,
-    weights: tuple[float, float, float] = (1.0, 0.0, 0.0),
 ) -> torch.Tensor:
     """The inner loop of an MPPI iteration: the latent rollout of the N states ``z`` (N, Z)
     under ``actions`` (H, N, A) and its score, the discounted predicted rewards + gamma^H times
     the value at the end, where pi acts with noise ``policy_std * end_noise`` (``end_noise``
-    (N, A), or None): min(Q1, Q2) for TD-MPC's weights (1, 0, 0), else ``weights`` = (min, mean,
-    std) over every head's return (MoDem-V2's ensemble). (N, 1). Tensors in, tensors out:
-    compiled with compile=true."""
+    (N, A), or None): min(Q1, Q2). (N, 1). Tensors in, tensors out: compiled with
+    compile=true."""
     g, discount = torch.zeros(z.shape[0], 1, device=z.device), 1.0
     for t in range(actions.shape[0]):
         z, reward = model.next(z, actions[t])
         g = g + discount * reward
         discount *= gamma
     end_action = model.pi(z, policy_std, end_noise)
-    return head_value(model, z, end_action, weights, start=g, discount=discount)
+    return head_value(model, z, end_action, start=g, discount=discount)
 
 
 def head_value(
     model: torch.nn.Module,
     z: torch.Tensor,
     action: torch.Tensor,
-    weights: tuple[float, float, float],
     *,
     start: torch.Tensor | float = 0.0,
     discount: float = 1.0,
 ) -> torch.Tensor:
-    """``start + discount * Q(z, action)`` scored as the planner scores it (N, 1): min(Q1, Q2)
-    for TD-MPC's weights (1, 0, 0) and one pair of heads, else :func:`combine_heads` over
-    every head's ``start + discount * Q``. The planner's value at the horizon and IBRL's choice
-    (``TDMPCAgent.ibrl_value``) share it."""
-    if weights == (1.0, 0.0, 0.0) and len(getattr(model, "q_heads", ())) <= 2:
-        q1, q2 = model.q(z, action)
-        return start + discount * torch.min(q1, q2)
-    return combine_heads(start + discount * model.q_all(z, action), weights)  # every head
-
-
-def combine_heads(values: torch.Tensor, weights: tuple[float, float, float]) -> torch.Tensor:
-    """MoDem-V2's ensemble value of every head's estimate ``values`` (K, N, 1): min_w * min +
-    mean_w * mean + std_w * std over the K heads (N, 1)."""
-    value = weights[0] * values.min(0).values + weights[1] * values.mean(0)
-    if weights[2]:
-        value = value + weights[2] * values.std(0)
-    return value
+    """``start + discount * min(Q1, Q2)(z, action)`` (N, 1): the planner's value at the
+    horizon and IBRL's choice (``TDMPCAgent.ibrl_value``) share it."""
+    q1, q2 = model.q(z, action)
+    return start + discount * torch.min(q1, q2)
 
 
 def policy_rollout(
@@ -192,7 +169,6 @@ class MPPIPlanner:
         return self.value_fn(
             self.model, z, actions[:horizon], self._pi_noise(z.shape[0], cfg.policy_std, z.device),
             gamma=cfg.gamma, policy_std=cfg.policy_std,
-            weights=(cfg.value_min_w, cfg.value_mean_w, cfg.value_std_w),
         )  # fmt: skip
 
     @torch.no_grad()

@@ -201,12 +201,9 @@ class WorldModel(nn.Module):
         sizes: ModelSizes = ModelSizes(),
         bf16: bool = False,
         frozen: FrozenImageEncoder | None = None,
-        q_pairs: int = 1,
     ) -> None:
         """``bf16``: bf16 autocast of the conv stack and of every MLP's hidden layers;
-        ``frozen``: a pretrained image encoder used (frozen) instead of the conv stack;
-        ``q_pairs``: pairs of Q heads (1 = TD-MPC's two; more = MoDem-V2's ensemble, whose
-        extra pairs live in ``q_extra``)."""
+        ``frozen``: a pretrained image encoder used (frozen) instead of the conv stack."""
         super().__init__()
         z, h = sizes.latent_dim, sizes.mlp_dim
         self.sizes = sizes
@@ -224,7 +221,6 @@ class WorldModel(nn.Module):
         self.policy = mlp(z, h, action_dim)
         self.q1 = q_head(z + action_dim, h)
         self.q2 = q_head(z + action_dim, h)
-        self.q_extra = nn.ModuleList(q_head(z + action_dim, h) for _ in range(2 * (q_pairs - 1)))
         pretrained = set(frozen.modules()) if frozen is not None else set()
         for module in self.modules():  # the pretrained weights stay as loaded
             if module not in pretrained:
@@ -266,17 +262,17 @@ class WorldModel(nn.Module):
         return mu
 
     def q(self, z: torch.Tensor, a: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """The first pair of Q heads (TD-MPC's Q1, Q2)."""
+        """The two Q heads (TD-MPC's Q1, Q2)."""
         za = torch.cat([z, a], dim=-1)
         return self.q1(za), self.q2(za)
 
     @property
     def q_heads(self) -> list[nn.Module]:
-        """Every Q head, pair by pair: [Q1, Q2, extra pair 1, ...]."""
-        return [self.q1, self.q2, *self.q_extra]
+        """The Q heads as one pair: [Q1, Q2] (the losses treat them as pairs)."""
+        return [self.q1, self.q2]
 
     def q_all(self, z: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
-        """Every Q head's value: (2 * q_pairs, N, 1)."""
+        """Both Q heads' values: (2, N, 1)."""
         za = torch.cat([z, a], dim=-1)
         return torch.stack([head(za) for head in self.q_heads])
 

@@ -65,6 +65,13 @@ def unknown_setting(name: str, key: str, item: str, keys: list[str]) -> str:
     grouped = key.replace("_", ".", 1)
     if grouped in keys:  # a flat baseline key from before the settings groups (dapg_step_size)
         hint = f" The baselines' settings are grouped now: use {grouped}."
+    from modem.config.retired import RETIRED_SETTINGS
+
+    if name == "train" and key in RETIRED_SETTINGS:
+        return (
+            f"{key} (given {item!r}) was retired {RETIRED_SETTINGS[key][1]}; runs made with it "
+            "still report and evaluate. `modem train --help` lists the settings there are."
+        )
     command = "modem " + name.replace("_", " ")
     return (
         f"unknown setting {key!r} (given {item!r}).{hint} `{command} --help` lists every "
@@ -100,7 +107,8 @@ DOC_COLUMN = 32
 def settings_help(name: str, hide: tuple[str, ...] = ()) -> str:
     """Every key of the config ``name`` (but ``hide``) as ``key=default`` with the comments of
     the schema's source, in source order: a key's own comment beside it, a comment line above a
-    key (or continuing a key's comment) as a ``#`` line where it stands, as in the source."""
+    key (or continuing a key's comment) as a ``#`` line where it stands, as in the source; a
+    comment line ``# == <heading>`` starts a section (a blank line, then the heading)."""
     from modem.config.schema import schemas
 
     return "\n".join(_schema_lines(schemas()[name], hide))
@@ -114,6 +122,9 @@ def _schema_lines(schema: type, hide: tuple[str, ...] = (), prefix: str = "") ->
     fields = {f.name: f for f in dataclasses.fields(schema)}
     lines: list[str] = []
     for kind, key, text in _source_entries(schema):
+        if kind == "note" and text.startswith("== "):  # a section of its own: a heading
+            lines += ["", text[3:]]
+            continue
         if kind == "note":
             lines.append(f"  # {text}" if text else "  #")
             continue

@@ -6,8 +6,8 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, field, fields, replace
 from typing import Any
 
+from modem.config.retired import RETIRED_REMEDIES, RETIRED_SETTINGS
 from modem.errors import ModemUserError
-from modem.suites import scored_by_success
 
 ALGOS = ("modem", "tdmpc", "tdmpc-demos", "bc", "bc-frozen", "dapg", "ferm")
 TDMPC_ALGOS = ("modem", "tdmpc", "tdmpc-demos")  # the algos that train the TD-MPC agent
@@ -96,8 +96,7 @@ class TrainConfig:
     # episode, over the rest of the run; docs/training.md) | validated-best (recommended, the
     # quick preset's: anchored's training, and evaluation acts with the frozen BC policy until
     # a planner beats it beyond noise on validation episodes, handover_validation=20 keep=best
-    # cost=lean). Your own settings of those win. Retired (old runs only): evidence, guarded,
-    # vetted, validated.
+    # cost=lean). Your own settings of those win (the research settings at the end).
     remedies: str = "none"
     # observations
     obs: str = "rgb+state"  # rgb+state | rgb | state
@@ -131,124 +130,6 @@ class TrainConfig:
     demo_fraction_end: float = 0.25
     demo_fraction_steps: int = 50_000
     augment: bool | None = None  # image shift; null = on, off for algo=bc-frozen (fixed features)
-    copy_target_after_bc: bool = True  # False reproduces the reference (random target encoder)
-    # keeping the demos' head start (issue 11, docs/training.md "What ours adds"); all off in
-    # preset=paper. MoDem-V2 = facebookresearch/modemv2 algorithm/tdmpc.py + train.py.
-    freeze_pretrain: bool = False  # phase-2 model pretraining leaves encoder + policy as BC
-    # left them (MoDem-V2 freeze_bc / unfreeze_online); they train again in phase 3
-    plan_centre: str = "zero"  # zero (TD-MPC: N(mean, 2) + 5% policy) | policy (MoDem-V2:
-    # every planner sample starts as a policy rollout with noise plan_centre_std)
-    plan_centre_std: float = 0.1  # MoDem-V2 scripts' min_std
-    bc_weight: float = 0.0  # TD3+BC term on the demo part of each batch in the policy loss
-    # (Q normalised by its batch mean |Q|; TD3+BC's alpha=2.5 is 0.4); 0 = off
-    bc_encoder: float = 0.0  # the same BC error, this weight, in the world-model loss (encoder)
-    # the rows bc_weight's term covers: demos (ours: the demo part of each batch) | all (every
-    # row, replayed actions too: TD3+BC's own form, whose batch is its offline dataset)
-    bc_batch: str = "demos"
-    ibrl: bool = False  # IBRL: frozen BC action vs planner action, higher target min-Q wins
-    # (acting and TD target; hengyuan-hu/ibrl rl/q_agent.py); with q_pairs > 1 acting compares
-    # the planner's value_*_w combination of every head
-    # with ibrl: the rule in the TD target too (IBRL's bootstrap_method=ibrl, its default);
-    # false = acting only, the target bootstraps from pi(z') (bootstrap_method=rl)
-    ibrl_bootstrap: bool = True
-    # HER's target clipping (Andrychowicz et al. 2017; openai/baselines her/ddpg.py clip_return
-    # = 1/(1-gamma), clip_pos_returns): TD targets clipped to the values a sparse task can have,
-    # [-1/(1-gamma), 0] (rewards -1 or 0 per step); sparse-reward tasks only
-    value_clip: bool = False
-    # CQL's penalty (Kumar et al. 2020, eq. 3, the current policy as its mu): this weight times
-    # Q(z, pi(z)) - Q(z, a_replayed) over the latent rollout, in the world-model loss, reaching
-    # only the Q heads; 0 = off. Against a critic that rates the policy's own actions above
-    # the data's (adroit-door: docs/results.md section 5, "The critic")
-    conservative: float = 0.0
-    mix_steps: int = 0  # MoDem-V2 mix_schedule: P(learned planner) 0 -> 1 over these steps,
-    # else the BC-centred planner; 0 = off (always the learned planner)
-    mix_start: int | None = None  # where that ramp starts; null = seed_steps
-    mix_unit: str = "step"  # step (MoDem-V2: drawn every decision) | episode (one draw per
-    # episode: no switching between the two controllers inside an episode)
-    # with mix_unit=episode, how the training episodes get their controller: random (one
-    # independent draw each, from the agent's generator) | systematic (ours: the planner acts
-    # whenever the running sum of P(planner) passes the next integer, so its share follows
-    # the clock to within one episode in every run; agent/handover.py SystematicDraws)
-    mix_draw: str = "random"
-    bc_centre_std: float = 0.1  # std of the BC-centred planner's candidates; 0 = act with the
-    # frozen BC policy itself before the handover (exploration noise min_std in training)
-    # std of the exploration noise on the BC controller's actions in training episodes; null =
-    # the planner's min_std schedule (0.1 -> 0.05, as MoDem-V2 acts); ours: 0.05 = the seeding
-    # noise (REFERENCE.md), which adroit-door's BC policy survives and 0.1 is not (results.md)
-    bc_noise: float | None = None
-    # ours (modem/agent/handover.py): while the planner's last 10 training episodes return less
-    # than the BC policy's last 10, evaluation acts with the BC policy and training gives the
-    # planner at most half of the episodes; needs mix_steps > 0 and mix_unit=episode
-    handover_gate: bool = False
-    # ours (modem/agent/handover.py EvidenceHandover): the handover follows the evidence, not
-    # the clock: P(planner) in training = P(the planner's last 20 training episodes return more
-    # than the BC policy's last 20; Welch's normal approximation), kept in [0.2, 0.8]; evaluation
-    # acts with the more likely better one (BC until both have 5 episodes). mix_steps > 0 and
-    # mix_unit=episode turn the handover on; the schedule only counts before the evidence
-    handover_evidence: bool = False
-    # ours: with handover_evidence, the BC side of the comparison is every training episode of
-    # the BC controller, not its last 20. Right for a BC controller that does not change
-    # (bc_centre_std=0, the bundle's: the frozen BC action with fixed noise), where a window
-    # only follows noise (results.md section 5, coffee-push seed 2); needs bc_centre_std=0 and
-    # a fixed bc_noise. With ibrl=true (the bundle's) it may still drift: IBRL keeps the
-    # noise-free BC action where the learned Q ranks it above the noisy one (train.csv's
-    # ibrl_bc_share); adroit-door seed 1's BC episodes went from 0.04 to 0.26 success
-    handover_bc_all: bool = False
-    # ours: with handover_evidence, how training splits its episodes between the two
-    # controllers: evidence (P(planner) = the evidence's p, in [0.2, 0.8]) | clock (the
-    # schedule's P(planner), in [0.2, 0.8]: train on the clock, deploy by the evidence, whose
-    # choice then only decides which controller evaluation acts with)
-    handover_training: str = "evidence"
-    # ours: with handover_evidence, each controller's least share of the training episodes
-    # (the [explore, 1 - explore] above; 0.2 keeps both measured). 0 with
-    # handover_training=clock: training takes the schedule's share exactly, as the bundle
-    # does without the evidence (remedies=vetted), and the evidence only picks evaluation's
-    # controller
-    handover_explore: float = 0.2
-    # ours (modem/agent/handover.py ValidationHandover): N > 0 deploys by validation: at each
-    # evaluation the learned planner and the frozen BC policy act noise-free on the same N
-    # validation layouts (seeds of their own), and evaluation acts with the planner where its
-    # validation success is higher (ties: BC); training keeps the clock. Costs N episodes per
-    # evaluation
-    handover_validation: int = 0
-    # "higher" is a one-sided test at this level: Fisher's exact test on the two success
-    # counts, the planner only where p <= alpha (at 20 episodes a side one success more is
-    # p = 0.5, five more p ~ 0.1); 1 = a plain comparison (more successes: the planner)
-    handover_validation_alpha: float = 0.2
-    # the frozen BC policy's one validation, in episodes (0 = handover_validation's N): it is
-    # measured once per run and holds for every evaluation, and its episodes need no planning;
-    # the planner's side stays N per evaluation. 100 was no better over 7 runs (results.md)
-    handover_validation_bc: int = 0
-    # which planner evaluation deploys (ours): last = the current one, where validation puts it
-    # ahead of the BC policy | best = the snapshot of the planner with the best validation so
-    # far among those the test put ahead (a newer one replaces it when its validation is at
-    # least as high), so that an evaluation never deploys a planner worse in validation than
-    # one already found (the planner's validation swings from one evaluation to the next:
-    # door-unlock 0.85, 0.25, 0.80, 0.30 at 2-5K, results.md section 5)
-    handover_validation_keep: str = "last"
-    # keep=best (ours): the kept snapshot is validated again at every evaluation, each round on
-    # validation layouts of its own, beside the current planner; its record pools all its
-    # validations, the current planner replaces it where it does at least as well on this
-    # round's layouts, and evaluation deploys it only while the pooled record passes the test
-    # against the BC policy. Against the winner's curse: a snapshot's best validation overstates
-    # it (0.12 above its evaluation at 20K, results.md section 5). Costs N more episodes per
-    # evaluation once a snapshot is kept
-    handover_validation_retest: bool = False
-    # what validation pays (ours, issue 47; every validation episode is an episode in the
-    # environment, counted in the run's interaction steps): full = N planner episodes at every
-    # evaluation | lean = only at every 2nd evaluation and where the planner's last 5 training
-    # episodes succeeded 0.1 more often than the BC controller's, its N episodes 5 at a time,
-    # stopped once the decision cannot change or when the first 5 do not beat the BC policy's
-    # validation, each round on layouts of its own (handover.py VALIDATION_COSTS)
-    handover_validation_cost: str = "full"
-    # MoDem-V2's ensemble: q_pairs pairs of Q heads (each bootstraps from its own target pair;
-    # the policy maximises their mean of pair minima); the planner scores a sequence by
-    # value_min_w * min + value_mean_w * mean + value_std_w * std over every head's return
-    # (MoDem-V2 scripts: 5 learned actor-critics, weights 0, 1, -10). 1, 1, 0, 0 = TD-MPC.
-    q_pairs: int = 1
-    value_min_w: float = 1.0
-    value_mean_w: float = 0.0
-    value_std_w: float = 0.0
     # model and optimisation
     latent_dim: int | None = None  # null = 50 (100 for humanoid)
     mlp_dim: int = 512
@@ -288,7 +169,51 @@ class TrainConfig:
     # image encoder: conv (learned, REFERENCE.md) | frozen:<path> (a pretrained ResNet: an R3M
     # model.pt or a torchvision-style state dict; algo=bc-frozen needs it, MoDem may use it)
     encoder: str = "conv"
-    # the baselines' own settings (saved only for their runs): dapg.<key>, ferm.<key>
+    # == research settings (the parts of the remedies bundles; docs/training.md, "What ours adds"):
+    # remedies= sets them; set one yourself to change a part of a bundle (yours win). All off
+    # in preset=paper. MoDem-V2 = facebookresearch/modemv2 algorithm/tdmpc.py + train.py.
+    copy_target_after_bc: bool = True  # False reproduces the reference (random target encoder)
+    freeze_pretrain: bool = False  # phase-2 model pretraining leaves encoder + policy as BC
+    # left them (MoDem-V2 freeze_bc / unfreeze_online); they train again in phase 3
+    plan_centre: str = "zero"  # zero (TD-MPC: N(mean, 2) + 5% policy) | policy (MoDem-V2:
+    # every planner sample starts as a policy rollout with noise plan_centre_std)
+    plan_centre_std: float = 0.1  # MoDem-V2 scripts' min_std
+    bc_weight: float = 0.0  # TD3+BC term on the demo part of each batch in the policy loss
+    # (Q normalised by its batch mean |Q|; TD3+BC's alpha=2.5 is 0.4); 0 = off
+    ibrl: bool = False  # IBRL: frozen BC action vs planner action, higher target min-Q wins
+    # (in acting and in the TD target; hengyuan-hu/ibrl rl/q_agent.py)
+    mix_steps: int = 0  # MoDem-V2 mix_schedule: P(learned planner) 0 -> 1 over these steps,
+    # else the BC-centred planner; 0 = off (always the learned planner)
+    mix_start: int | None = None  # where that ramp starts; null = seed_steps
+    mix_unit: str = "step"  # step (MoDem-V2: drawn every decision) | episode (one draw per
+    # episode: no switching between the two controllers inside an episode)
+    bc_centre_std: float = 0.1  # std of the BC-centred planner's candidates; 0 = act with the
+    # frozen BC policy itself before the handover (exploration noise min_std in training)
+    # std of the exploration noise on the BC controller's actions in training episodes; null =
+    # the planner's min_std schedule (0.1 -> 0.05, as MoDem-V2 acts)
+    bc_noise: float | None = None
+    # ours (modem/agent/handover.py ValidationHandover): N > 0 deploys by validation: at an
+    # evaluation the learned planner and the frozen BC policy (once per run) act noise-free on
+    # N validation layouts (seeds of their own), and evaluation acts with the planner where
+    # its validation is higher beyond noise (ties: BC); training keeps the clock. Every
+    # validation episode is an episode in the environment, counted in interaction_steps
+    handover_validation: int = 0
+    # "higher" is a one-sided test at this level: Fisher's exact test on the two success
+    # counts (Welch's t-test on the returns where episodes report no success), the planner
+    # only where p <= alpha; 1 = a plain comparison
+    handover_validation_alpha: float = 0.2
+    # which planner evaluation deploys: last = the current one, where validation puts it
+    # ahead of the BC policy | best = the snapshot with the best validation so far among
+    # those the test put ahead (the planner's validation swings from one evaluation to the
+    # next)
+    handover_validation_keep: str = "last"
+    # what validation pays (issue 47): full = N planner episodes at every evaluation | lean =
+    # only at every 2nd evaluation and where the planner's last 5 training episodes succeeded
+    # 0.1 more often than the BC controller's, its N episodes 5 at a time, stopped once the
+    # decision cannot change or when the first 5 do not beat the BC policy's validation, each
+    # round on layouts of its own (handover.py VALIDATION_COSTS)
+    handover_validation_cost: str = "full"
+    # == the baselines' own settings (saved only for their runs): dapg.<key>, ferm.<key>
     dapg: DapgConfig = field(default_factory=DapgConfig)
     ferm: FermConfig = field(default_factory=FermConfig)
 
@@ -343,22 +268,17 @@ class Phases:
 
 
 # remedies=anchored (issue 11): what keeps MoDem at or above its BC policy at small budgets
-# (docs/results.md section 5): a frozen BC policy beside the planner, a clock handover from
-# one to the other. remedies=validated-best: the bundle's training exactly, and evaluation
-# acts with the best planner so far that beat the frozen BC policy beyond noise on noise-free
-# validation episodes (handover_validation=20, handover_validation_keep=best), validated as
-# handover_validation_cost=lean pays (issue 47). The retired bundles below: evidence (the
-# handover follows the training episodes' evidence, EvidenceHandover), guarded (evidence's
-# rule for evaluation only), vetted (the same over the last 20 episodes), validated (the last
-# validated planner instead of the best).
-# mix_steps, unless set, is the rest of the run after seeding.
+# (docs/studies/2026-12-23-results-notebook.md section 5): a frozen BC policy beside the
+# planner, a clock handover from one to the other. remedies=validated-best: the bundle's
+# training exactly, and evaluation acts with the best planner so far that beat the frozen BC
+# policy beyond noise on noise-free validation episodes (handover_validation=20,
+# handover_validation_keep=best), validated as handover_validation_cost=lean pays (issue 47).
+# mix_steps, unless set, is the rest of the run after seeding. The bundles retired since:
+# modem.config.retired.
 _ANCHORED: dict[str, Any] = dict(
     freeze_pretrain=True, plan_centre="policy", bc_weight=10.0, ibrl=True, bc_centre_std=0.0,
     mix_unit="episode",
 )  # fmt: skip
-_EVIDENCE: dict[str, Any] = {
-    **_ANCHORED, "handover_evidence": True, "bc_noise": 0.05, "handover_bc_all": True,
-}  # fmt: skip
 REMEDIES: dict[str, dict[str, Any]] = {
     "none": {},
     "anchored": _ANCHORED,
@@ -367,19 +287,8 @@ REMEDIES: dict[str, dict[str, Any]] = {
         "handover_validation_cost": "lean",
     },
 }  # fmt: skip
-# Bundles whose experiment is over (issue 49, 2026-12-23; docs/results.md section 5 has their
-# results): a new run refuses them; runs made with them keep their name in `modem report`,
-# evaluate and resume as they ran (their settings are saved one by one).
-RETIRED_REMEDIES: dict[str, dict[str, Any]] = {
-    "evidence": _EVIDENCE,
-    "guarded": {**_EVIDENCE, "handover_training": "clock"},
-    "vetted": {
-        **_ANCHORED, "handover_evidence": True, "handover_training": "clock",
-        "handover_explore": 0.0,
-    },
-    "validated": {**_ANCHORED, "handover_validation": 20},
-}  # fmt: skip
-KNOWN_REMEDIES = {**REMEDIES, **RETIRED_REMEDIES}  # every name a run may carry
+# every name a run may carry, with its settings
+KNOWN_REMEDIES = REMEDIES | {name: _ANCHORED | part for name, part in RETIRED_REMEDIES.items()}
 
 
 def apply_preset(cfg: TrainConfig, overrides: set[str]) -> TrainConfig:
@@ -396,9 +305,9 @@ def apply_preset(cfg: TrainConfig, overrides: set[str]) -> TrainConfig:
     cfg = replace(cfg, **values)
     if cfg.remedies in RETIRED_REMEDIES:
         raise ModemUserError(
-            f"remedies={cfg.remedies} is retired (its experiment is over: docs/results.md "
-            "section 5); use remedies=validated-best (recommended), anchored or none. Runs made "
-            "with it still report, evaluate and resume"
+            f"remedies={cfg.remedies} is retired (its experiment is over: docs/results.md, "
+            '"What did not work"); use remedies=validated-best (recommended), anchored or '
+            "none. Runs made with it still report and evaluate"
         )
     if cfg.remedies not in REMEDIES:
         raise ModemUserError(f"remedies={cfg.remedies!r} is not allowed; use {', '.join(REMEDIES)}")
@@ -513,43 +422,37 @@ def check(cfg: TrainConfig) -> None:
         how = {"dapg": "it collects its rollouts in workers of its own: use dapg.workers=N",
                "ferm": "FERM (SAC) steps one env between its updates"}[cfg.algo]  # fmt: skip
         raise ModemUserError(f"num_envs={cfg.num_envs} is not supported by algo={cfg.algo}: {how}")
-    for key in ("handover_gate", "handover_evidence"):
-        if cfg.num_envs > 1 and getattr(cfg, key):
-            raise ModemUserError(
-                f"{key}=true needs num_envs=1 (its evidence is per episode acted by one "
-                f"controller, recorded one env at a time); num_envs={cfg.num_envs}"
-            )
     if cfg.updates_per_step > 1 and cfg.algo not in TDMPC_ALGOS:
         raise ModemUserError(
             f"updates_per_step={cfg.updates_per_step} sets phase 3's model updates per step of "
             f"the TD-MPC agent, which algo={cfg.algo} does not train; leave it at 1 (or use "
             "algo=modem, tdmpc or tdmpc-demos)"
         )
-    check_anchor(cfg)
     if cfg.algo in ("modem", "tdmpc-demos", "bc", "bc-frozen", "ferm") and cfg.demos == 0:
+        who = "MoDem" if cfg.algo == "modem" else f"algo={cfg.algo}"
         raise ModemUserError(
-            f"algo={cfg.algo} needs demonstrations (demos >= 1); use algo=tdmpc for none"
+            f"{who} learns from demonstrations: give demos >= 1, or use algo=tdmpc for TD-MPC "
+            "without them (demos=0)"
         )
+    check_anchor(cfg)
 
 
 def check_anchor(cfg: TrainConfig) -> None:
-    """The remedies of issue 11: their ranges, and that they have what they need."""
-    if cfg.mix_unit not in ("step", "episode"):
-        raise ModemUserError(f"mix_unit={cfg.mix_unit!r} is not allowed; use step or episode")
-    if cfg.bc_batch not in ("demos", "all"):
-        raise ModemUserError(f"bc_batch={cfg.bc_batch!r} is not allowed; use demos or all")
-    if cfg.bc_batch != "demos" and cfg.bc_weight == 0:
-        raise ModemUserError(
-            f"bc_batch={cfg.bc_batch} chooses the rows of the BC term, which bc_weight=0 turns "
-            "off: set bc_weight > 0 too (remedies=anchored: 10)"
-        )
-    if cfg.plan_centre not in ("zero", "policy"):
-        raise ModemUserError(f"plan_centre={cfg.plan_centre!r} is not allowed; use zero or policy")
+    """The research settings (the remedies' parts): their ranges, and that they have what
+    they need."""
+    allowed = {"mix_unit": ("step", "episode"), "plan_centre": ("zero", "policy"),
+               "handover_validation_keep": ("last", "best"),
+               "handover_validation_cost": ("full", "lean")}  # fmt: skip
+    for key, options in allowed.items():
+        if getattr(cfg, key) not in options:
+            raise ModemUserError(
+                f"{key}={getattr(cfg, key)!r} is not allowed; use {' or '.join(options)}"
+            )
     if not cfg.plan_centre_std > 0:
         raise ModemUserError(
             f"plan_centre_std={cfg.plan_centre_std} is not allowed; it must be > 0"
         )
-    for key in ("bc_weight", "bc_encoder", "mix_steps", "bc_centre_std", "conservative"):
+    for key in ("bc_weight", "mix_steps", "bc_centre_std", "handover_validation"):
         if getattr(cfg, key) < 0:
             raise ModemUserError(f"{key}={getattr(cfg, key)} is not allowed; it must be >= 0")
     if cfg.bc_noise is not None and not 0 <= cfg.bc_noise <= 1:
@@ -557,25 +460,20 @@ def check_anchor(cfg: TrainConfig) -> None:
             f"bc_noise={cfg.bc_noise} is not allowed; use a std in [0, 1], or null for the "
             "planner's min_std schedule"
         )
-    if cfg.q_pairs < 1:
-        raise ModemUserError(f"q_pairs={cfg.q_pairs} is not allowed; it must be >= 1")
-    if cfg.q_pairs == 1 and cfg.value_std_w != 0:
-        raise ModemUserError(
-            f"value_std_w={cfg.value_std_w} needs an ensemble: set q_pairs >= 2 (MoDem-V2: 5)"
-        )
     if cfg.mix_start is not None and cfg.mix_start < 0:
         raise ModemUserError(f"mix_start={cfg.mix_start} is not allowed; it must be >= 0")
-    if not cfg.ibrl_bootstrap and not cfg.ibrl:
+    if not 0.0 < cfg.handover_validation_alpha <= 1.0:
         raise ModemUserError(
-            "ibrl_bootstrap=false takes IBRL's rule out of the TD target, which ibrl=false "
-            "already does: set ibrl=true too (remedies=anchored has it), or leave ibrl_bootstrap"
+            f"handover_validation_alpha={cfg.handover_validation_alpha} is not allowed: it is "
+            "the level of the test that hands evaluation to the planner, in (0, 1] (0.2 by "
+            "default; 1 = a higher validation suffices)"
         )
-    p = phases(cfg)
     hint = (
         f" (they come from remedies={cfg.remedies}; remedies=none is the paper's MoDem)"
         if cfg.remedies != "none"
         else ""
     )
+    p = phases(cfg)
     needs_bc = [k for k, on in (("ibrl", cfg.ibrl), ("mix_steps", cfg.mix_steps > 0),
                                 ("freeze_pretrain", cfg.freeze_pretrain)) if on]  # fmt: skip
     if needs_bc and not p.bc_init:
@@ -583,155 +481,34 @@ def check_anchor(cfg: TrainConfig) -> None:
             f"{', '.join(needs_bc)} need(s) the BC policy of phase 1 as the agent's start "
             f"(algo=modem with demos and bc_pretrain on); algo={cfg.algo}, demos={cfg.demos}" + hint
         )
-    for key, verb in (("handover_gate", "gates"), ("handover_evidence", "drives")):
-        if getattr(cfg, key) and (cfg.mix_steps <= 0 or cfg.mix_unit != "episode"):
+    if cfg.bc_weight > 0 and not p.oversample:
+        raise ModemUserError(
+            f"bc_weight > 0 needs demo batches (oversample on, demos >= 1); algo={cfg.algo}, "
+            f"demos={cfg.demos}, oversample={cfg.oversample}" + hint
+        )
+    validation_parts = [k for k in ("handover_validation_alpha", "handover_validation_keep",
+                                    "handover_validation_cost")
+                        if getattr(cfg, k) != getattr(TrainConfig, k)]  # fmt: skip
+    if cfg.handover_validation == 0:
+        if validation_parts:
             raise ModemUserError(
-                f"{key}=true {verb} the per-episode handover: it needs mix_steps > 0 and "
-                f"mix_unit=episode; mix_steps={cfg.mix_steps}, mix_unit={cfg.mix_unit}" + hint
+                f"{validation_parts[0]}={getattr(cfg, validation_parts[0])} is a part of "
+                "handover_validation: set handover_validation=N too (or "
+                "remedies=validated-best), or leave it out"
             )
-    if cfg.mix_draw not in ("random", "systematic"):
-        raise ModemUserError(f"mix_draw={cfg.mix_draw!r} is not allowed; use random or systematic")
-    if cfg.mix_draw != "random" and (cfg.mix_steps <= 0 or cfg.mix_unit != "episode"):
+        return
+    if cfg.mix_steps <= 0:
         raise ModemUserError(
-            f"mix_draw={cfg.mix_draw} spreads the per-episode handover's draws: it needs "
-            f"mix_steps > 0 and mix_unit=episode; mix_steps={cfg.mix_steps}, "
-            f"mix_unit={cfg.mix_unit}" + hint
+            f"handover_validation={cfg.handover_validation} chooses between the frozen BC "
+            f"policy and the planner of the handover: it needs mix_steps > 0; mix_steps="
+            f"{cfg.mix_steps}" + hint
         )
-    if cfg.handover_bc_all and not cfg.handover_evidence:
+    if cfg.bc_centre_std != 0:
         raise ModemUserError(
-            "handover_bc_all=true changes the evidence of handover_evidence: set "
-            "handover_evidence=true too, or leave handover_bc_all out"
-        )
-    if cfg.handover_bc_all and cfg.bc_noise is None:
-        raise ModemUserError(
-            "handover_bc_all=true keeps every BC episode as evidence, which is right only for "
-            "a BC controller that does not change: set bc_noise (a fixed std, e.g. 0.05); "
-            "bc_noise=null follows the planner's min_std schedule" + hint
-        )
-    if cfg.handover_bc_all and cfg.bc_centre_std != 0:
-        raise ModemUserError(
-            f"handover_bc_all=true keeps every BC episode as evidence, which is right only "
-            f"for a BC controller that does not change: bc_centre_std=0 (the frozen BC action; "
-            f"with bc_centre_std > 0 it is picked by the learned Q); bc_centre_std="
+            f"handover_validation={cfg.handover_validation} validates the BC controller once, "
+            f"which is right only for one that does not change: bc_centre_std=0 (the frozen "
+            f"BC action; with bc_centre_std > 0 it is picked by the learned Q); bc_centre_std="
             f"{cfg.bc_centre_std}" + hint
-        )
-    if cfg.handover_training not in ("evidence", "clock"):
-        raise ModemUserError(
-            f"handover_training={cfg.handover_training!r} is not allowed; use evidence or clock"
-        )
-    if cfg.handover_training != "evidence" and not cfg.handover_evidence:
-        raise ModemUserError(
-            f"handover_training={cfg.handover_training} splits the episodes of "
-            "handover_evidence: set handover_evidence=true too, or leave handover_training out"
-        )
-    if not 0.0 <= cfg.handover_explore <= 0.5:
-        raise ModemUserError(
-            f"handover_explore={cfg.handover_explore} is each controller's least share of the "
-            "training episodes: use a value in [0, 0.5] "
-            f"(default {TrainConfig.handover_explore})"
-        )
-    if cfg.handover_explore != TrainConfig.handover_explore and not cfg.handover_evidence:
-        raise ModemUserError(
-            f"handover_explore={cfg.handover_explore} bounds the split of handover_evidence: "
-            "set handover_evidence=true too, or leave handover_explore out"
-        )
-    if cfg.handover_gate and cfg.handover_evidence:
-        raise ModemUserError(
-            "handover_gate and handover_evidence are two rules for the same handover: set one"
-        )
-    if cfg.handover_validation < 0:
-        raise ModemUserError(
-            f"handover_validation={cfg.handover_validation} is not allowed: it is the number of "
-            "validation episodes per evaluation (0 = off, e.g. 20)"
-        )
-    if cfg.handover_validation_bc < 0:
-        raise ModemUserError(
-            f"handover_validation_bc={cfg.handover_validation_bc} is not allowed: it is the "
-            "number of the BC policy's validation episodes (0 = handover_validation's, e.g. 100)"
-        )
-    if cfg.handover_validation == 0 and cfg.handover_validation_bc > 0:
-        raise ModemUserError(
-            f"handover_validation_bc={cfg.handover_validation_bc} sizes the BC side of "
-            "handover_validation: set handover_validation=N too (or remedies=validated), or "
-            "leave handover_validation_bc out"
-        )
-    if cfg.handover_validation_keep not in ("last", "best"):
-        raise ModemUserError(
-            f"handover_validation_keep={cfg.handover_validation_keep!r} is not allowed: use last "
-            "(the current planner) or best (the best-validated planner so far)"
-        )
-    if cfg.handover_validation == 0 and cfg.handover_validation_keep != "last":
-        raise ModemUserError(
-            f"handover_validation_keep={cfg.handover_validation_keep} picks the planner that "
-            "handover_validation deploys: set handover_validation=N too (or remedies=validated), "
-            "or leave handover_validation_keep out"
-        )
-    if cfg.handover_validation_retest and cfg.handover_validation_keep != "best":
-        raise ModemUserError(
-            "handover_validation_retest=true validates the kept planner again: it needs "
-            "handover_validation_keep=best (or remedies=validated-best); handover_validation_keep="
-            f"{cfg.handover_validation_keep}"
-        )
-    if cfg.handover_validation_cost not in ("full", "lean"):
-        raise ModemUserError(
-            f"handover_validation_cost={cfg.handover_validation_cost!r} is not allowed: use full "
-            "(N planner episodes at every evaluation) or lean (fewer, where a win is possible)"
-        )
-    if cfg.handover_validation == 0 and cfg.handover_validation_cost != "full":
-        raise ModemUserError(
-            f"handover_validation_cost={cfg.handover_validation_cost} is about "
-            "handover_validation's episodes: set handover_validation=N too (or "
-            "remedies=validated-best), or leave it out"
-        )
-    if cfg.handover_validation_retest and cfg.handover_validation_cost != "full":
-        raise ModemUserError(
-            f"handover_validation_cost={cfg.handover_validation_cost} stops validations early, "
-            "and handover_validation_retest=true pools the kept planner's: set one"
-        )
-    if cfg.handover_validation == 0 and (
-        cfg.handover_validation_alpha != TrainConfig.handover_validation_alpha
-    ):
-        raise ModemUserError(
-            f"handover_validation_alpha={cfg.handover_validation_alpha} is the level of "
-            "handover_validation's test: set handover_validation=N too (or remedies=validated), "
-            "or leave handover_validation_alpha out"
-        )
-    if cfg.handover_validation > 0:
-        if not scored_by_success(cfg.task) and cfg.handover_validation_retest:
-            raise ModemUserError(
-                f"handover_validation_retest=true pools success counts, and task={cfg.task} is "
-                "judged by its return (validation compares returns there): leave it out"
-            )
-        rival = [k for k in ("handover_gate", "handover_evidence") if getattr(cfg, k)]
-        if rival:
-            raise ModemUserError(
-                f"handover_validation={cfg.handover_validation} and {rival[0]}=true are two "
-                "rules for the same handover: set one"
-            )
-        if cfg.mix_steps <= 0:
-            raise ModemUserError(
-                f"handover_validation={cfg.handover_validation} chooses between the frozen BC "
-                f"policy and the planner of the handover: it needs mix_steps > 0; mix_steps="
-                f"{cfg.mix_steps}" + hint
-            )
-        if not 0.0 < cfg.handover_validation_alpha <= 1.0:
-            raise ModemUserError(
-                f"handover_validation_alpha={cfg.handover_validation_alpha} is not allowed: it is "
-                "the level of the test that hands evaluation to the planner, in (0, 1] (0.2 by "
-                "default; 1 = more validation successes suffice)"
-            )
-        if cfg.bc_centre_std != 0:
-            raise ModemUserError(
-                f"handover_validation={cfg.handover_validation} validates the BC controller once, "
-                f"which is right only for one that does not change: bc_centre_std=0 (the frozen "
-                f"BC action; with bc_centre_std > 0 it is picked by the learned Q); bc_centre_std="
-                f"{cfg.bc_centre_std}" + hint
-            )
-    needs_demo_batches = [k for k in ("bc_weight", "bc_encoder") if getattr(cfg, k) > 0]
-    if needs_demo_batches and not p.oversample:
-        raise ModemUserError(
-            f"{', '.join(needs_demo_batches)} > 0 need(s) demo batches (oversample on, demos >= "
-            f"1); algo={cfg.algo}, demos={cfg.demos}, oversample={cfg.oversample}" + hint
         )
 
 
@@ -811,16 +588,6 @@ def to_dict(cfg: TrainConfig) -> dict[str, Any]:
         if cfg.algo != group:
             del values[group]
     return values
-
-
-# Settings retired since runs were saved with them, and the value that meant "off": a saved run
-# with that value reads as if the setting never existed; one that used it is refused where it
-# would run again (resume, a sweep continued), and read where it is only looked at (retired="drop":
-# modem report, modem eval).
-RETIRED_SETTINGS: dict[str, tuple[Any, str]] = {
-    # validation episodes as training data: no room to validate at the quick budget (issue 47)
-    "handover_validation_train": (False, "on 2026-12-23, commit 1503708"),
-}
 
 
 def from_dict(values: dict[str, Any], retired: str = "refuse") -> TrainConfig:

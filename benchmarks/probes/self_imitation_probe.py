@@ -1,7 +1,7 @@
 """Would the frozen BC policy gain from the run's own successes (issue 11, docs/results.md
 section 5, "Self-imitation")? An offline probe on finished MoDem runs.
 
-    python benchmarks/self_imitation_probe.py RUN_DIR... [--updates 1000]
+    python benchmarks/probes/self_imitation_probe.py RUN_DIR... [--updates 1000]
 
 For each run (a finished ``modem train`` run directory that still holds its
 ``checkpoint.pt``, with the replay; the archived runs under docs/results/runs keep only their

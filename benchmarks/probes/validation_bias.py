@@ -1,7 +1,7 @@
 """How optimistic the deployed planner's validation is (issue 11, docs/results.md section 5):
 its validation minus its evaluation, over the evaluations that deployed a planner.
 
-    python benchmarks/validation_bias.py RUN_DIR_OR_SWEEP... [--after STEP]
+    python benchmarks/probes/validation_bias.py RUN_DIR_OR_SWEEP... [--after STEP]
 
 Reads eval.csv of ``handover_validation`` runs. Per folder given, over every evaluation
 after ``--after`` (default 0) that acted with a planner (``deployed_planner`` = 1), prints

@@ -1,7 +1,7 @@
 """Which controller does better in a run's training episodes (issue 11, docs/results.md
 section 5): the BC controller or the learned planner, per window of interaction steps.
 
-    python benchmarks/controller_episodes.py RUN_DIR... [--window 4000]
+    python benchmarks/probes/controller_episodes.py RUN_DIR... [--window 4000]
 
 For runs whose handover draws one controller per episode (``remedies=anchored``:
 ``mix_unit=episode``), reads each run's train.csv and prints, per window, the success rate

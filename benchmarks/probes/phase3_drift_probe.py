@@ -1,7 +1,7 @@
 """What moves the BC policy in the first phase-3 updates (issue 11, docs/results.md section 5).
 
-    python benchmarks/phase3_drift_probe.py                       # quick preset, coffee-push
-    python benchmarks/phase3_drift_probe.py task=mw-shelf-place updates=100
+    python benchmarks/probes/phase3_drift_probe.py                       # quick preset, coffee-push
+    python benchmarks/probes/phase3_drift_probe.py task=mw-shelf-place updates=100
 
 Runs phases 1 and 2 of a MoDem run (``preset=quick``, ``freeze_pretrain=true`` so that phase 2
 leaves the BC policy as it is; any ``key=value`` of ``modem train`` overrides), then, from that

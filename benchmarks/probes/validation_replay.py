@@ -1,7 +1,7 @@
 """What evaluation would have acted with under another level of deploy-by-validation's test,
 replayed over finished ``handover_validation`` runs (issue 11, docs/results.md section 5).
 
-    python benchmarks/validation_replay.py RUN_DIR... [--alpha 1 0.3 0.2 0.1 0.05]
+    python benchmarks/probes/validation_replay.py RUN_DIR... [--alpha 1 0.3 0.2 0.1 0.05]
         [--bc-episodes M] [--keep best] [--by-task ALPHA]
 
 Each evaluation after phase 1 of a validated run (``remedies=validated``) holds its validation:
@@ -73,6 +73,7 @@ from pathlib import Path
 import numpy as np
 
 from modem.agent.handover import ValidationHandover, planner_p_value
+from modem.config.retired import used_retired
 from modem.report import (
     HEAD_START_COLUMNS,
     Run,
@@ -83,8 +84,20 @@ from modem.report import (
     task_table,
     value_at,
 )
-from modem.runlog import CsvLog, read_config
+from modem.runlog import CsvLog, read_config, saved_config
 from run_logs import found_runs
+
+
+@dataclass
+class ReplayedRule(ValidationHandover):
+    """The agent's rule on success counts, with the BC side over ``bc_episodes`` layouts (None:
+    N), as the retired ``handover_validation_bc`` validated it."""
+
+    bc_episodes: int | None = None
+
+    def _p(self, record: tuple[float, float], episodes: int, std: float) -> float:
+        assert self.bc is not None
+        return planner_p_value(record[0], self.bc[0], episodes, self.bc_episodes or self.episodes)
 
 
 def bc_validation(run: Path, episodes: int) -> tuple[float, float] | None:
@@ -121,7 +134,7 @@ def replay(
     if not bc_rows or not validated:
         raise NotReplayable("no validation columns in eval.csv (handover_validation runs only)")
     bc_level = float(bc_rows[0]["success"])
-    saved = read_config(run)
+    saved = read_config(run, retired="drop")
     episodes = saved.handover_validation
     if saved.handover_validation_keep != "last":
         raise NotReplayable("a keep=best run: its evaluations are the kept planner's")
@@ -137,8 +150,8 @@ def replay(
         if bc_side is not None:
             val = (val[0], bc_side[0])
         own, own_planner = float(r["success"]), float(r["deployed_planner"]) == 1.0
-        measured = ValidationHandover(episodes=episodes, planner=(val[0], 0.0), bc=(val[1], 0.0),
-                                      bc_episodes=bc_episodes)  # fmt: skip
+        measured = ReplayedRule(episodes=episodes, planner=(val[0], 0.0), bc=(val[1], 0.0),
+                                bc_episodes=bc_episodes)  # fmt: skip
         cell = {"step": int(float(r["step"])), "val": val, "own": own, "own_planner": own_planner,
                 "p": measured.p_value()}  # fmt: skip
         for alpha in alphas:
@@ -149,8 +162,8 @@ def replay(
         out.append(cell)
     if keep == "best":
         for alpha in alphas:
-            rule = ValidationHandover(episodes=episodes, alpha=alpha, keep="best",
-                                      bc_episodes=bc_episodes)  # fmt: skip
+            rule = ReplayedRule(episodes=episodes, alpha=alpha, keep="best",
+                                bc_episodes=bc_episodes)  # fmt: skip
             kept = None  # the kept planner's value (None: unknown)
             for cell in out:
                 rule.bc, rule.planner = (cell["val"][1], 0.0), (cell["val"][0], 0.0)
@@ -280,11 +293,12 @@ class Validated:
 def read_validated(run: Path) -> Validated:
     """A keep=best run's validations, evaluations and training episodes (NotReplayable for
     any other run)."""
-    saved = read_config(run)
+    saved = read_config(run, retired="drop")
     if saved.handover_validation_keep != "best" or not saved.handover_validation:
         raise NotReplayable("not a keep=best validated run")
-    if saved.handover_validation_retest:
-        raise NotReplayable("a retest run (its kept snapshot is validated again)")
+    retired = used_retired(saved_config(run))  # e.g. retest: its snapshot validated again
+    if retired:
+        raise NotReplayable(f"a run of retired settings ({', '.join(retired)})")
     read = read_run(run)
     rows = CsvLog(run / "eval.csv").rows()
     bc_rows = [r for r in rows if r.get("phase") == "bc"]

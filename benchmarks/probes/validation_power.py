@@ -1,15 +1,17 @@
 """How often deploy-by-validation's rule hands over, for controllers of known success rates
 (issue 11, docs/results.md section 5, "Deploying by validation"). Exact, no simulation.
 
-    python benchmarks/validation_power.py [--episodes 20 40] [--bc-episodes 100] [--alpha 1 0.2]
+    python benchmarks/probes/validation_power.py [--episodes 20 40] [--bc-episodes 100]
+        [--alpha 1 0.2]
         [--pairs 0.4:0.3 0.4:0.4 0.3:0.45 0.3:0.5 0.4:0.6 0.3:0.6]
 
 A pair ``b:p`` is a BC policy that succeeds with probability b per validation episode and a
 planner with p. Each side's success count over ``episodes`` validation layouts is binomial
-(``--bc-episodes``: the BC side over that many instead, ``handover_validation_bc``; independent
-episodes; the real validation draws both on the same layouts, which correlates
-them, so this is the case without that help); the rule is
-:class:`modem.agent.handover.ValidationHandover`'s, at each ``--alpha``. Prints, per episodes
+(``--bc-episodes``: the BC side over that many instead, as the retired
+``handover_validation_bc`` did; independent episodes; the real validation draws both on the
+same layouts, which correlates them, so this is the case without that help); the rule is
+:class:`modem.agent.handover.ValidationHandover`'s (a higher rate, and Fisher's one-sided p
+at most ``--alpha``: :func:`~modem.agent.handover.planner_p_value`). Prints, per episodes
 and pair, P(deploy the planner) and the expected success of what evaluation acts with minus
 b (the expected gain of one evaluation over always keeping BC).
 """
@@ -20,7 +22,7 @@ import argparse
 
 from scipy.stats import binom
 
-from modem.agent.handover import ValidationHandover
+from modem.agent.handover import planner_p_value
 
 
 def deploy_probability(
@@ -28,15 +30,13 @@ def deploy_probability(
 ) -> float:
     """P(the rule deploys the planner) when the planner runs ``episodes`` validation episodes
     and the BC policy ``bc_episodes`` (default the same)."""
-    rule = ValidationHandover(episodes=episodes, alpha=alpha, bc_episodes=bc_episodes)
-    n_bc = rule.n_bc
+    n_bc = bc_episodes or episodes
     total = 0.0
     for k_planner in range(episodes + 1):
         for k_bc in range(n_bc + 1):
             if k_bc / n_bc >= k_planner / episodes:
                 break  # the planner needs the higher rate
-            rule.bc, rule.planner = (k_bc / n_bc, 0.0), (k_planner / episodes, 0.0)
-            if rule.planner_better():
+            if planner_p_value(k_planner / episodes, k_bc / n_bc, episodes, n_bc) <= alpha:
                 total += binom.pmf(k_planner, episodes, planner_rate) * binom.pmf(
                     k_bc, n_bc, bc_rate
                 )

@@ -2,7 +2,7 @@
 per window of interaction steps, the value loss and the Q of the learned policy's actions, beside
 the evaluation success.
 
-    python benchmarks/value_trace.py RUN_DIR... [--window 4000]
+    python benchmarks/probes/value_trace.py RUN_DIR... [--window 4000]
 
 Reads each run's train.csv (phase 3; a window is (start, end]) and eval.csv. The Q of the
 policy's actions is what the policy loss maximises: the rho-weighted mean of min-Q over the
@@ -19,7 +19,7 @@ import math
 import sys
 from pathlib import Path
 
-from modem.agent.losses import LossWeights, value_range
+from modem.agent.losses import LossWeights
 from modem.runlog import CsvLog, read_config, run_reward_type
 from run_logs import found_runs, log_parser
 
@@ -42,7 +42,8 @@ def trace(run: Path, window: int) -> tuple[list[dict], tuple[float, float] | Non
     cfg = read_config(run)
     w = LossWeights()
     weights = sum(w.rho**t for t in range(cfg.horizon + 1))
-    bounds = value_range("sparse", w.gamma) if run_reward_type(cfg) == "sparse" else None
+    # sparse rewards are -1 or 0 per step: a discounted return lies in [-1 / (1 - gamma), 0]
+    bounds = (-1.0 / (1.0 - w.gamma), 0.0) if run_reward_type(cfg) == "sparse" else None
     bins: dict[int, dict[str, list[float]]] = {}
     for row in CsvLog(run / "train.csv").rows():
         if row.get("phase") != "interact":
