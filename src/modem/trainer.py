@@ -19,7 +19,7 @@ and how much a run evaluates never changes its training.
 
 from __future__ import annotations
 
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
@@ -53,6 +53,27 @@ def load_acting_weights(agent: Any, weights: dict[str, dict[str, torch.Tensor]])
     """Put ``acting_weights``' snapshot (e.g. a checkpoint's ``deployed_weights``) back."""
     agent.model.load_state_dict(weights["model"])
     agent.target.load_state_dict(weights["target"])
+
+
+class BCShares:
+    """The BC policy's shares of a phase-3 episode's (or batch's) actions, one per act call
+    (``agent.last_decision``), for train.csv's bc_action_share and ibrl_bc_share."""
+
+    def __init__(self) -> None:
+        self.bc_action: list[float] = []  # the share of the actions that were the BC policy's
+        self.ibrl_bc: list[float] = []  # ... that IBRL took from it over the controller's
+
+    def record(self, decision: dict[str, float]) -> None:
+        """One act call's shares, those it has."""
+        if "bc_action" in decision:
+            self.bc_action.append(decision["bc_action"])
+        if "ibrl_bc" in decision:
+            self.ibrl_bc.append(decision["ibrl_bc"])
+
+    def logs(self) -> dict[str, float]:
+        """The mean of each share recorded at least once."""
+        means = {"bc_action_share": self.bc_action, "ibrl_bc_share": self.ibrl_bc}
+        return {key: float(np.mean(values)) for key, values in means.items() if values}
 
 
 def _std(values: list[float]) -> float:
@@ -450,19 +471,7 @@ class Trainer(Runner):
             if self.workers is not None:  # num_envs > 1: a batch of episodes side by side
                 self._seed_side_by_side(until)
             else:
-                if self.d.phases.bc_seeding:
-
-                    def act(obs, t):
-                        return self.agent.act(
-                            obs, step=0, first=t == 0, eval_mode=False, plan=False,
-                            policy_std=SEED_POLICY_STD,
-                        )  # fmt: skip
-                else:
-
-                    def act(obs, t):
-                        return self.rng.uniform(-1, 1, self.env.action_space.shape)
-
-                ret, success = self.run_episode(act)
+                ret, success = self.run_episode(self._seeding_act(batched=False))
                 self.log_episode(ret, success, "seed", {})
             bar.update(self.progress.step - bar.n)
             if self.progress.step - last_ckpt >= cfg.checkpoint_every:
@@ -496,26 +505,13 @@ class Trainer(Runner):
                 self._interact_side_by_side(bar)
             else:
                 start_step = self.progress.step
-
-                bc_shares: list[float] = []
-                ibrl_shares: list[float] = []
-
-                def act(obs, t, start_step=start_step, bc_shares=bc_shares, ibrl=ibrl_shares):
-                    action = self.agent.act(obs, step=start_step + t, first=t == 0, eval_mode=False)
-                    if "bc_action" in self.agent.last_decision:
-                        bc_shares.append(self.agent.last_decision["bc_action"])
-                    if "ibrl_bc" in self.agent.last_decision:
-                        ibrl.append(self.agent.last_decision["ibrl_bc"])
-                    return action
-
+                shares = BCShares()
+                act = self._interaction_act(start_step, shares, batched=False)
                 ret, success = self.run_episode(act)
                 self.agent.record_episode(ret)  # evidence for handover_gate / handover_evidence
                 self.record_training(self.agent.bc_acted_episode, success, ret)
                 logs = self.updates(self.progress.step - start_step, start_step)
-                if bc_shares:  # the share of this episode's actions that were the BC policy's
-                    logs["bc_action_share"] = float(np.mean(bc_shares))
-                if ibrl_shares:  # ... that IBRL took from the BC policy over the controller's
-                    logs["ibrl_bc_share"] = float(np.mean(ibrl_shares))
+                logs.update(shares.logs())
                 if self.agent.bc_acted_episode is not None:  # mix_unit=episode: which acted
                     logs["bc_episode"] = float(self.agent.bc_acted_episode)
                 if self.agent.gate is not None:  # handover_gate / handover_evidence
@@ -530,20 +526,44 @@ class Trainer(Runner):
                 last_ckpt = self.progress.step
             self.stop_if_signalled()
 
+    # -- how the training episodes act -----------------------------------------------------
+    def _seeding_act(self, *, batched: bool) -> Callable[[Any, int], np.ndarray]:
+        """Phase 2's ``act(obs, t)``: the BC policy plus clipped noise of ``SEED_POLICY_STD``
+        (bc_seeding; in the model's policy, or ``policy_noise`` on a batch) or uniform random
+        actions. ``batched``: actions (N, A) for ``run_episodes``' N observations."""
+        a_dim = self.env.task_spec.action_dim
+
+        def act(obs, t: int) -> np.ndarray:
+            if not self.d.phases.bc_seeding:
+                return self.rng.uniform(-1, 1, (len(obs), a_dim) if batched else (a_dim,))
+            if not batched:
+                return self.agent.act(obs, step=0, first=t == 0, eval_mode=False, plan=False,
+                                      policy_std=SEED_POLICY_STD)  # fmt: skip
+            actions = self.agent.act_batch(obs, step=0, first=t == 0, eval_mode=False, plan=False)
+            return policy_noise(actions, SEED_POLICY_STD)
+
+        return act
+
+    def _interaction_act(
+        self, start_step: int, shares: BCShares, *, batched: bool
+    ) -> Callable[[Any, int], np.ndarray]:
+        """Phase 3's ``act(obs, t)``: the agent's controller at step ``start_step + t``, each
+        call's BC shares added to ``shares``. ``batched``: actions (N, A) for
+        ``run_episodes``' N observations, planned in one call."""
+
+        def act(obs, t: int) -> np.ndarray:
+            decide = self.agent.act_batch if batched else self.agent.act
+            actions = decide(obs, step=start_step + t, first=t == 0, eval_mode=False)
+            shares.record(self.agent.last_decision)
+            return actions
+
+        return act
+
     # -- num_envs > 1: batches of episodes side by side in the environment workers --------
     def _seed_side_by_side(self, until: int) -> None:
         """One batch of seeding episodes: the BC policy plus clipped noise (one batched policy
         call per step) or uniform random actions."""
-        a_dim = self.env.task_spec.action_dim
-
-        def act(observations, t):
-            if not self.d.phases.bc_seeding:
-                return self.rng.uniform(-1, 1, (len(observations), a_dim))
-            actions = self.agent.act_batch(
-                observations, step=0, first=t == 0, eval_mode=False, plan=False
-            )
-            return policy_noise(actions, SEED_POLICY_STD)
-
+        act = self._seeding_act(batched=True)
         for episode in self.run_episodes(act, self.episodes_to_run(until)):
             if episode.dropped is not None:
                 self.log_dropped(episode)
@@ -555,19 +575,8 @@ class Trainer(Runner):
         order, ``updates_per_step`` updates per interaction step, its train.csv row and the
         evaluation when due, as ``num_envs=1`` does after each episode."""
         start_step = self.progress.step
-        bc_shares: list[float] = []
-        ibrl_shares: list[float] = []
-
-        def act(observations, t):
-            actions = self.agent.act_batch(
-                observations, step=start_step + t, first=t == 0, eval_mode=False
-            )
-            if "bc_action" in self.agent.last_decision:  # the batch's share, per step
-                bc_shares.append(self.agent.last_decision["bc_action"])
-            if "ibrl_bc" in self.agent.last_decision:
-                ibrl_shares.append(self.agent.last_decision["ibrl_bc"])
-            return actions
-
+        shares = BCShares()  # the batch's, step by step: every episode of it logs them
+        act = self._interaction_act(start_step, shares, batched=True)
         step = start_step
         episodes = self.run_episodes(act, self.episodes_to_run(self.cfg.steps))
         controllers = self.agent.episode_controllers  # the batch's, before an evaluation acts
@@ -576,10 +585,7 @@ class Trainer(Runner):
                 self.record_training(controllers[k], episode.success, episode.ret)
             logs = self.updates(episode.steps, step)
             step = episode.end_step
-            if bc_shares:
-                logs["bc_action_share"] = float(np.mean(bc_shares))
-            if ibrl_shares:
-                logs["ibrl_bc_share"] = float(np.mean(ibrl_shares))
+            logs.update(shares.logs())
             if episode.dropped is not None:
                 self.log_dropped(episode)
             self.log_episode(episode.ret, episode.success, "interact", logs, step=step)
