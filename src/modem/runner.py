@@ -13,7 +13,7 @@ import math
 import os
 import time
 from abc import ABC, abstractmethod
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, NamedTuple, Protocol
@@ -23,7 +23,7 @@ import torch
 
 from modem.config.train import TrainConfig, env_reward, to_dict
 from modem.envs import ModemEnv, make_env
-from modem.envs.workers import EnvGroup, EnvWorkers, LocalEnvs
+from modem.envs.workers import EnvGroup, EnvWorkers, LocalEnvs, Observation, StepResult
 from modem.errors import ModemUserError, Preempted
 from modem.runlog import RunLog, machine_record, mark_complete, record_machine, save_checkpoint
 
@@ -157,6 +157,44 @@ def make_eval_envs(cfg: TrainConfig) -> list[ModemEnv]:
     return [make_train_env(cfg, EVAL_SEED_BASE + cfg.seed) for _ in range(eval_width(cfg))]
 
 
+# -- episodes side by side: training's and evaluation's ----------------------------------------
+class ActBatch(Protocol):
+    """Actions (N, A) for the N observations of episodes side by side at their step ``t``."""
+
+    def __call__(self, observations: list[dict[str, np.ndarray]], t: int) -> np.ndarray: ...
+
+
+class SideBySide(Protocol):
+    """One episode of ``step_episodes``: given its first observation and each step's result
+    (None: its worker failed), it says whether it goes on."""
+
+    def start(self, obs: Observation | None) -> bool: ...
+
+    def record(self, action: np.ndarray, result: StepResult | None) -> bool: ...
+
+
+def step_episodes(
+    group: EnvGroup, seeds: list[int], act: ActBatch, episodes: Sequence[SideBySide]
+) -> None:
+    """Episodes side by side in ``group``, env k reset with ``seeds[k]`` and its steps given
+    to ``episodes[k]``, until each is over or the episode length is reached: one
+    ``act(observations, t)`` call per step for all of them. An episode that is over keeps its
+    last observation there, one whose worker failed at reset another's (stand-ins)."""
+    first = group.reset(seeds)
+    done = [not episode.start(o) for episode, o in zip(episodes, first, strict=True)]
+    alive = next((o for o in first if o is not None), None)
+    observations = [alive if o is None else o for o in first]
+    for t in range(group.task_spec.episode_length):
+        if all(done):
+            break
+        actions = act(observations, t)
+        results = group.step({k: actions[k] for k in range(len(episodes)) if not done[k]})
+        for k, result in results.items():
+            if result is not None:
+                observations[k] = result[0]
+            done[k] = not episodes[k].record(actions[k], result)
+
+
 # -- evaluation --------------------------------------------------------------------------------
 class EvalAgent(Protocol):
     """What evaluation needs of an agent: actions (N, A) for N observations side by side."""
@@ -256,34 +294,55 @@ def _eval_group(
 ) -> tuple[list[bool], list[float], list[np.ndarray]] | None:
     """One group of evaluation episodes side by side (env k reset with ``seeds[k]``); None when
     a worker failed on the way. ``taken[0]`` grows by each env step taken."""
-    obs = group.reset(seeds)
-    if any(o is None for o in obs):
+    episodes = [_Scored(group, k, video and k == 0) for k in range(len(seeds))]
+
+    def act(observations: list[Observation], t: int) -> np.ndarray:
+        actions = agent.act_batch(observations, step=step, first=t == 0, eval_mode=True, plan=plan)
+        return policy_noise(actions, noise) if noise > 0 else actions
+
+    try:
+        step_episodes(group, seeds, act, episodes)
+    except _GroupFailed:
         return None
-    n = len(seeds)
-    ret, success, done = [0.0] * n, [False] * n, [False] * n
-    frames: list[np.ndarray] = []
-    for t in range(group.task_spec.episode_length):
-        actions = agent.act_batch(obs, step=step, first=t == 0, eval_mode=True, plan=plan)
-        if noise > 0:
-            actions = policy_noise(actions, noise)
-        # an episode that ended early (simulator instability): its last obs stands in
-        results = group.step({k: actions[k] for k in range(n) if not done[k]})
-        for k, result in results.items():
-            if result is None:
-                return None
-            if taken is not None:
-                taken[0] += 1
-            obs[k], reward, _, truncated, info = result
-            ret[k] += reward
-            success[k] = bool(info["success"])
-            done[k] = truncated
-            if info["unstable"]:  # a worker's simulator that diverged is replaced afterwards
-                group.retire(k, "simulator instability")
-            if video and k == 0 and group.task_spec.has_rgb:
-                frames.append(obs[k]["rgb"][-3:].transpose(1, 2, 0))  # the frame just rendered
-        if all(done):
-            break
-    return success, ret, frames
+    finally:
+        if taken is not None:
+            taken[0] += sum(episode.steps for episode in episodes)
+    return [e.success for e in episodes], [e.ret for e in episodes], episodes[0].frames
+
+
+class _GroupFailed(Exception):
+    """A worker of a group of evaluation episodes failed: the group is run again."""
+
+
+@dataclass
+class _Scored:
+    """One evaluation episode of a group: its return, success, steps and (``video``) frames."""
+
+    group: EnvGroup
+    slot: int
+    video: bool
+    ret: float = 0.0
+    success: bool = False
+    steps: int = 0
+    frames: list[np.ndarray] = field(default_factory=list)
+
+    def start(self, obs: Observation | None) -> bool:
+        if obs is None:
+            raise _GroupFailed
+        return True
+
+    def record(self, action: np.ndarray, result: StepResult | None) -> bool:
+        if result is None:
+            raise _GroupFailed
+        self.steps += 1
+        obs, reward, _, truncated, info = result
+        self.ret += reward
+        self.success = bool(info["success"])
+        if info["unstable"]:  # a worker's simulator that diverged is replaced afterwards
+            self.group.retire(self.slot, "simulator instability")
+        if self.video and self.group.task_spec.has_rgb:
+            self.frames.append(obs["rgb"][-3:].transpose(1, 2, 0))  # the frame just rendered
+        return not truncated  # an episode that ended early (simulator instability) too
 
 
 VIDEO_FORMATS = ("mp4", "gif")
@@ -349,16 +408,10 @@ def summarize(name: str, values: list[float]) -> dict[str, float]:
     return {name: mean, f"{name}_ci_low": mean - half, f"{name}_ci_high": mean + half}
 
 
-# -- training episodes side by side --------------------------------------------------------------
-class ActBatch(Protocol):
-    """Actions (N, A) for the N observations of episodes side by side at their step ``t``."""
-
-    def __call__(self, observations: list[dict[str, np.ndarray]], t: int) -> np.ndarray: ...
-
-
+# -- training episodes -------------------------------------------------------------------------
 @dataclass(frozen=True)
 class EpisodeResult:
-    """One training episode of ``Runner.run_episodes``."""
+    """One training episode of ``Runner.run_episodes`` (or ``run_episode``)."""
 
     index: int  # training episode index (its seed: train_episode_seed(seed, index))
     steps: int  # interaction steps taken
@@ -370,9 +423,11 @@ class EpisodeResult:
 
 @dataclass
 class _Collected:
-    """What one episode of a side-by-side batch has collected so far."""
+    """What one training episode (env ``slot`` of ``group``) has collected so far."""
 
     index: int
+    group: EnvGroup
+    slot: int
     frames: list[np.ndarray] = field(default_factory=list)
     states: list[np.ndarray] = field(default_factory=list)
     actions: list[np.ndarray] = field(default_factory=list)
@@ -398,6 +453,32 @@ class _Collected:
                 return False
             self.states.append(obs["state"])
         return True
+
+    def start(self, obs: Observation | None) -> bool:
+        if obs is None:
+            failure = self.group.failure(self.slot)
+            self.dropped = f"its environment worker failed at reset ({failure})"
+        elif not self.observe(obs):
+            self._diverged()
+        return self.dropped is None
+
+    def record(self, action: np.ndarray, result: StepResult | None) -> bool:
+        if result is None:
+            self.dropped = f"its environment worker failed ({self.group.failure(self.slot)})"
+            return False
+        obs, reward, _, truncated, info = result
+        self.actions.append(action)
+        self.rewards.append(reward)
+        self.success = bool(info["success"])
+        if info["unstable"] or not self.observe(obs):
+            self._diverged()
+            return False
+        return not truncated
+
+    def _diverged(self) -> None:
+        """Dropped: its simulator became unstable (its worker is replaced afterwards)."""
+        self.dropped = f"simulator instability at step {len(self.actions)}"
+        self.group.retire(self.slot, "simulator instability")
 
 
 # -- the shared base ---------------------------------------------------------------------------
@@ -503,57 +584,21 @@ class Runner(ABC):
                 f"to {path} (the last good checkpoint is {self.run_dir / 'checkpoint.pt'})"
             )
 
-    # -- one training episode ------------------------------------------------------------------
+    # -- training episodes ---------------------------------------------------------------------
     def run_episode(self, act) -> tuple[float, bool]:
-        """Collect one training episode with ``act(obs, t)`` and add it to ``self.replay`` (an
-        :class:`~modem.agent.buffer.EpisodeBuffer` the subclass owns; the episode is dropped,
-        and logged, when the simulator became unstable). Returns its return and success."""
-        env = self.env
-        seed = train_episode_seed(self.cfg.seed, self.progress.episode)
-        self.progress.episode += 1
-        obs, _ = env.reset(seed=seed)
-        frames, states, actions, rewards = [], [], [], []
-        ret, success, complete = 0.0, False, True
+        """Collect one training episode in ``self.env`` with ``act(obs, t)`` and add it to
+        ``self.replay`` (an :class:`~modem.agent.buffer.EpisodeBuffer` the subclass owns; the
+        episode is dropped, and logged, when the simulator became unstable). Returns its return
+        and success."""
 
-        def observe(o):
-            if "rgb" in o:
-                frames.append(o["rgb"][-3:])
-            if "state" in o:
-                if not np.all(np.isfinite(o["state"])):
-                    return False
-                states.append(o["state"])
-            return True
+        def act_one(observations: list[Observation], t: int) -> np.ndarray:
+            return np.asarray(act(observations[0], t))[None]
 
-        observe(obs)
-        for t in range(env.task_spec.episode_length):
-            action = np.clip(np.asarray(act(obs, t), dtype=np.float32), -1, 1)
-            obs, reward, _, truncated, info = env.step(action)
-            actions.append(action)
-            rewards.append(reward)
-            ret += reward
-            success = info["success"]
-            if info["unstable"] or not observe(obs):
-                complete = False
-                break
-            if truncated:
-                break
-        self.progress.step += len(actions)
-        if complete:
-            self.replay.add_episode(
-                np.stack(frames) if frames else None,
-                np.stack(states) if states else None,
-                np.stack(actions),
-                np.asarray(rewards, dtype=np.float32),
-            )
-        else:
-            self.print(
-                f"episode {self.progress.episode}: simulator instability at step "
-                f"{len(actions)}; episode dropped, run continues"
-            )
-            self.runlog.log("train", {"step": self.progress.step, "unstable_episode": 1})
-        return ret, bool(success)
+        (episode,) = self._collect(LocalEnvs([self.env]), act_one, 1)
+        if episode.dropped is not None:
+            self.log_dropped(episode)
+        return episode.ret, episode.success
 
-    # -- training episodes side by side (num_envs > 1) -----------------------------------------
     def episodes_to_run(self, until: int) -> int:
         """How many episodes the next side-by-side batch runs: ``num_envs``, or fewer where
         fewer full episodes reach the step ``until``, so that the batches run the episodes
@@ -564,50 +609,27 @@ class Runner(ABC):
     def run_episodes(self, act: ActBatch, count: int) -> list[EpisodeResult]:
         """The batched counterpart of ``run_episode``: ``count`` training episodes side by side
         in the environment workers, acted by ``act(observations, t)`` -> actions (count, A),
-        one call per step for all of them. Episode ``i`` (counted from ``progress.episode``)
-        keeps its seed ``train_episode_seed(seed, i)``. The complete episodes are added to
-        ``self.replay`` in index order; one whose simulator became unstable, or whose worker
-        died or stopped answering, is dropped (the worker is replaced). ``progress.step`` moves
-        on by every step taken. Returns the episodes in index order; the caller logs them
-        (``log_dropped``, ``log_episode``)."""
-        pool = self.workers
-        assert pool is not None, "run_episodes needs environment workers (num_envs > 1)"
+        one call per step for all of them. Returns the episodes in index order; the caller logs
+        them (``log_dropped``, ``log_episode``)."""
+        assert self.workers is not None, "run_episodes needs environment workers (num_envs > 1)"
+        return self._collect(self.workers, act, count)
+
+    def _collect(self, group: EnvGroup, act: ActBatch, count: int) -> list[EpisodeResult]:
+        """``count`` training episodes side by side in ``group``, acted by ``act`` (its actions
+        clipped to [-1, 1]). Episode ``i`` (counted from ``progress.episode``) keeps its seed
+        ``train_episode_seed(seed, i)``. The complete episodes are added to ``self.replay`` in
+        index order; one whose simulator became unstable, or whose worker died or stopped
+        answering, is dropped (the worker is replaced). ``progress.step`` moves on by every
+        step taken. Returns the episodes in index order."""
         first = self.progress.episode
         self.progress.episode += count
-        records = [_Collected(first + k) for k in range(count)]
-        obs = pool.reset([train_episode_seed(self.cfg.seed, r.index) for r in records])
-        done = [False] * count
-        for k, o in enumerate(obs):
-            if o is None:
-                records[k].dropped = f"its environment worker failed at reset ({pool.failure(k)})"
-                done[k] = True
-            elif not records[k].observe(o):
-                records[k].dropped = "simulator instability at step 0"
-                pool.retire(k, "simulator instability")
-                done[k] = True
-        alive = next((o for o in obs if o is not None), None)
-        obs = [alive if o is None else o for o in obs]  # stand-ins for failed workers' rows
-        for t in range(pool.task_spec.episode_length):
-            if all(done):
-                break
-            actions = np.clip(np.asarray(act(obs, t), dtype=np.float32), -1, 1)
-            results = pool.step({k: actions[k] for k in range(count) if not done[k]})
-            for k, result in results.items():
-                rec = records[k]
-                if result is None:
-                    rec.dropped = f"its environment worker failed ({pool.failure(k)})"
-                    done[k] = True
-                    continue
-                obs[k], reward, _, truncated, info = result
-                rec.actions.append(actions[k])
-                rec.rewards.append(reward)
-                rec.success = bool(info["success"])
-                if info["unstable"] or not rec.observe(obs[k]):
-                    rec.dropped = f"simulator instability at step {len(rec.actions)}"
-                    pool.retire(k, "simulator instability")
-                    done[k] = True
-                elif truncated:
-                    done[k] = True
+        records = [_Collected(first + k, group, k) for k in range(count)]
+        seeds = [train_episode_seed(self.cfg.seed, r.index) for r in records]
+
+        def clipped(observations: list[Observation], t: int) -> np.ndarray:
+            return np.clip(np.asarray(act(observations, t), dtype=np.float32), -1, 1)
+
+        step_episodes(group, seeds, clipped, records)
         out = []
         step = self.progress.step
         for rec in records:
@@ -618,7 +640,7 @@ class Runner(ABC):
             out.append(EpisodeResult(rec.index, len(rec.actions), step, ret, rec.success,
                                      rec.dropped))  # fmt: skip
         self.progress.step = step
-        for k, why in pool.restart_failed():
+        for k, why in group.restart_failed():
             self.print(f"environment worker {k} replaced ({why})")
         return out
 
