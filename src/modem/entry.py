@@ -20,6 +20,7 @@ from modem.runlog import load_checkpoint, read_config, run_lock, save_config
 from modem.runner import (
     LAYOUTS,
     PREEMPT_SIGNALS,
+    VIDEO_FORMATS,
     Runner,
     _number,
     _write,
@@ -223,8 +224,10 @@ def evaluate_checkpoint(
     if video and "rgb" not in cfg.obs:
         raise ModemUserError(f"video=true needs an image run; {run_dir} has obs={cfg.obs}")
     video_format = video_format or cfg.video_format
-    if video_format not in ("mp4", "gif"):
-        raise ModemUserError(f"video_format={video_format!r} is not allowed; use mp4 or gif")
+    if video_format not in VIDEO_FORMATS:
+        raise ModemUserError(
+            f"video_format={video_format!r} is not allowed; use {' or '.join(VIDEO_FORMATS)}"
+        )
     if not 0 <= noise <= 1:
         raise ModemUserError(f"noise={noise} is not allowed; use a std in [0, 1] (0 = none)")
     if layouts not in LAYOUTS:

@@ -345,7 +345,7 @@ class _Scored:
         return not truncated  # an episode that ended early (simulator instability) too
 
 
-VIDEO_FORMATS = ("mp4", "gif")
+VIDEO_FORMATS = ("mp4", "gif")  # write_video's and modem eval's (config/train.py checks its own)
 VIDEO_FPS = 20  # one frame per interaction step
 
 
@@ -355,7 +355,7 @@ def write_video(frames: list[np.ndarray], path: Path, video_format: str = "mp4")
     ``.gif`` suffix of ``path`` is replaced, any other name gets the suffix appended."""
     if video_format not in VIDEO_FORMATS:
         raise ValueError(f"video_format={video_format!r}; use one of {', '.join(VIDEO_FORMATS)}")
-    stem = path.with_suffix("") if path.suffix.lower() in (".mp4", ".gif") else path
+    stem = path.with_suffix("") if path.suffix[1:].lower() in VIDEO_FORMATS else path
     path = stem.with_name(f"{stem.name}.{video_format}")
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{stem.name}.tmp.{video_format}")  # hidden until complete
