@@ -22,7 +22,6 @@ from modem.runner import (
     PREEMPT_SIGNALS,
     VIDEO_FORMATS,
     Runner,
-    _number,
     _write,
     eval_episodes,
     eval_width,
@@ -151,9 +150,7 @@ def _resume_locked(run_dir: Path, log) -> Path:
         if runner.complete:
             log(f"{run_dir} is already complete (step {step}); nothing to resume")
             if read_complete(run_dir) is None:  # finished before runs recorded complete.json
-                rows = runner.runlog.eval.rows()
-                last = {k: _number(v) for k, v in rows[-1].items()} if rows else {}
-                mark_complete(run_dir, step, last)
+                mark_complete(run_dir, step, runner.logged_last_eval())
             return run_dir
         logged = [int(float(r["step"])) for r in runner.runlog.train.rows()]
         reached = max(logged, default=step)

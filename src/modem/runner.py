@@ -560,10 +560,14 @@ class Runner(ABC):
         self.checkpoint()
         self.runlog.close()
         if not self.last_eval:  # resumed right after its last evaluation: read it back
-            rows = self.runlog.eval.rows()
-            self.last_eval = {k: _number(v) for k, v in rows[-1].items()} if rows else {}
+            self.last_eval = self.logged_last_eval()
         mark_complete(self.run_dir, self.progress.step, self.last_eval)
         return self.last_eval
+
+    def logged_last_eval(self) -> dict[str, Any]:
+        """eval.csv's last row, numbers read as numbers; empty when it has none."""
+        rows = self.runlog.eval.rows()
+        return {k: _number(v) for k, v in rows[-1].items()} if rows else {}
 
     def discard_unsaved_logs(self, drop_train=None) -> None:
         """Before a resume: drop what was logged after the checkpoint that is loaded (train rows
