@@ -389,19 +389,6 @@ def cmd_envs_list() -> int:
     return 0
 
 
-def _env_kwargs(cfg) -> dict:
-    return dict(
-        obs=cfg.obs,
-        image_size=cfg.image_size,
-        frame_stack=cfg.frame_stack,
-        action_repeat=cfg.action_repeat,
-        seed=cfg.seed,
-        camera=cfg.camera,
-        episode_length=cfg.episode_length,
-        render_quality=cfg.render_quality,
-    )
-
-
 def cmd_envs_show(args: list[str]) -> int:
     if not args or "=" in args[0]:
         raise ModemUserError("usage: modem envs show TASK [key=value ...] (e.g. mw-assembly)")
@@ -410,9 +397,11 @@ def cmd_envs_show(args: list[str]) -> int:
     cfg = compose("envs_show", [f"task={args[0]}", *args[1:]])
     import os
 
-    from modem.envs import make_env
+    from modem.envs import env_kwargs, make_env
 
-    env = make_env(cfg.task, **_env_kwargs(cfg))
+    env = make_env(
+        cfg.task, **env_kwargs(cfg, camera=cfg.camera, episode_length=cfg.episode_length)
+    )
     spec = env.task_spec
     obs, _ = env.reset()
     print(f"task            {spec.task} ({spec.suite})")

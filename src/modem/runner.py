@@ -22,7 +22,7 @@ import numpy as np
 import torch
 
 from modem.config.train import TrainConfig, env_reward, to_dict
-from modem.envs import ModemEnv, make_env
+from modem.envs import ModemEnv, env_kwargs, make_env
 from modem.envs.workers import EnvGroup, EnvWorkers, LocalEnvs, Observation, StepResult
 from modem.errors import ModemUserError, Preempted
 from modem.runlog import RunLog, machine_record, mark_complete, record_machine, save_checkpoint
@@ -107,16 +107,7 @@ def pick_device(name: str) -> torch.device:
 
 def train_env_kwargs(cfg: TrainConfig, seed: int) -> dict[str, Any]:
     """The ``make_env`` arguments of a run's envs (in this process or in a worker)."""
-    return dict(
-        task=cfg.task,
-        obs=cfg.obs,
-        image_size=cfg.image_size,
-        frame_stack=cfg.frame_stack,
-        action_repeat=cfg.action_repeat,
-        seed=seed,
-        render_quality=cfg.render_quality,
-        reward=env_reward(cfg),
-    )
+    return {"task": cfg.task, **env_kwargs(cfg, seed=seed, reward=env_reward(cfg))}
 
 
 def make_train_env(cfg: TrainConfig, seed: int) -> ModemEnv:

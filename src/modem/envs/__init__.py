@@ -6,6 +6,8 @@
 ((6, 64, 64), (8,))
 """
 
+from typing import Any
+
 from modem.envs.rendering import configure_gl
 
 configure_gl()  # must precede the first `import mujoco` (the suites import it lazily)
@@ -39,6 +41,7 @@ __all__ = [
     "SimulatorUnstable",
     "SubStep",
     "TaskSpec",
+    "env_kwargs",
     "list_tasks",
     "make_env",
     "parse_task",
@@ -159,3 +162,11 @@ def make_env(
         seed=seed,
     )
     return ModemEnv(core, spec)
+
+
+def env_kwargs(cfg: Any, **more: Any) -> dict[str, Any]:
+    """``make_env``'s keyword arguments from a config with the env fields (a run's
+    TrainConfig, ``modem envs show``'s EnvConfig): obs, image_size, frame_stack,
+    action_repeat, seed and render_quality; ``more`` adds or replaces some."""
+    fields = ("obs", "image_size", "frame_stack", "action_repeat", "seed", "render_quality")
+    return {name: getattr(cfg, name) for name in fields} | more
