@@ -516,6 +516,15 @@ class Runner(ABC):
     def run(self) -> dict[str, float]:
         """Train from ``self.progress`` to the end; returns the last evaluation row."""
 
+    def start_run(self, *details: str) -> None:
+        """What every ``run`` does first: print the run's header line (task, suite, algo, obs,
+        ``details``, run dir) and count steps_per_s from the step it starts at."""
+        cfg = self.cfg
+        header = [f"{cfg.task} ({self.env.task_spec.suite})", f"algo={cfg.algo}",
+                  f"obs={cfg.obs}", *details, f"run dir {self.run_dir}"]  # fmt: skip
+        self.print(", ".join(header))
+        self._steps_at_start = self.progress.step
+
     @abstractmethod
     def state_dict(self) -> dict[str, Any]: ...
 

@@ -598,13 +598,8 @@ class Trainer(Runner):
         from modem.progress import progress_bar
 
         cfg = self.cfg
-        spec = self.env.task_spec
-        self.print(
-            f"{cfg.task} ({spec.suite}), algo={cfg.algo}, obs={cfg.obs}, "
-            f"{self.agent.model.parameter_count():,} parameters, device {self.device}, "
-            f"run dir {self.run_dir}"
-        )
-        self._steps_at_start = self.progress.step
+        parameters = self.agent.model.parameter_count()
+        self.start_run(f"{parameters:,} parameters", f"device {self.device}")
         if self.progress.phase == "start":
             self.phase_1_pretrain_policy()
         if self.d.phases.bc_only:  # the BC policy's evaluation is the result

@@ -275,15 +275,12 @@ class DAPGRunner(Runner):
 
     def run(self) -> dict[str, float]:
         cfg = self.cfg
-        spec = self.env.task_spec
         demos = "no demos (NPG)" if self.demos is None else f"{len(self.demos.episodes)} demos"
-        self.print(
-            f"{cfg.task} ({spec.suite}), algo=dapg, obs=state, {demos}, policy "
-            f"{sum(p.numel() for p in self.policy.trainable()):,} parameters, "
-            f"{cfg.dapg.trajectories} episodes per iteration on {cfg.dapg.workers} worker(s), "
-            f"run dir {self.run_dir}"
+        self.start_run(
+            demos,
+            f"policy {sum(p.numel() for p in self.policy.trainable()):,} parameters",
+            f"{cfg.dapg.trajectories} episodes per iteration on {cfg.dapg.workers} worker(s)",
         )
-        self._steps_at_start = self.progress.step
         if self.progress.phase == "start":
             self.initialise()
         if self.progress.phase == "bc":

@@ -491,13 +491,7 @@ class FERMRunner(Runner):
         from modem.progress import progress_bar
 
         cfg = self.cfg
-        spec = self.env.task_spec
-        self.print(
-            f"{cfg.task} ({spec.suite}), algo=ferm, obs={cfg.obs}, "
-            f"{self.agent.parameter_count():,} parameters, device {self.device}, "
-            f"run dir {self.run_dir}"
-        )
-        self._steps_at_start = self.progress.step
+        self.start_run(f"{self.agent.parameter_count():,} parameters", f"device {self.device}")
         if self.progress.phase == "start":
             self.phase_pretrain()
         with progress_bar(cfg.steps, self.progress.step) as bar:
