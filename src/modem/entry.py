@@ -20,8 +20,8 @@ from modem.runlog import load_checkpoint, read_config, run_lock, save_config, sa
 from modem.runner import (
     LAYOUTS,
     PREEMPT_SIGNALS,
+    VIDEO_FORMATS,
     Runner,
-    _number,
     _write,
     eval_episodes,
     eval_width,
@@ -150,9 +150,7 @@ def _resume_locked(run_dir: Path, log) -> Path:
         if runner.complete:
             log(f"{run_dir} is already complete (step {step}); nothing to resume")
             if read_complete(run_dir) is None:  # finished before runs recorded complete.json
-                rows = runner.runlog.eval.rows()
-                last = {k: _number(v) for k, v in rows[-1].items()} if rows else {}
-                mark_complete(run_dir, step, last)
+                mark_complete(run_dir, step, runner.logged_last_eval())
             return run_dir
         logged = [int(float(r["step"])) for r in runner.runlog.train.rows()]
         reached = max(logged, default=step)
@@ -228,8 +226,10 @@ def evaluate_checkpoint(
     if video and "rgb" not in cfg.obs:
         raise ModemUserError(f"video=true needs an image run; {run_dir} has obs={cfg.obs}")
     video_format = video_format or cfg.video_format
-    if video_format not in ("mp4", "gif"):
-        raise ModemUserError(f"video_format={video_format!r} is not allowed; use mp4 or gif")
+    if video_format not in VIDEO_FORMATS:
+        raise ModemUserError(
+            f"video_format={video_format!r} is not allowed; use {' or '.join(VIDEO_FORMATS)}"
+        )
     if not 0 <= noise <= 1:
         raise ModemUserError(f"noise={noise} is not allowed; use a std in [0, 1] (0 = none)")
     if layouts not in LAYOUTS:
