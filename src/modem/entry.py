@@ -13,14 +13,13 @@ from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
-from modem.config.train import TrainConfig
+from modem.config.train import VIDEO_FORMATS, TrainConfig
 from modem.envs.workers import EnvWorkers
 from modem.errors import ModemUserError, Preempted
 from modem.runlog import load_checkpoint, read_config, run_lock, save_config, saved_config
 from modem.runner import (
     LAYOUTS,
     PREEMPT_SIGNALS,
-    VIDEO_FORMATS,
     Runner,
     _write,
     eval_episodes,

@@ -21,7 +21,7 @@ from typing import Any, NamedTuple, Protocol
 import numpy as np
 import torch
 
-from modem.config.train import TrainConfig, env_reward, to_dict
+from modem.config.train import VIDEO_FORMATS, TrainConfig, env_reward, to_dict
 from modem.envs import ModemEnv, env_kwargs, make_env
 from modem.envs.workers import EnvGroup, EnvWorkers, LocalEnvs, Observation, StepResult
 from modem.errors import ModemUserError, Preempted
@@ -336,7 +336,6 @@ class _Scored:
         return not truncated  # an episode that ended early (simulator instability) too
 
 
-VIDEO_FORMATS = ("mp4", "gif")  # write_video's and modem eval's (config/train.py checks its own)
 VIDEO_FPS = 20  # one frame per interaction step
 
 

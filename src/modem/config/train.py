@@ -13,6 +13,7 @@ ALGOS = ("modem", "tdmpc", "tdmpc-demos", "bc", "bc-frozen", "dapg", "ferm")
 TDMPC_ALGOS = ("modem", "tdmpc", "tdmpc-demos")  # the algos that train the TD-MPC agent
 SCHEDULES = ("annealed", "constant")
 DEVICES = ("auto", "cpu", "cuda")
+VIDEO_FORMATS = ("mp4", "gif")  # video_format: what write_video writes
 
 # REFERENCE.md: planner iterations and demo-fraction schedule per suite
 ITERATIONS = {"adroit": 8, "metaworld": 4, "dmcontrol": 6, "gym": 6}
@@ -355,7 +356,7 @@ def check(cfg: TrainConfig) -> None:
             f"compile=true compiles the TD-MPC agent's update and planner, which algo={cfg.algo} "
             "does not run; leave compile=false (or use algo=modem, tdmpc or tdmpc-demos)"
         )
-    allowed("video_format", ("mp4", "gif"))
+    allowed("video_format", VIDEO_FORMATS)
     if cfg.reward is not None:
         allowed("reward", ("sparse", "dense"))
         if cfg.demos > 0 and cfg.algo in ("modem", "tdmpc-demos", "ferm"):
