@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # Install modem into ./.venv: system packages for headless rendering, PyTorch (a CPU build
-# unless an NVIDIA GPU is present), the project with every benchmark suite, and with --test
-# the test tools. Safe to run again. Settings (environment variables):
+# unless an NVIDIA GPU is present), the project with every benchmark suite and the demo readers
+# (the `all` extra: Minari, and pyarrow + av for LeRobot datasets), and with --test the test
+# tools. Safe to run again. Settings (environment variables):
 #   PYTHON=python3.11        interpreter for the virtual environment
 #   VENV=.venv               where the virtual environment goes
 #   MODEM_SKIP_APT=1         do not install Debian packages
