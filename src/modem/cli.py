@@ -58,14 +58,18 @@ commands:
                            per-episode table and a contact sheet of the frames
   demos check PATH [task=T] [allow_failed=true]
                            validate demos against their task (exit 1 on problems);
-                           PATH: a demo file, a reference demo folder or a Minari id
-  demos convert PATH task=T out=FILE [kind=reference|minari] [image_size=..]
-                           convert a reference demo folder or a local Minari dataset
+                           PATH: a demo file, a LeRobot or reference demo folder or a Minari id
+  demos convert PATH task=T out=FILE [kind=lerobot|reference|minari] [image_size=..]
+                           convert a LeRobotDataset folder (v3.0, v2.1; camera=..), a
+                           reference demo folder or a local Minari dataset
+  demos export FILE format=lerobot out=DIR [fps=30]
+                           write a demo file as a LeRobotDataset v3.0 folder
 
 examples:
   modem envs show mw-assembly image_size=64 out=frame.png
   modem envs smoke image_size=64 steps=50
   modem demos collect task=mw-assembly n=5 image_size=224
+  modem demos convert path/to/lerobot-dataset task=mw-assembly out=assembly.hdf5
   MODEM_DATA=/path/to/data modem demos collect task=adroit-door source=human
 """
 
@@ -89,6 +93,7 @@ COMMAND_SETTINGS: dict[tuple[str, ...], tuple[str, tuple[str, ...]] | None] = {
     ("demos", "show"): ("demos_show", ("path",)),
     ("demos", "check"): ("demos_check", ("path",)),
     ("demos", "convert"): ("demos_convert", ("path",)),
+    ("demos", "export"): ("demos_export", ("path",)),
 }
 SETTINGS_INTRO = {
     "train": "settings (key=default; null = the default for this suite / algo;\n"
@@ -305,7 +310,7 @@ def cmd_demos_show(args: list[str]) -> int:
 
     path, rest = _positional(args, "modem demos show PATH [task=T] [out=sheet.png]")
     cfg = compose("demos_show", [f"path={path}", *rest])
-    demos = read_any(cfg.path, cfg.task, verb="show")
+    demos = read_any(cfg.path, cfg.task, verb="show", camera=cfg.camera)
     print(episode_table(demos))
     sheet = contact_sheet(demos, cfg.out or default_sheet_path(cfg.path), cfg.columns)
     print(f"contact sheet: {sheet}" if sheet else "no frames in this set (state-only)")
@@ -318,7 +323,9 @@ def cmd_demos_check(args: list[str]) -> int:
 
     path, rest = _positional(args, "modem demos check PATH [task=T] [allow_failed=true]")
     cfg = compose("demos_check", [f"path={path}", *rest])
-    problems = check_file(cfg.path, cfg.task, require_success=not cfg.allow_failed)
+    problems = check_file(
+        cfg.path, cfg.task, require_success=not cfg.allow_failed, camera=cfg.camera
+    )
     for problem in problems:
         print(f"modem: check failed: {problem}", file=sys.stderr)
     if problems:
@@ -343,10 +350,21 @@ def cmd_demos_convert(args: list[str]) -> int:
         kind = input_kind(cfg.path)
         if kind == "file":
             raise ModemUserError(
-                f"{cfg.path} is not a folder or a Minari dataset id; convert reads reference "
-                "folders and Minari datasets (a demo file in our format needs no conversion)"
+                f"{cfg.path} is not a folder or a Minari dataset id; convert reads LeRobot and "
+                "reference folders and Minari datasets (a demo file in our format needs no "
+                "conversion)"
             )
-    if kind == "reference":
+    if kind == "lerobot":
+        from modem.demos.lerobot import read_lerobot
+
+        demos = read_lerobot(
+            cfg.path,
+            cfg.task,
+            camera=cfg.camera,
+            image_size=cfg.image_size or None,
+            action_repeat=cfg.action_repeat,
+        )
+    elif kind == "reference":
         demos = read_reference_folder(cfg.path, cfg.task, action_repeat=cfg.action_repeat)
     elif kind == "minari":
         demos = read_minari(
@@ -357,10 +375,31 @@ def cmd_demos_convert(args: list[str]) -> int:
             action_repeat=cfg.action_repeat,
         )
     else:
-        raise ModemUserError(f"kind={kind!r} is not allowed; use auto, reference or minari")
+        raise ModemUserError(
+            f"kind={kind!r} is not allowed; use auto, lerobot, reference or minari"
+        )
     out = save_demos(demos, cfg.out)
     print(episode_table(demos))
     print(f"saved {out}")
+    return 0
+
+
+def cmd_demos_export(args: list[str]) -> int:
+    from modem.config import compose
+    from modem.demos.format import load_demos
+
+    path, rest = _positional(args, "modem demos export FILE format=lerobot out=DIR")
+    cfg = compose("demos_export", [f"path={path}", *rest])
+    if cfg.format != "lerobot":
+        raise ModemUserError(f"format={cfg.format!r} is not known; use format=lerobot")
+    if not cfg.out:
+        raise ModemUserError("demos export needs out=DIR (a new folder)")
+    from modem.demos.lerobot_export import export_lerobot
+
+    demos = load_demos(cfg.path)
+    out = export_lerobot(demos, cfg.out, fps=cfg.fps)
+    frames = sum(len(ep) + 1 for ep in demos.episodes)
+    print(f"saved {out}: LeRobotDataset v3.0, {len(demos.episodes)} episodes, {frames} frames")
     return 0
 
 
@@ -531,6 +570,7 @@ def main(argv: list[str] | None = None) -> int:
                 "show": cmd_demos_show,
                 "check": cmd_demos_check,
                 "convert": cmd_demos_convert,
+                "export": cmd_demos_export,
             }
             if not rest or rest[0] not in commands:
                 given = repr(rest[0]) if rest else "nothing"

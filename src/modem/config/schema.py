@@ -84,28 +84,41 @@ class DemosCollectConfig:
 
 @dataclass
 class DemosShowConfig:
-    path: str = ""  # demo file, reference-format demo folder or local Minari dataset id
+    path: str = ""  # demo file, LeRobot or reference demo folder, or local Minari dataset id
     task: str | None = None  # task of a reference folder / Minari dataset (files record theirs)
     out: str | None = None  # contact sheet PNG; null = next to the file (<name>.png)
     columns: int = 8  # frames per episode in the contact sheet
+    camera: str | None = None  # LeRobot folder with several cameras: observation.images.<camera>
 
 
 @dataclass
 class DemosCheckConfig:
-    path: str = ""  # demo file, reference-format demo folder or local Minari dataset id
+    path: str = ""  # demo file, LeRobot or reference demo folder, or local Minari dataset id
     task: str | None = None  # check against this task; null = the task recorded in the file
     allow_failed: bool = False  # accept episodes that never succeed
+    camera: str | None = None  # LeRobot folder with several cameras: observation.images.<camera>
 
 
 @dataclass
 class DemosConvertConfig:
-    path: str = ""  # reference demo folder, or a local Minari dataset id
-    kind: str = "auto"  # auto (a folder = reference, else Minari) | reference | minari
+    path: str = ""  # LeRobot or reference demo folder, or a local Minari dataset id
+    # auto (a folder with meta/info.json = lerobot, another folder = reference, else Minari)
+    # | lerobot | reference | minari
+    kind: str = "auto"
     task: str = ""  # the task the demos are of
     out: str = ""  # .hdf5 path to write
-    image_size: int = 224  # frame size for Minari replays
-    action_repeat: int = 2  # interaction-step repeat of the reference demos / target
+    image_size: int = 224  # frame size for Minari replays and LeRobot frames (0 = as recorded)
+    action_repeat: int = 2  # interaction-step repeat of the reference / LeRobot demos / target
     dataset_action_repeat: int = 1  # simulator steps per recorded Minari action
+    camera: str | None = None  # LeRobot folder with several cameras: observation.images.<camera>
+
+
+@dataclass
+class DemosExportConfig:
+    path: str = ""  # demo file (.hdf5) to export
+    format: str = "lerobot"  # lerobot (a LeRobotDataset v3.0 folder; H.264 videos)
+    out: str = ""  # folder to write (must not exist, or be empty)
+    fps: int = 30  # frames per second recorded in the folder (our files keep no clock)
 
 
 @dataclass
@@ -136,6 +149,7 @@ def schemas() -> dict[str, type]:
         "demos_show": DemosShowConfig,
         "demos_check": DemosCheckConfig,
         "demos_convert": DemosConvertConfig,
+        "demos_export": DemosExportConfig,
         "report": ReportConfig,
     }
 

@@ -7,7 +7,9 @@
 - :mod:`modem.demos.recording`: ``EpisodeRecorder``, ``rollout``, ``replay_recorded``
 - :mod:`modem.demos.sources`: ``collect(task, n, source, ...)`` (scripted, human, expert, mpc)
 - :mod:`modem.demos.readers`: reference-implementation folders and Minari datasets
-- :mod:`modem.demos.inputs`: ``read_any``: a demo file, reference folder or Minari id
+- :mod:`modem.demos.lerobot`: LeRobotDataset folders (v3.0, v2.1), read
+- :mod:`modem.demos.lerobot_export`: a demo set written as a LeRobotDataset v3.0 folder
+- :mod:`modem.demos.inputs`: ``read_any``: a demo file, LeRobot or reference folder or Minari id
 - :mod:`modem.demos.check`: ``check_file``
 - :mod:`modem.demos.legacy`: restricted unpicklers for the hand_dapg files
 

@@ -48,10 +48,11 @@ def contact_sheet(demos: DemoSet, path: str | Path, columns: int = 8) -> Path | 
 
 def default_sheet_path(path: str | Path) -> Path:
     """Where ``modem demos show`` puts the contact sheet of ``path`` when no ``out=`` is given:
-    beside a demo file (``<name>.png``) or a reference folder (``<folder>.png``); for a Minari
+    beside a demo file (``<name>.png``) or a folder (``<folder>.png``); for a Minari
     id, ``runs/demos/<id with / as _>.png``."""
     kind = input_kind(path)
     if kind == "minari":
         return Path("runs/demos") / (str(path).replace("/", "_") + ".png")
     p = Path(path)
-    return p.parent / (p.name + ".png") if kind == "reference" else p.with_suffix(".png")
+    folder = kind in ("reference", "lerobot")
+    return p.parent / (p.name + ".png") if folder else p.with_suffix(".png")
