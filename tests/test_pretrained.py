@@ -287,9 +287,8 @@ def test_shared_frozen_features_give_the_per_network_loss_and_gradients():
     for feats in (None, frozen_image_features(model, batch)):  # each network's ResNet / shared
         model.zero_grad(set_to_none=True)
         torch.manual_seed(0)  # the same policy noise in the TD target
-        loss, prio, latents, logs = tdmpc_loss(
-            model, target, batch, bc_model=bc, bc_rows=2, bc_weight=0.5, image_features=feats
-        )
+        loss, prio, latents, logs = tdmpc_loss(model, target, batch, bc_model=bc,
+                                               image_features=feats)  # fmt: skip
         loss.backward()
         grads = {n: p.grad.clone() for n, p in model.named_parameters() if p.grad is not None}
         results.append((loss.detach(), prio, torch.stack(latents), logs, grads))
