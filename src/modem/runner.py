@@ -93,7 +93,7 @@ def policy_noise(actions: np.ndarray, std: float) -> np.ndarray:
     """``actions`` (N, A) plus Gaussian noise of ``std`` clipped at ``NOISE_CLIP``, then
     clipped to [-1, 1]: what ``WorldModel.pi(z, std)`` adds, for the policy actions of
     ``act_batch`` (torch's global generator, saved in checkpoints, as there)."""
-    noise = (torch.randn(actions.shape) * std).clamp(-NOISE_CLIP, NOISE_CLIP)
+    noise = (torch.randn(actions.shape, device="cpu") * std).clamp(-NOISE_CLIP, NOISE_CLIP)
     return np.clip(actions + noise.numpy(), -1.0, 1.0).astype(np.float32)
 
 

@@ -40,6 +40,24 @@ from modem.runner import Runner, _write, eval_episodes, eval_width, policy_noise
 
 SEED_POLICY_STD = 0.05  # phase 2: std of the BC policy's exploration noise (REFERENCE.md)
 EVAL_STREAM = 7  # the evaluation streams' key in their seed sequence (seed, step, EVAL_STREAM)
+RESEED_STREAM = 11  # the key of the streams a checkpoint from another kind of device restarts
+
+
+def stream_seed(seed: int, step: int, stream: int) -> int:
+    """The seed of a random stream of its own, from the run's seed, the step and its key."""
+    return int(np.random.SeedSequence([seed, step, stream]).generate_state(1)[0])
+
+
+def device_rng_states(generator: torch.Generator) -> dict[str, Any]:
+    """The checkpoint's random states that live on the agent's device: its generator's, the
+    kind of device it is on (a CPU and a CUDA generator's states do not convert) and, on a GPU,
+    torch's CUDA generator (``WorldModel.pi``'s noise draws from it)."""
+    cuda = generator.device.type == "cuda"
+    return {
+        "agent_rng": generator.get_state(),
+        "rng_device": generator.device.type,
+        "cuda_rng": torch.cuda.get_rng_state(generator.device) if cuda else None,
+    }
 
 
 def acting_weights(agent: Any) -> dict[str, dict[str, torch.Tensor]]:
@@ -223,7 +241,7 @@ class Trainer(Runner):
         generator = self.agent.generator
         saved = generator.get_state()
         cuda = [generator.device.index or 0] if generator.device.type == "cuda" else []
-        seed = int(np.random.SeedSequence([self.cfg.seed, step, stream]).generate_state(1)[0])
+        seed = stream_seed(self.cfg.seed, step, stream)
         with torch.random.fork_rng(devices=cuda):
             torch.default_generator.manual_seed(seed)
             if cuda:
@@ -322,7 +340,7 @@ class Trainer(Runner):
             "pi_optim": a.pi_optim.state_dict(),
             "bc_optim": a.bc_optim.state_dict(),
             "agent_updates": a.updates,
-            "agent_rng": a.generator.get_state(),
+            **device_rng_states(a.generator),
             "torch_rng": torch.get_rng_state(),
             "numpy_rng": self.rng.bit_generator.state,
             "replay": self.replay.state_dict(),
@@ -345,7 +363,7 @@ class Trainer(Runner):
             a.gate.load_state_dict(state[CHECKPOINT_KEY])
         self.deployed_weights = state.get("deployed_weights")
         a.updates = int(state["agent_updates"])
-        a.generator.set_state(state["agent_rng"])
+        self.restore_device_rng(state)
         torch.set_rng_state(state["torch_rng"])
         self.rng.bit_generator.state = state["numpy_rng"]
         if not self.d.phases.bc_only:  # BC runs keep no interaction data
@@ -353,6 +371,28 @@ class Trainer(Runner):
         if self.demo_buffer is not None and state["demo_buffer"] is not None:
             self.demo_buffer.load_state_dict(state["demo_buffer"])
         self.progress = self.restore_progress(state["progress"])
+
+    def restore_device_rng(self, state: dict[str, Any]) -> None:
+        """The agent's generator and, on a GPU, torch's CUDA generator (``pi``'s noise) as saved;
+        a checkpoint saved on another kind of device (CPU <-> CUDA: their generators' states
+        differ) reseeds them from (seed, step) instead, and says so."""
+        generator = self.agent.generator
+        saved_on = state.get("rng_device", "cpu")  # checkpoints before issue 50: the CPU's
+        if saved_on == generator.device.type:
+            generator.set_state(state["agent_rng"])
+            if state.get("cuda_rng") is not None:
+                torch.cuda.set_rng_state(state["cuda_rng"], generator.device)
+            return
+        step = int(state["progress"]["step"])
+        seed = stream_seed(self.cfg.seed, step, RESEED_STREAM)
+        generator.manual_seed(seed)
+        if generator.device.type == "cuda":
+            torch.cuda.manual_seed(seed)
+        self.print(
+            f"checkpoint saved on {saved_on}, resumed on {generator.device.type}: the agent's "
+            f"random streams are reseeded from (seed, step {step}); the run goes on, but no "
+            "longer draws what an uninterrupted run would"
+        )
 
     @property
     def complete(self) -> bool:

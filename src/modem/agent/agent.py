@@ -126,15 +126,17 @@ class TDMPCAgent:
         if image_channels is not None and self.device.type == "cpu":
             retain_freed_memory()  # reuse the update's large blocks (modem.agent.heap)
         torch.manual_seed(seed)
-        self.model = WorldModel(
-            action_dim=action_dim,
-            image_channels=image_channels,
-            image_size=image_size,
-            state_dim=state_dim,
-            sizes=config.sizes,
-            bf16=config.precision == "bf16",
-            frozen=frozen,
-        ).to(self.device)
+        with torch.device("cpu"):  # initialised on the CPU: the same seeded weights on any device
+            model = WorldModel(
+                action_dim=action_dim,
+                image_channels=image_channels,
+                image_size=image_size,
+                state_dim=state_dim,
+                sizes=config.sizes,
+                bf16=config.precision == "bf16",
+                frozen=frozen,
+            )
+        self.model = model.to(self.device)
         self.copy_target()
         self.pad = shift_pad(image_size) if (image_size and config.augment) else 0
         model_params = [  # every trainable parameter but the policy's (a frozen encoder has none)
