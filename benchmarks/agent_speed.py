@@ -10,8 +10,9 @@ Per input size: median milliseconds (after one warm-up) of (a) sampling a batch 
 sub-trajectories (H=5) from a prioritised buffer holding 20 episodes of 100 steps, (b) one
 world-model + policy update on it, (c) one BC iteration (sampling (o_0, a_0) + step); and
 planning time per action at 4/6/8 MPPI iterations (512 samples, 64 elites). Peak RSS of the
-process is printed at the end. Size 0 means state input (Meta-World's 39-dim state). Prints a
-table, writes JSON.
+process is printed at the end. ``--replay-device device``: (a) from a copy of the buffer on
+``--device`` (what ``replay_device=cuda`` samples from), the host's gather timed beside it.
+Size 0 means state input (Meta-World's 39-dim state). Prints a table, writes JSON.
 
 ``--frozen resnet18|resnet34|resnet50|tiny``: image inputs use a frozen ResNet of random weights
 (``encoder=frozen:<path>``; images are resized to 224 px for it) instead of the conv encoder, and
@@ -109,12 +110,18 @@ def bench_size(
     precision: str = "fp32",
     frozen: str | None = None,
     compiles: tuple[bool, ...] = (False,),
+    replay_device: str = "host",
 ) -> list[dict]:
-    """One row per setting of ``compiles`` (eager, compiled, or both: timed taking turns)."""
+    """One row per setting of ``compiles`` (eager, compiled, or both: timed taking turns).
+    ``replay_device=device``: batches come from a copy of the buffer on ``device`` (the
+    host's sampling is timed beside it)."""
     rng = np.random.default_rng(0)
     images = size > 0
     state_dim = 8 if images else 39
-    buf = random_buffer(size, state_dim, 20, rng)
+    host_buf = buf = random_buffer(size, state_dim, 20, rng)
+    if replay_device == "device":  # the same episodes, gathered on the device
+        buf = EpisodeBuffer(host_buf.spec, storage=device)
+        buf.load_state_dict(host_buf.state_dict())
     frozen = frozen if images else None
     encoder = FrozenImageEncoder(ResNet(*FROZEN_ARCHS[frozen]), 2) if frozen else None
     # compile= only when on: older commits (timed by speed_vs_commit.py) lack the key
@@ -135,6 +142,9 @@ def bench_size(
     first_update: list[float] = []
     first_plan: list[float] = []
     sample_ms = timed(sample, repeats)
+    host_ms = None
+    if buf is not host_buf:
+        host_ms = timed(lambda: sample_mixed(host_buf, None, batch, 0.0, rng, device), repeats)
     update_ms = timed_alternately(
         [lambda a=a: a.update(sample()) for a in agents], repeats, first_update
     )
@@ -156,6 +166,7 @@ def bench_size(
             + (" compiled" if compile else ""),
             "params": agent.model.parameter_count(),
             "sample_ms": sample_ms,
+            **({"sample_host_ms": host_ms} if host_ms is not None else {}),
             "update_ms": update_ms[i],
             "bc_ms": bc_ms[i],
             "plan_ms": {k: v[i] for k, v in plan_ms.items()},
@@ -181,6 +192,9 @@ def main() -> None:
                         choices=("off", "on", "both"))  # fmt: skip
     parser.add_argument("--out", default="runs/benchmarks/agent_speed.json")
     parser.add_argument("--threads", type=int, default=None, help="torch threads (default: all)")
+    parser.add_argument("--replay-device", choices=("host", "device"), default="host",
+                        help="device: batches gathered from a copy of the buffer on --device "
+                        "(the host's gather is timed beside it)")  # fmt: skip
     args = parser.parse_args()
     if args.threads is not None:
         torch.set_num_threads(args.threads)
@@ -193,8 +207,9 @@ def main() -> None:
     for size in args.sizes:
         for precision in args.precision:
             for r in bench_size(
-                size, args.batch, args.repeats, device, precision, args.frozen, compiles
-            ):
+                size, args.batch, args.repeats, device, precision, args.frozen, compiles,
+                args.replay_device,
+            ):  # fmt: skip
                 rows.append(r)
                 plans = " / ".join(f"{v:.0f}" for v in r["plan_ms"].values())
                 print(
@@ -202,6 +217,10 @@ def main() -> None:
                     f"| {r['update_ms']:.0f} | {r['bc_ms']:.0f} | {plans} |",
                     flush=True,
                 )
+                if "sample_host_ms" in r:
+                    print(f"({r['input']}: sample {r['sample_ms']:.1f} ms from the copy on "
+                          f"{device}, {r['sample_host_ms']:.1f} ms from the host arrays)",
+                          flush=True)  # fmt: skip
                 if "first_update_s" in r:
                     print(
                         f"({r['input']}: first update {r['first_update_s']:.1f} s, first "

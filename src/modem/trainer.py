@@ -27,7 +27,13 @@ from typing import Any
 import numpy as np
 import torch
 
-from modem.agent.buffer import EpisodeBuffer, sample_mixed, stack_indices
+from modem.agent.buffer import (
+    EpisodeBuffer,
+    replay_storage,
+    sample_mixed,
+    stack_indices,
+    storage_bytes,
+)
 from modem.agent.build import buffer_spec, build_agent
 from modem.agent.handover import CHECKPOINT_KEY, ValidationHandover
 from modem.agent.losses import Batch
@@ -117,21 +123,24 @@ class Trainer(Runner):
         self.demo_buffer: EpisodeBuffer | None = None
         # handover_validation_keep=best: the deployed planner's weights ("model", "target")
         self.deployed_weights: dict[str, dict[str, torch.Tensor]] | None = None
+        demo_spec = None
         if self.demos is not None and (self.d.phases.oversample or self.d.phases.bc_pretrain):
-            self.demo_buffer = EpisodeBuffer(
-                buffer_spec(cfg, self.env, cfg.demos * spec.episode_length)
-            )
-            add_demos(self.demo_buffer, self.demos, cfg.obs)
+            demo_spec = buffer_spec(cfg, self.env, cfg.demos * spec.episode_length)
         capacity = cfg.steps + (
             cfg.demos * spec.episode_length if self.d.phases.demos_in_replay else 0
         )
         frames_path = str(run_dir / "replay_frames.npy") if spec.has_rgb else None
         if self.d.phases.bc_only:  # phase 1 only: no interaction data to store
             capacity, frames_path = spec.episode_length, None
+        replay_spec = buffer_spec(cfg, self.env, capacity, frames_path)
+        needed = storage_bytes(replay_spec) + (storage_bytes(demo_spec) if demo_spec else 0)
+        storage, where = replay_storage(cfg.replay_device, self.device, needed)
+        self.print(where)
+        if demo_spec is not None:
+            self.demo_buffer = EpisodeBuffer(demo_spec, storage=storage)
+            add_demos(self.demo_buffer, self.demos, cfg.obs)
         try:  # the frames file's blocks are reserved now: a disk too small fails here
-            self.replay = EpisodeBuffer(
-                buffer_spec(cfg, self.env, capacity, frames_path), reopen=resume
-            )
+            self.replay = EpisodeBuffer(replay_spec, reopen=resume, storage=storage)
         except OSError as exc:
             assert frames_path is not None
             if not resume:  # a new run's frames file, not yet holding anything

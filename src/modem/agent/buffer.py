@@ -5,6 +5,11 @@
 - Priorities live in a sum tree: O(log N) updates and sampling, vectorised over the batch.
 - A batch holds only what one update needs: uint8 frames [H+1, B, 3*k, S, S] (no float copy),
   a view of each sample's H+k distinct frames (:mod:`modem.agent.frames`), gathered once each.
+- Where batches are gathered (issue 50): from the host arrays (the default; on a GPU run
+  through a page-locked buffer, so the copy is asynchronous), or from a copy of the arrays in
+  the agent's device memory (:class:`DeviceCopy`: index, gather and stack there, nothing but
+  the indices crosses). The host arrays stay the record either way (checkpoints, the memmap),
+  so a run resumes exactly with either, and both give the same batches.
 """
 
 from __future__ import annotations
@@ -19,6 +24,13 @@ import torch
 
 from modem.agent.frames import frame_stack_base, frame_stack_view
 from modem.agent.losses import Batch
+from modem.errors import ModemUserError
+
+GiB = 2**30
+# GPU memory a device replay leaves free for the model, optimisers, target, a batch's
+# activations and the planner (batch 256 at 224 px: a few GB; kept generous)
+DEVICE_REPLAY_MARGIN = 10 * GiB
+COPY_CHUNK = 4096  # frames per host -> device copy when a device copy is (re)filled
 
 
 class SumTree:
@@ -90,11 +102,116 @@ def reserve(path: Path) -> None:
         os.close(fd)
 
 
+def storage_bytes(spec: BufferSpec) -> int:
+    """Bytes of a buffer's arrays (frames, states, actions, rewards) at full capacity."""
+    t = spec.episode_length
+    episodes = max(1, -(-spec.capacity // t))
+    frame = 3 * spec.image_size**2 if spec.image_size else 0
+    state = 4 * spec.state_dim if spec.state_dim else 0
+    return episodes * ((t + 1) * (frame + state) + t * 4 * (spec.action_dim + 1))
+
+
+def replay_storage(
+    setting: str, device: torch.device, needed: int
+) -> tuple[torch.device | None, str]:
+    """Where the replay gathers its batches (``replay_device``): the agent's GPU (a
+    :class:`DeviceCopy` there) or None (the host arrays), and the line saying so. ``auto``
+    takes the GPU when the agent is on one and ``needed`` bytes fit in its free memory with
+    ``DEVICE_REPLAY_MARGIN`` to spare."""
+    size = f"{needed / GiB:.2f} GiB"
+    if setting == "cpu":
+        return None, f"replay: {size} in host memory (replay_device=cpu)"
+    if device.type != "cuda":
+        if setting == "cuda":
+            raise ModemUserError(f"replay_device=cuda needs the agent on a GPU (it is on "
+                                 f"{device}); use replay_device=auto or cpu")  # fmt: skip
+        return None, f"replay: {size} in host memory (the agent is on the {device.type})"
+    free, _ = torch.cuda.mem_get_info(device)
+    room = f"{free / GiB:.1f} GiB free on the GPU"
+    if setting == "cuda" and needed > free:
+        raise ModemUserError(f"replay_device=cuda: the replay needs {size}, {room}; use "
+                             "replay_device=auto or cpu")  # fmt: skip
+    if setting == "cuda" or needed + DEVICE_REPLAY_MARGIN <= free:
+        return device, f"replay: {size} in GPU memory ({room}; replay_device={setting})"
+    return None, (f"replay: {size} in host memory, batches copied from page-locked memory "
+                  f"({room}, {DEVICE_REPLAY_MARGIN / GiB:.0f} GiB kept for the rest; "
+                  "replay_device=auto)")  # fmt: skip
+
+
+class DeviceCopy:
+    """A buffer's arrays as tensors on ``device``, written beside the host arrays (which stay
+    the record), so batches are indexed, gathered and stacked there."""
+
+    def __init__(self, buffer: EpisodeBuffer, device: torch.device) -> None:
+        def like(array: np.ndarray | None) -> torch.Tensor | None:
+            if array is None:
+                return None
+            dtype = torch.from_numpy(array[:0]).dtype
+            return torch.zeros(array.shape, dtype=dtype, device=device)
+
+        self.device = device
+        self.frames = like(buffer.frames)
+        self.states = like(buffer.states)
+        self.actions = like(buffer.actions)
+        self.rewards = like(buffer.rewards)
+
+    def write(self, buffer: EpisodeBuffer, frames: slice, steps: slice) -> None:
+        """Copy the host arrays' ``frames`` rows (frames, states) and ``steps`` rows (actions,
+        rewards), in chunks of ``COPY_CHUNK`` frames."""
+        pairs = [
+            (self.frames, buffer.frames, frames),
+            (self.states, buffer.states, frames),
+            (self.actions, buffer.actions, steps),
+            (self.rewards, buffer.rewards, steps),
+        ]
+        for target, source, rows in pairs:
+            if target is None or source is None:
+                continue
+            for start in range(rows.start, rows.stop, COPY_CHUNK):
+                chunk = slice(start, min(start + COPY_CHUNK, rows.stop))
+                target[chunk] = torch.from_numpy(np.ascontiguousarray(source[chunk])).to(
+                    self.device
+                )
+
+    def rows(self, array: torch.Tensor, idx: np.ndarray) -> torch.Tensor:
+        """``array``'s rows at ``idx`` (any shape; the result has idx's shape in front)."""
+        flat = torch.from_numpy(idx.reshape(-1)).to(self.device)
+        return array.index_select(0, flat).view(*idx.shape, *array.shape[1:])
+
+
+class PinnedStaging:
+    """Page-locked host buffers (one per batch shape) that the host path gathers frames into,
+    so their copy to the GPU is asynchronous; a buffer is reused once its last copy is done."""
+
+    def __init__(self) -> None:
+        self.buffers: dict[tuple[int, ...], tuple[torch.Tensor, torch.cuda.Event]] = {}
+
+    def to_device(self, source: np.ndarray, rows: np.ndarray, device: torch.device) -> torch.Tensor:
+        """``source[rows]`` on ``device``, gathered into page-locked memory and copied from it
+        without blocking."""
+        shape = (len(rows), *source.shape[1:])
+        if shape in self.buffers:
+            staging, copied = self.buffers[shape]
+            copied.synchronize()
+        else:
+            staging = torch.empty(shape, dtype=torch.uint8, device="cpu", pin_memory=True)
+        np.take(source, rows, axis=0, out=staging.numpy())
+        out = staging.to(device, non_blocking=True)
+        copied = torch.cuda.Event()
+        copied.record()
+        self.buffers[shape] = (staging, copied)
+        return out
+
+
 class EpisodeBuffer:
     """Fixed-length episodes; transition i of episode e has global index e*T + t."""
 
-    def __init__(self, spec: BufferSpec, *, reopen: bool = False) -> None:
-        """``reopen``: continue a disk-backed frame file instead of starting a new one."""
+    def __init__(
+        self, spec: BufferSpec, *, reopen: bool = False, storage: torch.device | None = None
+    ) -> None:
+        """``reopen``: continue a disk-backed frame file instead of starting a new one.
+        ``storage``: gather batches from a :class:`DeviceCopy` on this device (None: from the
+        host arrays)."""
         self.spec = spec
         t = spec.episode_length
         self.max_episodes = max(1, -(-spec.capacity // t))
@@ -125,6 +242,8 @@ class EpisodeBuffer:
         self.rewards = np.zeros(steps, dtype=np.float32)
         self.tree = SumTree(steps)
         self.num_episodes = 0
+        self.device_copy = None if storage is None else DeviceCopy(self, storage)
+        self.staging: PinnedStaging | None = None  # made at the first host gather for a GPU
 
     def __len__(self) -> int:
         return self.num_episodes * self.spec.episode_length
@@ -162,6 +281,9 @@ class EpisodeBuffer:
         priorities[t - self.spec.horizon :] = 0.0  # the last H steps cannot start a sample
         self.tree.update(np.arange(e * t, (e + 1) * t), priorities)
         self.num_episodes += 1
+        if self.device_copy is not None:
+            self.device_copy.write(self, slice(e * (t + 1), (e + 1) * (t + 1)),
+                                   slice(e * t, (e + 1) * t))  # fmt: skip
 
     # -- checkpointing ------------------------------------------------------------------------
     def state_dict(self) -> dict[str, object]:
@@ -191,6 +313,8 @@ class EpisodeBuffer:
         if "frames" in state and self.frames is not None:
             self.frames[: n * (t + 1)] = state["frames"].numpy()
         self.num_episodes = n
+        if self.device_copy is not None:  # frames from the checkpoint or the reopened file
+            self.device_copy.write(self, slice(0, n * (t + 1)), slice(0, n * t))
 
     def flush(self) -> None:
         if isinstance(self.frames, np.memmap):
@@ -229,14 +353,22 @@ class EpisodeBuffer:
         first_frame = episode * (t + 1)
         frame_idx = first_frame[None] + step[None] + np.arange(h + 1)[:, None]  # (H+1, B)
         step_idx = idx[None] + np.arange(h)[:, None]  # (H, B)
-        rgb = state = None
+        rgb = None
         if self.frames is not None:  # the H+k distinct frames of each sample, stacked as a view
-            k, s = self.spec.frame_stack, self.spec.image_size
+            k = self.spec.frame_stack
             window = first_frame[:, None] + step[:, None] + np.arange(1 - k, h + 1)[None]
             window = np.maximum(window, first_frame[:, None])  # (B, H+k), clamped at the start
-            frames = self.frames[window.reshape(-1)].reshape(len(idx), h + k, 3, s, s)
-            frames_t = torch.from_numpy(np.ascontiguousarray(frames)).to(device, non_blocking=True)
-            rgb = frame_stack_view(frames_t, k)
+            rgb = frame_stack_view(self._frames(window, device), k)
+        copy = self.device_copy
+        if copy is not None:  # the arrays are on the device: only the indices cross
+            return Batch(
+                rgb=rgb,
+                state=None if copy.states is None else copy.rows(copy.states, frame_idx),
+                action=copy.rows(copy.actions, step_idx),
+                reward=copy.rows(copy.rewards, step_idx),
+                weight=torch.from_numpy(weights).to(copy.device),
+            )
+        state = None
         if self.states is not None:
             state = torch.from_numpy(self.states[frame_idx]).to(device)
         return Batch(
@@ -246,6 +378,22 @@ class EpisodeBuffer:
             reward=torch.from_numpy(self.rewards[step_idx]).to(device),
             weight=torch.from_numpy(weights).to(device),
         )
+
+    def _frames(self, window: np.ndarray, device: torch.device) -> torch.Tensor:
+        """The frames at ``window`` (B, F) as one contiguous (B, F, 3, S, S) uint8 tensor on
+        ``device`` (the device copy's, or gathered on the host; through page-locked memory for
+        a GPU)."""
+        assert self.frames is not None
+        if self.device_copy is not None:
+            assert self.device_copy.frames is not None
+            return self.device_copy.rows(self.device_copy.frames, window)
+        b, f = window.shape
+        if torch.device(device).type == "cuda":
+            self.staging = self.staging or PinnedStaging()
+            frames_t = self.staging.to_device(self.frames, window.reshape(-1), device)
+            return frames_t.view(b, f, *self.frames.shape[1:])
+        frames = self.frames[window.reshape(-1)].reshape(b, f, *self.frames.shape[1:])
+        return torch.from_numpy(np.ascontiguousarray(frames)).to(device)
 
 
 def concat_batches(parts: list[Batch]) -> Batch:

@@ -166,6 +166,10 @@ class TrainConfig:
     tensorboard: bool = True
     wandb: bool = False
     device: str = "auto"  # auto | cpu | cuda
+    # where batches are gathered: auto = in GPU memory when the agent is on a GPU and the replay
+    # fits in its free memory with 10 GiB to spare, else host memory; cpu = host memory (the
+    # frames' memmap; page-locked copies to a GPU); cuda = GPU memory (docs/performance.md)
+    replay_device: str = "auto"
     threads: int | None = None  # torch threads; null = the cores available
     # image encoder: conv (learned, REFERENCE.md) | frozen:<path> (a pretrained ResNet: an R3M
     # model.pt or a torchvision-style state dict; algo=bc-frozen needs it, MoDem may use it)
@@ -350,6 +354,7 @@ def check(cfg: TrainConfig) -> None:
     allowed("algo", ALGOS)
     allowed("oversample_schedule", SCHEDULES)
     allowed("device", DEVICES)
+    allowed("replay_device", DEVICES)
     allowed("precision", ("fp32", "bf16"))
     if cfg.compile and cfg.algo not in TDMPC_ALGOS:
         raise ModemUserError(
