@@ -98,6 +98,16 @@ def test_train_kill_resume_and_eval_make_every_tensor_on_a_device(
     assert evaluate_checkpoint(run, episodes=1)["episodes"] == 1
 
 
+def test_a_replay_gathering_on_the_device_makes_every_tensor_there(
+    image_demos, tmp_path, monkeypatch, meta_default
+):
+    cpu = torch.device("cpu")  # the device copy replay_device=cuda uses, on the CPU
+    monkeypatch.setattr("modem.trainer.replay_storage", lambda *_: (cpu, "device copy"))
+    run = killed_run(image_demos, tmp_path / "r", monkeypatch)
+    resume_run(run, log=lambda _: None)
+    assert int(rows(run / "eval.csv")[-1]["step"]) == 80
+
+
 def test_a_checkpoint_saved_on_a_gpu_resumes_and_evaluates_on_the_cpu(
     image_demos, tmp_path, monkeypatch, meta_default
 ):
