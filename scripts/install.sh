@@ -50,6 +50,8 @@ fi
 have=$("$VENV/bin/python" -c 'import torch; print("cuda" if torch.version.cuda else "cpu")' 2>/dev/null || true)
 if [[ "$have" != "$want" ]]; then
     say "installing PyTorch $TORCH_VERSION ($want build)"
+    # the other build of the same version (2.13.0+cpu satisfies torch==2.13.0): remove it first
+    [[ -n "$have" ]] && "$VENV/bin/python" -m pip uninstall -y -q torch
     if [[ "$want" == cpu ]]; then
         # The CPU wheels carry a +cpu local version, which pip prefers to PyPI's CUDA build.
         # --no-deps: torch's own dependencies come from the usual index in the next step.
@@ -59,6 +61,21 @@ if [[ "$have" != "$want" ]]; then
         "${pip[@]}" "torch==$TORCH_VERSION" --index-url "$MODEM_TORCH_INDEX"
     else
         "${pip[@]}" "torch==$TORCH_VERSION"  # PyPI's Linux wheel is a CUDA build
+    fi
+fi
+
+# torch.compile's inductor (compile=true) builds C++ / Triton code at run time: it needs a C
+# compiler and the Python headers. Installed with the CUDA build; on a CPU, compile=true needs
+# them too (docs/install.md)
+if [[ "$want" == cuda && -z "${MODEM_SKIP_APT:-}" ]] && command -v apt-get >/dev/null; then
+    headers=$("$VENV/bin/python" -c 'import sysconfig; print(sysconfig.get_paths()["include"])')
+    if ! command -v cc >/dev/null || [[ ! -f "$headers/Python.h" ]]; then
+        pyver=$("$VENV/bin/python" -c 'import sys; print("%d.%d" % sys.version_info[:2])')
+        say "installing a C compiler and the Python $pyver headers for torch.compile"
+        sudo_cmd=""
+        [[ $(id -u) -ne 0 ]] && sudo_cmd="sudo"
+        $sudo_cmd apt-get update -qq
+        DEBIAN_FRONTEND=noninteractive $sudo_cmd apt-get install -y -qq --no-install-recommends build-essential "python$pyver-dev"
     fi
 fi
 
