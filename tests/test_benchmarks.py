@@ -44,6 +44,7 @@ SPEED_ARGS = ["--baseline", "HEAD", "--sizes", "0", "--rounds", "1", "--repeats"
         ("num_envs.py", NUM_ENVS_ARGS, "| seeding | 40 |"),
         ("reset_share.py", RESET_ARGS, "| mw-reach |"),
         ("profile_agent.py", ["--sizes", "0", "--repeats", "1", "--threads", "1"], "| state |"),
+        ("render_fps.py", ["--task", "mw-reach", "--size", "16", "--frames", "2"], '"renderer"'),
     ],
 )
 def test_benchmark_runs_at_tiny_size(script, args, table, tmp_path):
@@ -59,6 +60,7 @@ def test_benchmark_runs_at_tiny_size(script, args, table, tmp_path):
         "num_envs.py": [],
         "reset_share.py": [],
         "profile_agent.py": [],
+        "render_fps.py": ["--out", str(out)],
     }[script]
     env = {**os.environ, "MODEM_CACHE": str(tmp_path / "cache")}
     if script == "num_envs.py":
@@ -77,6 +79,42 @@ def test_benchmark_runs_at_tiny_size(script, args, table, tmp_path):
     if script in ("train_loop.py", "num_envs.py"):
         out = tmp_path / "runs" / "benchmarks" / script.replace(".py", ".json")
     assert json.loads(out.read_text())
+
+
+GPU_CHECK_PARTS = ("machine", "speed_fp32", "speed_bf16", "render_gpu", "render_cpu", "run",
+                   "compiled_fp32", "compiled_bf16")  # fmt: skip
+
+
+def gpu_check_dry_run(out: Path, parts: tuple[str, ...], timeout: float):
+    """``GPU_CHECK_DRY_RUN=1 bash benchmarks/gpu_check.sh out`` with these parts."""
+    env = {**os.environ, "GPU_CHECK_DRY_RUN": "1", "GPU_CHECK_PARTS": " ".join(parts),
+           "PYTHON": sys.executable, "MODEM_CACHE": str(out / "cache")}  # fmt: skip
+    return subprocess.run(["bash", str(BENCH / "gpu_check.sh"), str(out)], env=env,
+                          capture_output=True, text=True, timeout=timeout)  # fmt: skip
+
+
+def parts_status(out: Path) -> dict[str, str]:
+    lines = (out / "parts.tsv").read_text().splitlines()
+    return {line.split("\t")[0]: line.split("\t")[1] for line in lines}
+
+
+def test_gpu_check_runs_the_parts_asked_for_each_in_its_own_process(tmp_path):
+    proc = gpu_check_dry_run(tmp_path, ("machine", "render_cpu"), timeout=240)
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    assert parts_status(tmp_path) == {"machine": "ok", "render_cpu": "ok"}
+    assert json.loads((tmp_path / "render_cpu.json").read_text())["frames_per_s"] > 0
+    assert "== speed_fp32" not in proc.stdout and (tmp_path / "gpu_check.txt").is_file()
+
+
+@pytest.mark.slow
+def test_gpu_check_dry_run_runs_every_part_on_the_cpu(tmp_path):
+    proc = gpu_check_dry_run(tmp_path, GPU_CHECK_PARTS, timeout=1800)
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    assert parts_status(tmp_path) == dict.fromkeys(GPU_CHECK_PARTS, "ok")
+    for part in ("speed_fp32", "speed_bf16", "compiled_fp32", "compiled_bf16"):
+        assert json.loads((tmp_path / f"{part}.json").read_text())["rows"], part
+    assert "| interact |" in proc.stdout  # phase 3 reached: its steps/s
+    assert "[modem train] peak GPU memory" in proc.stdout
 
 
 def test_controller_episodes_prints_a_table_per_run(tmp_path):
