@@ -188,3 +188,17 @@ def test_steps_counted_at_once_right_after_a_line_keep_the_last_speed():
     clock.now += 1e-5
     bar.update(100)  # the next batch, counted at once
     assert out.getvalue().splitlines()[-1].endswith("success 0.60, 1.0 steps/s, ETA 13m20s")
+
+
+def test_the_progress_line_shows_the_score_the_task_is_judged_by():
+    """Success on tasks whose episodes report it; the mean return elsewhere (DMControl and
+    most gym: tasks), where success is always 0."""
+    from types import SimpleNamespace
+
+    from modem.runner import Progress, Runner
+
+    done = Progress(last_success=0.0, last_return=26.4)
+    for task, score in (("mw-door-unlock", {"success": "0.00"}),
+                        ("quadruped-run", {"return": "26.4"})):  # fmt: skip
+        runner = SimpleNamespace(cfg=SimpleNamespace(task=task), progress=done)
+        assert Runner.score_postfix(runner) == score

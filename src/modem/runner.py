@@ -26,6 +26,7 @@ from modem.envs import ModemEnv, env_kwargs, make_env
 from modem.envs.workers import EnvGroup, EnvWorkers, LocalEnvs, Observation, StepResult
 from modem.errors import ModemUserError, Preempted
 from modem.runlog import RunLog, machine_record, mark_complete, record_machine, save_checkpoint
+from modem.suites import scored_by_success
 
 EVAL_SEED_BASE = 10**9
 TRAIN_SEED_STRIDE = 1_000_003
@@ -72,6 +73,7 @@ class Progress:
     phase: str = "start"  # last completed phase: start | bc | seed | interact
     last_eval_step: int = -1
     last_success: float = float("nan")
+    last_return: float = float("nan")  # the last evaluation's mean return
     # interaction steps outside training (modem.budget): validation episodes (they choose the
     # deployed controller: part of the budget) and the reported evaluation's episodes
     validation_steps: int = 0
@@ -563,6 +565,13 @@ class Runner(ABC):
         mark_complete(self.run_dir, self.progress.step, self.last_eval)
         return self.last_eval
 
+    def score_postfix(self) -> dict[str, str]:
+        """The progress line's score: the last evaluation's success, or its mean return on a
+        task whose episodes report no success (DMControl, most ``gym:`` tasks)."""
+        if scored_by_success(self.cfg.task):
+            return {"success": f"{self.progress.last_success:.2f}"}
+        return {"return": f"{self.progress.last_return:.1f}"}
+
     def logged_last_eval(self) -> dict[str, Any]:
         """eval.csv's last row, numbers read as numbers; empty when it has none."""
         rows = self.runlog.eval.rows()
@@ -692,6 +701,7 @@ class Runner(ABC):
         self.last_eval = row
         self.progress.last_eval_step = step
         self.progress.last_success = row["success"]
+        self.progress.last_return = row["return"]
         how = "" if plan else ", policy only"
         self.print(
             f"eval at step {step} ({phase}{how}): success {row['success']:.2f} "

@@ -526,7 +526,7 @@ class Trainer(Runner):
         cfg = self.cfg
         self.print("phase 3: interactive learning")
         last_ckpt = self.progress.step
-        bar.set_postfix(phase="interact", success=f"{self.progress.last_success:.2f}")
+        bar.set_postfix(phase="interact", **self.score_postfix())
         while self.progress.step < cfg.steps:
             if self.workers is not None:  # num_envs > 1: a batch of episodes side by side
                 self._interact_side_by_side(bar)
@@ -544,7 +544,7 @@ class Trainer(Runner):
                 self.log_episode(ret, success, "interact", logs)
                 if self.eval_due():
                     self.evaluate(self.progress.step, "interact")
-                    bar.set_postfix(phase="interact", success=f"{self.progress.last_success:.2f}")
+                    bar.set_postfix(phase="interact", **self.score_postfix())
             if self.progress.step - last_ckpt >= cfg.checkpoint_every:
                 self.checkpoint()
                 last_ckpt = self.progress.step
@@ -615,7 +615,7 @@ class Trainer(Runner):
             self.log_episode(episode.ret, episode.success, "interact", logs, step=step)
             if self.eval_due(step):
                 self.evaluate(step, "interact")
-                bar.set_postfix(phase="interact", success=f"{self.progress.last_success:.2f}")
+                bar.set_postfix(phase="interact", **self.score_postfix())
         bar.update(self.progress.step - bar.n)
 
     def run(self) -> dict[str, float]:

@@ -475,14 +475,14 @@ class FERMRunner(Runner):
         if self.progress.step < cfg.steps:
             self.print("interactive learning: SAC with one update per step")
         last_ckpt = self.progress.step
-        bar.set_postfix(phase="interact", success=f"{self.progress.last_success:.2f}")
+        bar.set_postfix(phase="interact", **self.score_postfix())
         while self.progress.step < cfg.steps:
             ret, success, logs = self.interact_episode()
             bar.update(self.progress.step - bar.n)
             self.log_episode(ret, success, "interact", logs)
             if self.eval_due():
                 self.evaluate(self.progress.step, "interact")
-                bar.set_postfix(phase="interact", success=f"{self.progress.last_success:.2f}")
+                bar.set_postfix(phase="interact", **self.score_postfix())
             if self.progress.step - last_ckpt >= cfg.checkpoint_every:
                 self.checkpoint()
                 last_ckpt = self.progress.step
