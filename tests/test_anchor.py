@@ -639,6 +639,8 @@ def test_a_validated_image_run_validates_on_pixels_and_eval_repeats_it(tmp_path,
     # a gym: task is judged by its return: validation compares returns (Welch's test)
     validations = [line for line in lines if line.startswith("validation at step")]
     assert len(validations) == 2 and all("(alpha 0.2, return)" in v for v in validations)
+    kept = [v for v in validations if "planner of step" in v]  # the kept planner, by its return
+    assert all("(validated return " in v for v in kept)
     later = evals[1:]
     assert all(r["validation_planner"] != "" and r["validation_bc"] != "" for r in later)
     assert all(float(r["deployed_planner"]) in (0.0, 1.0) for r in later)

@@ -302,7 +302,9 @@ class Trainer(Runner):
             chosen = "BC policy"
         elif gate.keep == "best":
             assert gate.best is not None
-            chosen = f"planner of step {gate.best_step} (validated {gate.best[0]:.2f})"
+            success, ret = gate.best
+            kept = f"{success:.2f}" if gate.metric == "success" else f"return {ret:.1f}"
+            chosen = f"planner of step {gate.best_step} (validated {kept})"
         else:
             chosen = "planner"
         ran = gate.planner_episodes
