@@ -24,6 +24,7 @@ from modem.envs import PAPER_TASKS, make_env
 
 
 def frames_per_s(env, frames: int) -> float:
+    """The median frames/s of 3 blocks of ``frames`` renders of the current state."""
     rates = []
     for _ in range(3):
         start = time.perf_counter()

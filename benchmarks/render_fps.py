@@ -14,22 +14,10 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import statistics
-import time
 from pathlib import Path
 
+from env_fps import frames_per_s  # the median of 3 blocks of renders, as env_fps measures
 from modem.envs import make_env
-
-
-def frames_per_s(env, frames: int) -> float:
-    """The median frames/s of 3 blocks of ``frames`` renders of the current state."""
-    rates = []
-    for _ in range(3):
-        start = time.perf_counter()
-        for _ in range(frames):
-            env.core.render()
-        rates.append(frames / (time.perf_counter() - start))
-    return statistics.median(rates)
 
 
 def gl_strings() -> dict[str, str]:

@@ -17,16 +17,9 @@ from modem.config.train import TrainConfig
 from modem.entry import evaluate_checkpoint, resume_run, train
 from modem.runlog import load_checkpoint
 from modem.runner import Runner
-from tiny import Killed, rows
+from tiny import IMAGE_RUN, Killed, rows
 
-RUN = dict(
-    task="gym:ModemTestPointReach-v0", obs="rgb+state", image_size=32, num_channels=4,
-    demos=2, demo_source="scripted", steps=80, seed_steps=40, pretrain_updates=5,
-    bc_updates=10, batch_size=8, samples=8, elites=2, iterations=1, mlp_dim=16, enc_dim=8,
-    latent_dim=4, horizon=2, eval_every=40, eval_episodes=1, eval_parallel=1,
-    checkpoint_every=40, tensorboard=False, horizon_warmup=40, demo_fraction_steps=60,
-    threads=1,
-)  # fmt: skip
+RUN = IMAGE_RUN
 
 
 @pytest.fixture(scope="module")

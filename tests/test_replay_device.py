@@ -24,7 +24,7 @@ from modem.config.train import TrainConfig, check
 from modem.entry import resume_run, train
 from modem.errors import ModemUserError
 from modem.runner import Runner
-from tiny import Killed, rows
+from tiny import IMAGE_RUN, Killed, rows
 
 T, S = 12, 8
 CPU = torch.device("cpu")
@@ -130,14 +130,7 @@ def test_replay_device_chooses_the_gpu_when_the_replay_fits(monkeypatch):
 
 
 # -- whole runs: PointReach at 32 px (conftest), three phases, a kill and a resume -----------
-RUN = dict(
-    task="gym:ModemTestPointReach-v0", obs="rgb+state", image_size=32, num_channels=4,
-    demos=2, demo_source="scripted", steps=100, seed_steps=40, pretrain_updates=5,
-    bc_updates=10, batch_size=8, samples=8, elites=2, iterations=1, mlp_dim=16, enc_dim=8,
-    latent_dim=4, horizon=2, eval_every=40, eval_episodes=1, eval_parallel=1,
-    checkpoint_every=40, tensorboard=False, horizon_warmup=40, demo_fraction_steps=60,
-    threads=1,
-)  # fmt: skip
+RUN = {**IMAGE_RUN, "steps": 100}
 TIMINGS = ("steps_per_s", "wall_s")
 
 

@@ -19,6 +19,17 @@ TINY_RUN = dict(
 )  # fmt: skip
 
 
+# PointReach (conftest's gym: task) on 32 px frames and state, three phases in ~80 steps
+IMAGE_RUN = dict(
+    task="gym:ModemTestPointReach-v0", obs="rgb+state", image_size=32, num_channels=4,
+    demos=2, demo_source="scripted", steps=80, seed_steps=40, pretrain_updates=5,
+    bc_updates=10, batch_size=8, samples=8, elites=2, iterations=1, mlp_dim=16, enc_dim=8,
+    latent_dim=4, horizon=2, eval_every=40, eval_episodes=1, eval_parallel=1,
+    checkpoint_every=40, tensorboard=False, horizon_warmup=40, demo_fraction_steps=60,
+    threads=1,
+)  # fmt: skip
+
+
 class Killed(BaseException):
     """Stands in for SIGKILL in the resume tests: not an Exception, so no handler in the code
     under test runs."""

@@ -17,15 +17,11 @@ from __future__ import annotations
 import sys
 
 from modem.report import controller_episodes
-from run_logs import found_runs, log_parser
+from run_logs import windowed_runs
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = log_parser(__doc__, window=4000, window_help="interaction steps per row")
-    args = parser.parse_args(argv)
-    if args.window < 1:
-        parser.error(f"--window {args.window}: use a number of steps >= 1")
-    found = found_runs(args.runs)
+    args, found = windowed_runs(__doc__, argv)
     if not found:
         return 2
 

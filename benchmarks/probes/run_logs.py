@@ -26,3 +26,13 @@ def found_runs(paths: list[Path]) -> list[Path]:
     if not found:
         print(f"no run directory (config.yaml and eval.csv) under {paths}", file=sys.stderr)
     return found
+
+
+def windowed_runs(doc: str, argv: list[str] | None) -> tuple[argparse.Namespace, list[Path]]:
+    """The command line of a probe that tables runs by windows of interaction steps (default
+    4000; < 1 is refused), and the run directories it names (none: said on stderr)."""
+    parser = log_parser(doc, window=4000, window_help="interaction steps per row")
+    args = parser.parse_args(argv)
+    if args.window < 1:
+        parser.error(f"--window {args.window}: use a number of steps >= 1")
+    return args, found_runs(args.runs)

@@ -21,7 +21,7 @@ from pathlib import Path
 
 from modem.agent.losses import LossWeights
 from modem.runlog import CsvLog, read_config, run_reward_type
-from run_logs import found_runs, log_parser
+from run_logs import windowed_runs
 
 
 def _mean(values: list[float]) -> float | None:
@@ -72,11 +72,7 @@ def trace(run: Path, window: int) -> tuple[list[dict], tuple[float, float] | Non
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = log_parser(__doc__, window=4000, window_help="interaction steps per row")
-    args = parser.parse_args(argv)
-    if args.window < 1:
-        parser.error(f"--window {args.window}: use a number of steps >= 1")
-    found = found_runs(args.runs)
+    args, found = windowed_runs(__doc__, argv)
     if not found:
         return 2
     for run in found:

@@ -44,20 +44,28 @@ def reference_tasks(folder: Path) -> list[str]:
     return [folder.name] if any(folder.glob("*.pt")) else []
 
 
-def _task_of_folder(folder: Path, verb: str) -> str:
+def _the_one_task(names: list[str]) -> str | None:
+    """The task name of a folder's one task, where it is a task here; else None."""
     from modem.envs import parse_task
 
+    if len(names) != 1:
+        return None
+    try:
+        return parse_task(names[0]).name
+    except ModemUserError:
+        return None
+
+
+def _task_of_folder(folder: Path, verb: str) -> str:
     names = reference_tasks(folder)
     if not names:
         raise ModemUserError(
             f"{folder} is a folder without reference demos (no *.pt files in it or in "
             "demonstrations/<task>/); give a .hdf5 demo file or a reference-format folder"
         )
-    if len(names) == 1:
-        try:
-            return parse_task(names[0]).name
-        except ModemUserError:
-            pass
+    task = _the_one_task(names)
+    if task is not None:
+        return task
     q = shlex.quote(str(folder))
     which = f" (it holds {', '.join(names)})" if len(names) > 1 else ""
     raise TaskNeeded(
@@ -71,14 +79,11 @@ def _task_of_lerobot(folder: Path, verb: str) -> str:
     """The task of a LeRobot folder whose one task string is a task name here (as our export
     writes it), else :class:`TaskNeeded`."""
     from modem.demos.lerobot import lerobot_tasks
-    from modem.envs import parse_task
 
     names = lerobot_tasks(folder)
-    if len(names) == 1:
-        try:
-            return parse_task(names[0]).name
-        except ModemUserError:
-            pass
+    task = _the_one_task(names)
+    if task is not None:
+        return task
     q = shlex.quote(str(folder))
     which = f" (its tasks: {'; '.join(n[:60] for n in names[:3])})" if names else ""
     raise TaskNeeded(
