@@ -314,3 +314,44 @@ def test_the_anchored_estimate_mixes_the_planners_validation_by_the_clock(tmp_pa
     assert list(estimate.steps) == [1000, 3000, 5000] and estimate.bc_value == 0.4
     # p = 0 at 1000 (the BC level), 0.5 at 3000, 1 at 5000 (the planner's validation)
     assert estimate.values == pytest.approx([0.4, 0.5 * 0.8 + 0.5 * 0.4, 1.0])
+
+
+def test_guard_replay_holds_bc_until_the_planners_training_record_is_ahead(tmp_path):
+    """guard_replay.py replays remedies=anchored-guard's rule over an anchored run: the BC level
+    where the guard holds, the run's own evaluation where it does not; over a keep=best run,
+    anchored's evaluation is estimated from the planner's validation."""
+    anchored = tmp_path / "sweep" / "seed=1,task=mw-reach"
+    anchored.mkdir(parents=True)
+    config = "task: mw-reach\nseed_steps: 1000\nmix_steps: 3000\nmix_unit: episode\n"
+    (anchored / "config.yaml").write_text(config)
+    (anchored / "eval.csv").write_text(
+        "step,phase,success\n0,bc,0.40\n1000,seed,0.40\n"
+        "2000,interact,0.20\n"  # the planner's record 0/1 against BC's 1/2: held, 0.40
+        "3000,interact,0.70\n"  # 2/3 against 1/2: released, the run's own 0.70
+    )
+    episodes = [(1500, 1, 1), (1600, 0, 1), (1900, 0, 0), (2500, 1, 0), (2900, 1, 0)]
+    (anchored / "train.csv").write_text(
+        "step,phase,episode_success,bc_episode\n500,seed,1.0,\n"
+        + "".join(f"{s},interact,{float(ok)},{float(bc)}\n" for s, ok, bc in episodes)
+    )
+    script = str(PROBES / "guard_replay.py")
+    proc = subprocess.run([sys.executable, script, str(tmp_path / "sweep"), "--min-seeds", "1"],
+                          capture_output=True, text=True, timeout=120)  # fmt: skip
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert "anchored exact" in proc.stdout
+    assert "| mw-reach | 1 | 0.40 | 0.40 / 0.40 | 0.40 / 0.40 | 0.20 / 0.40 | 0.70 / 0.70 |" in (
+        proc.stdout
+    )
+    assert "anchored: lowest 1+-seed mean - BC -0.200 (mw-reach)" in proc.stdout
+    assert "guarded: lowest 1+-seed mean - BC +0.000 (mw-reach)" in proc.stdout
+    # the same run as a keep=best run: at 3000, p = 2/3, anchored = 2/3 x 0.85 + 1/3 x 0.40
+    (anchored / "config.yaml").write_text(config + "handover_validation: 20\n")
+    (anchored / "eval.csv").write_text(
+        "step,phase,success,validation_planner\n0,bc,0.40,\n1000,seed,0.40,\n"
+        "2000,interact,0.40,\n3000,interact,0.40,0.85\n"
+    )
+    proc = subprocess.run([sys.executable, script, str(anchored)], capture_output=True,
+                          text=True, timeout=120)  # fmt: skip
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert "anchored estimated" in proc.stdout and "| 0.70 / 0.70 |" in proc.stdout
+    assert "0.40 / 0.40 | 0.70" in proc.stdout  # 2000 is not validated: left out
