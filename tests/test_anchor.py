@@ -238,26 +238,6 @@ def test_update_with_frozen_encoder_and_policy_trains_only_the_rest():
             {"handover_validation": 5, "mix_steps": 100, "bc_centre_std": 0.1},
             "validates the BC controller once, which is right only for one that does not change",
         ),
-        ({"handover_guard": -1}, "handover_guard=-1 is not allowed"),
-        ({"handover_guard": 10}, "it needs mix_steps > 0 and mix_unit=episode"),
-        (
-            {"handover_guard": 10, "mix_steps": 100, "mix_unit": "step", "bc_centre_std": 0.0},
-            "it needs mix_steps > 0 and mix_unit=episode",
-        ),
-        (
-            {"handover_guard": 10, "mix_steps": 100, "mix_unit": "episode"},
-            "only with bc_centre_std=0",
-        ),
-        (
-            {
-                "handover_guard": 10,
-                "mix_steps": 100,
-                "mix_unit": "episode",
-                "bc_centre_std": 0.0,
-                "handover_validation": 5,
-            },
-            "are two rules for the controller evaluation acts with: use one",
-        ),
     ],
 )
 def test_remedy_config_errors(changes, message):
@@ -424,54 +404,6 @@ def test_validation_handover_deploys_the_better_controller_and_trains_on_the_clo
         ValidationHandover(episodes=0)
     with pytest.raises(ValueError, match="alpha=0"):
         ValidationHandover(alpha=0.0)
-
-
-def test_the_record_guard_holds_the_bc_policy_until_the_planner_trains_better():
-    from modem.agent.handover import RecordGuard
-
-    guard = RecordGuard(window=3)
-    assert guard.holds() and guard.planner_probability(0.6, eval_mode=True) == 0.0  # no record
-    assert guard.planner_probability(0.6, eval_mode=False) == 0.6  # training: the clock
-    for success in (True, False, False, True):  # the BC controller's last 3: 1/3
-        guard.record_training(bc=True, success=success)
-    assert list(guard.bc_train) == [0.0, 0.0, 1.0] and guard.holds()  # no planner episode yet
-    guard.record_training(bc=False, success=False)
-    guard.record_training(bc=False, success=True)  # the planner's: 1/2 > 1/3
-    assert not guard.holds()
-    assert guard.planner_probability(0.6, eval_mode=True) == 0.6  # released: the clock's share
-    guard.record_training(bc=False, success=False)  # 1/3 = 1/3: a tie holds
-    assert guard.holds()
-    columns = guard.eval_columns()
-    assert columns["guard_holds"] == 1.0 and columns["guard_planner_episodes"] == 3.0
-    assert math.isclose(columns["guard_planner"], 1 / 3)
-    assert math.isclose(columns["guard_bc"], 1 / 3)
-    copy = RecordGuard(window=3)
-    copy.load_state_dict(guard.state_dict())
-    assert (copy.planner_train, copy.bc_train) == (guard.planner_train, guard.bc_train)
-    by_return = RecordGuard(window=2, metric="return")  # DMControl: mean returns compared
-    by_return.record_training(bc=True, success=False, episode_return=40.0)
-    by_return.record_training(bc=False, success=False, episode_return=55.0)
-    assert not by_return.holds()
-    with pytest.raises(ValueError, match="window=0"):
-        RecordGuard(window=0)
-
-
-def test_a_guarded_agent_evaluates_with_the_bc_policy_while_the_guard_holds():
-    agent = make_agent(AnchorConfig(mix_start=0, mix_steps=200, bc_centre_std=0.0,
-                                    mix_unit="episode", handover_guard=2))  # fmt: skip
-    agent.snapshot_bc()
-    assert agent.guard is not None
-    obs = [{"state": np.zeros(3, np.float32)} for _ in range(16)]
-    bc_action = agent.bc_model.pi(agent.bc_model.encode(None, torch.zeros(16, 3)))
-    for eval_mode in (True, False):  # the clock says the planner (p = 1) in both
-        agent.act_batch(obs, step=300, first=True, eval_mode=eval_mode)
-        held = agent.last_decision["bc_centred"] == 1.0
-        assert held == eval_mode  # no record yet: evaluation holds the BC policy, training not
-    assert np.allclose(agent.act_batch(obs, step=300, first=True, eval_mode=True), bc_action)
-    agent.guard.record_training(bc=True, success=False)
-    agent.guard.record_training(bc=False, success=True)  # the planner trains better: released
-    agent.act_batch(obs, step=300, first=True, eval_mode=True)
-    assert agent.last_decision["bc_centred"] == 0.0
 
 
 def test_keep_best_deploys_the_best_validated_planner_so_far():
@@ -745,7 +677,6 @@ def test_evaluating_never_changes_training(tmp_path, demo_cache):
                     handover_validation_keep="best")  # fmt: skip
     assert kept == anchored
     assert training("evaluates-often", eval_every=TINY["eval_every"] // 2) == anchored
-    assert training("guarded", remedies="anchored-guard") == anchored
     from modem.runlog import load_checkpoint
 
     with (tmp_path / "kept" / "eval.csv").open() as f:
@@ -756,48 +687,6 @@ def test_evaluating_never_changes_training(tmp_path, demo_cache):
     assert (saved["deployed_weights"] is not None) == bool(deployed)
     for r in deployed:  # the kept planner is one whose validation the test put ahead
         assert float(r["deployed_validation"]) > float(r["validation_bc"])
-
-
-def test_a_guarded_run_evaluates_with_the_bc_policy_while_its_guard_holds(tmp_path, demo_cache):
-    """remedies=anchored-guard: every evaluation says whether the guard held and on what record;
-    one it held is the BC policy's own evaluation (the same episodes: the same return), and the
-    record resumes from the checkpoint as the training episodes left it."""
-    import csv
-
-    from modem.agent.handover import GUARD_CHECKPOINT_KEY
-    from modem.config.train import apply_preset
-    from modem.entry import evaluate_checkpoint, train
-    from modem.runlog import load_checkpoint
-
-    keys = {"remedies", "steps"}
-    cfg = TrainConfig(**{**TINY, "steps": 500}, remedies="anchored-guard",
-                      run_dir=str(tmp_path / "r"))  # fmt: skip
-    cfg = apply_preset(cfg, keys)
-    assert cfg.handover_guard == 10 and cfg.mix_unit == "episode" and cfg.handover_validation == 0
-    run = train(cfg, frozenset(keys), log=lambda _: None)
-    with (run / "eval.csv").open() as f:
-        evals = list(csv.DictReader(f))
-    with (run / "train.csv").open() as f:
-        episodes = [r for r in csv.DictReader(f) if r["phase"] == "interact" and r["bc_episode"]]
-    bc_eval, later = evals[0], [r for r in evals if r["phase"] == "interact"]
-    assert bc_eval["phase"] == "bc" and later and episodes
-    for r in later:
-        step = int(r["step"])
-        done = [e for e in episodes if int(e["step"]) <= step]
-        planner = [float(e["episode_success"]) for e in done if e["bc_episode"] == "0.0"][-10:]
-        bc = [float(e["episode_success"]) for e in done if e["bc_episode"] == "1.0"][-10:]
-        assert float(r["guard_planner_episodes"]) == len(planner)
-        assert float(r["guard_bc_episodes"]) == len(bc)
-        holds = not planner or not bc or sum(planner) / len(planner) <= sum(bc) / len(bc)
-        assert float(r["guard_holds"]) == float(holds)
-        if holds:
-            assert (r["success"], r["return"]) == (bc_eval["success"], bc_eval["return"])
-    saved = load_checkpoint(run / "checkpoint.pt")[GUARD_CHECKPOINT_KEY]
-    assert len(saved["planner_train"]) + len(saved["bc_train"]) == min(len(episodes), 20)
-    last = evaluate_checkpoint(run, episodes=int(cfg.eval_episodes))
-    held = float(later[-1]["guard_holds"]) == 1.0
-    if held:  # modem eval acts as the run did: with the BC policy while the guard holds
-        assert math.isclose(last["return"], float(bc_eval["return"]), rel_tol=1e-6)
 
 
 def test_modem_eval_of_a_keep_best_run_acts_with_the_kept_planner(tmp_path, demo_cache,

@@ -190,6 +190,19 @@ def test_steps_counted_at_once_right_after_a_line_keep_the_last_speed():
     assert out.getvalue().splitlines()[-1].endswith("success 0.60, 1.0 steps/s, ETA 13m20s")
 
 
+def test_steps_counted_at_once_before_any_speed_show_none():
+    """The same in the first line of a phase, where no line has a speed yet (a resumed 64 px
+    run with two environment workers printed 28930983.9 steps/s, ETA 0s): "?", not steps /
+    microseconds."""
+    out, clock = io.StringIO(), FakeClock()
+    bar = PlainProgress(20000, 11800, file=out, clock=clock)
+    clock.now += 100.0
+    bar.set_postfix(phase="interact", success="0.50")  # the phase starts: no speed yet
+    clock.now += 7e-6
+    bar.update(200)  # a batch counted at once, a moment later
+    assert out.getvalue().splitlines()[-1].endswith("success 0.50, ? steps/s, ETA ?")
+
+
 def test_the_progress_line_shows_the_score_the_task_is_judged_by():
     """Success on tasks whose episodes report it; the mean return elsewhere (DMControl and
     most gym: tasks), where success is always 0."""

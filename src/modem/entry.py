@@ -296,8 +296,6 @@ def evaluate_checkpoint(
         if cls is None:
             if controller == "planner":  # handover_validation's planner side, IBRL included
                 agent.gate = ValidationHandover(forced="planner")
-            if controller != "run":  # a chosen controller: handover_guard does not hold it
-                agent.guard = None
             kept = state.get("deployed_weights")
             if controller == "run" and kept is not None:  # handover_validation_keep=best:
                 from modem.trainer import load_acting_weights

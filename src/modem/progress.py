@@ -139,9 +139,10 @@ class PlainProgress:
     def _speed(self) -> float:
         """Steps per second since the last line; with no step since, or steps that arrived at
         once within a second of it (``num_envs``: a batch's episodes are counted together
-        after its updates, right after an evaluation's line), the last line's speed."""
+        after its updates, right after an evaluation's line), the last line's speed, or none
+        ("?") where no line has one yet (the first line of a resumed run's phase)."""
         elapsed = self.clock() - self._last_time
-        if self.n == self._last_n or (elapsed < 1.0 and math.isfinite(self._last_rate)):
+        if self.n == self._last_n or elapsed < 1.0:
             return self._last_rate
         return (self.n - self._last_n) / elapsed if elapsed > 0 else float("nan")
 

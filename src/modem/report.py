@@ -724,8 +724,6 @@ def eval_summary(run_dir: Path) -> str | None:
             end += " with the planner" + (f" of step {int(kept)}" if kept is not None else "")
         elif deployed == 0.0:
             end += " with the BC policy"
-        if _number_or_none(last.get("guard_holds")) == 1.0:
-            end += " with the BC policy (the guard held)"
         parts += [end, f"lowest {value(lowest):.2f} ({at(lowest)})"]
     try:
         last_budget = budget_rows(rows, cfg, episode_length_of(cfg.task, run_dir))[-1]

@@ -35,7 +35,7 @@ from modem.agent.buffer import (
     storage_bytes,
 )
 from modem.agent.build import buffer_spec, build_agent
-from modem.agent.handover import CHECKPOINT_KEY, GUARD_CHECKPOINT_KEY, ValidationHandover
+from modem.agent.handover import CHECKPOINT_KEY, ValidationHandover
 from modem.agent.losses import Batch
 from modem.agent.planner import linear_schedule
 from modem.agent.pretrained import frozen_encoder_path
@@ -205,9 +205,7 @@ class Trainer(Runner):
         if not validated or not own_stream:  # the evaluation draws after the validation, as before
             with self.evaluation_streams(step):
                 if not validated:
-                    guard = self.agent.guard
-                    columns = guard.eval_columns() if guard is not None and phase != "bc" else None
-                    return self.evaluate_agent(self.agent, step, phase, plan=plan, columns=columns)
+                    return self.evaluate_agent(self.agent, step, phase, plan=plan)
                 self.validate(step, gate)
                 columns = gate.eval_columns()
                 with self.deployed_planner(gate):
@@ -223,13 +221,10 @@ class Trainer(Runner):
 
     def record_training(self, bc_acted: bool | None, success: bool, episode_return: float) -> None:
         """A phase-3 training episode's success and return for handover_validation_cost=lean's
-        screen (``ValidationHandover.record_training``) and for handover_guard's record
-        (``RecordGuard``), where one controller acted it."""
-        if bc_acted is None:
-            return
-        for rule in (self.agent.gate, self.agent.guard):
-            if rule is not None:
-                rule.record_training(bc=bc_acted, success=success, episode_return=episode_return)
+        screen (``ValidationHandover.record_training``), where one controller acted it."""
+        gate = self.agent.gate
+        if isinstance(gate, ValidationHandover) and bc_acted is not None:
+            gate.record_training(bc=bc_acted, success=success, episode_return=episode_return)
 
     @contextmanager
     def deployed_planner(self, gate: ValidationHandover) -> Iterator[None]:
@@ -363,7 +358,6 @@ class Trainer(Runner):
             "demo_buffer": None if self.demo_buffer is None else self.demo_buffer.state_dict(),
             "bc_model": None if a.bc_model is None else a.bc_model.state_dict(),
             CHECKPOINT_KEY: None if a.gate is None else a.gate.state_dict(),
-            GUARD_CHECKPOINT_KEY: None if a.guard is None else a.guard.state_dict(),
             "deployed_weights": self.deployed_weights,
         }
 
@@ -378,8 +372,6 @@ class Trainer(Runner):
             a.snapshot_bc().load_state_dict(state["bc_model"])
         if a.gate is not None and state.get(CHECKPOINT_KEY) is not None:
             a.gate.load_state_dict(state[CHECKPOINT_KEY])
-        if a.guard is not None and state.get(GUARD_CHECKPOINT_KEY) is not None:
-            a.guard.load_state_dict(state[GUARD_CHECKPOINT_KEY])
         self.deployed_weights = state.get("deployed_weights")
         a.updates = int(state["agent_updates"])
         self.restore_device_rng(state)

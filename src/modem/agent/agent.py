@@ -14,7 +14,7 @@ import torch
 
 from modem.agent.augment import random_shift_steps, shift_pad
 from modem.agent.compiled import HotPaths, eager_notes, hot_paths
-from modem.agent.handover import VALIDATION_COSTS, RecordGuard, ValidationHandover
+from modem.agent.handover import VALIDATION_COSTS, ValidationHandover
 from modem.agent.heap import retain_freed_memory
 from modem.agent.losses import (
     Batch,
@@ -61,10 +61,6 @@ class AnchorConfig:
       on N noise-free validation episodes (the trainer runs them at each evaluation), the
       planner only where a one-sided test puts it ahead at level ``handover_validation_alpha``;
       the frozen BC policy's side is measured once.
-    - ``handover_guard`` = W > 0 (ours, :class:`modem.agent.handover.RecordGuard`): training
-      and evaluation keep the schedule's share, except that evaluation acts with the frozen
-      BC policy while the planner's last W training episodes did no better than the BC
-      controller's last W.
     """
 
     bc_weight: float = 0.0
@@ -79,9 +75,6 @@ class AnchorConfig:
     handover_validation_keep: str = "last"  # ours: last | best, the planner deployed (same)
     handover_validation_cost: str = "full"  # ours: full | lean, what validation pays (same)
     handover_validation_metric: str = "success"  # ours: success | return, what it compares
-    # (and what handover_guard compares)
-    handover_guard: int = 0  # ours: W > 0 evaluates with the BC policy while its training
-    # record is no worse than the planner's (RecordGuard)
 
     @property
     def needs_bc_model(self) -> bool:
@@ -187,13 +180,6 @@ class TDMPCAgent:
             if config.anchor.handover_validation > 0
             else None
         )
-        # handover_guard: the training record that holds evaluation at the BC policy, or None
-        self.guard: RecordGuard | None = (
-            RecordGuard(window=config.anchor.handover_guard,
-                        metric=config.anchor.handover_validation_metric)
-            if config.anchor.handover_guard > 0
-            else None
-        )  # fmt: skip
 
     def snapshot_bc(self) -> WorldModel:
         """Keep a frozen copy of the current model as the BC policy (called after phase 1)."""
@@ -303,8 +289,6 @@ class TDMPCAgent:
         p_plan = anchor.planner_probability(step)
         if self.gate is not None:
             p_plan = self.gate.planner_probability(p_plan, eval_mode=eval_mode)
-        if self.guard is not None:
-            p_plan = self.guard.planner_probability(p_plan, eval_mode=eval_mode)
         per_episode = anchor.mix_unit == "episode"
         if (
             per_episode

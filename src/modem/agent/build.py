@@ -9,7 +9,7 @@ import torch
 
 from modem.agent.agent import AgentConfig, AnchorConfig, TDMPCAgent
 from modem.agent.buffer import BufferSpec
-from modem.agent.handover import CHECKPOINT_KEY, GUARD_CHECKPOINT_KEY
+from modem.agent.handover import CHECKPOINT_KEY
 from modem.agent.planner import PlannerConfig
 from modem.agent.pretrained import (
     FrozenImageEncoder,
@@ -92,7 +92,6 @@ def build_agent(
             handover_validation_alpha=cfg.handover_validation_alpha,
             handover_validation_keep=cfg.handover_validation_keep,
             handover_validation_cost=cfg.handover_validation_cost,
-            handover_guard=cfg.handover_guard,
             # validation compares success counts where episodes report success, else returns
             handover_validation_metric="success" if scored_by_success(cfg.task) else "return",
         ),
@@ -132,8 +131,6 @@ def build_eval_agent(
     agent.target.load_state_dict(state["target"])
     if agent.gate is not None and state.get(CHECKPOINT_KEY) is not None:
         agent.gate.load_state_dict(state[CHECKPOINT_KEY])
-    if agent.guard is not None and state.get(GUARD_CHECKPOINT_KEY) is not None:
-        agent.guard.load_state_dict(state[GUARD_CHECKPOINT_KEY])
     return agent
 
 

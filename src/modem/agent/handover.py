@@ -44,8 +44,6 @@ def return_p_value(planner: tuple[float, float, int], bc: tuple[float, float, in
     return float(result.pvalue)
 
 
-# the checkpoint's key of a run's guard record (RecordGuard)
-GUARD_CHECKPOINT_KEY = "record_guard"
 # the checkpoint's key of a run's validation record (named for a rule retired since; kept, so
 # that the checkpoints saved before still load)
 CHECKPOINT_KEY = "handover_gate"
@@ -340,77 +338,3 @@ class ValidationHandover:
         self.bc_std = float(state.get("bc_std", 0.0))
         self.planner_std = float(state.get("planner_std", 0.0))
         self.best_std = float(state.get("best_std", 0.0))
-
-
-@dataclass
-class RecordGuard:
-    """Hold the BC policy in evaluation by the training record (ours, ``handover_guard=W``;
-    docs/training.md): MoDem-V2's clock hands training over from the frozen BC policy to the
-    learned planner whatever the planner is worth, and ``remedies=anchored`` evaluates as the
-    clock says, falling below the BC policy where its planner is not yet better (soccer: 3-seed
-    mean 0.18 below BC at 6000 steps). The guard keeps the clock's training and its evaluation,
-    except that evaluation acts with the frozen BC policy alone while the planner's last W
-    training episodes (``mix_unit=episode``: each acted by one controller) succeeded no more
-    often than the BC controller's last W (metric=return: their mean return is no higher), or
-    while either has none yet. The training episodes are episodes the run takes anyway, so the
-    guard costs no environment step (validation costs 0.35-3.75x the training steps). They are
-    biased evidence (each side's own layouts, exploration noise), which is why the guard only
-    ever falls back to the BC policy; it never deploys more of the planner than the clock.
-    Replayed over the archived anchored runs before it was built
-    (docs/studies/2026-12-24-record-guard.md). Not a published rule."""
-
-    window: int = 10
-    metric: str = "success"  # success | return: what the two records compare
-    planner_train: deque = field(default_factory=deque)  # the planner's last W (success | return)
-    bc_train: deque = field(default_factory=deque)  # the BC controller's last W
-
-    def __post_init__(self) -> None:
-        if self.window < 1:
-            raise ValueError(f"window={self.window} must be >= 1")
-        if self.metric not in ("success", "return"):
-            raise ValueError(f"metric={self.metric!r} must be success or return")
-
-    def record_training(self, *, bc: bool, success: bool, episode_return: float = 0.0) -> None:
-        """One phase-3 training episode: its success (metric=return: its return) and whether
-        the BC controller acted it."""
-        record = self.bc_train if bc else self.planner_train
-        record.append(float(success) if self.metric == "success" else float(episode_return))
-        while len(record) > self.window:
-            record.popleft()
-
-    def rates(self) -> tuple[float, float]:
-        """The planner's and the BC controller's mean over their last W (nan where none)."""
-
-        def mean(record: deque) -> float:
-            return sum(record) / len(record) if record else float("nan")
-
-        return mean(self.planner_train), mean(self.bc_train)
-
-    def holds(self) -> bool:
-        """Whether evaluation acts with the BC policy: the planner's record is not above the
-        BC controller's (ties, and no record yet on either side: the BC policy)."""
-        if not self.planner_train or not self.bc_train:
-            return True
-        planner, bc = self.rates()
-        return planner <= bc + 1e-9
-
-    def planner_probability(self, scheduled: float, *, eval_mode: bool) -> float:
-        """P(act with the learned planner): in training the clock's, in evaluation the
-        clock's unless the guard holds (then 0: the BC policy)."""
-        scheduled = min(max(scheduled, 0.0), 1.0)
-        return 0.0 if eval_mode and self.holds() else scheduled
-
-    def eval_columns(self) -> dict[str, float]:
-        """What an evaluation's eval.csv row holds: whether the guard held, and the two
-        records it compared."""
-        planner, bc = self.rates()
-        return {"guard_holds": float(self.holds()), "guard_planner": planner, "guard_bc": bc,
-                "guard_planner_episodes": float(len(self.planner_train)),
-                "guard_bc_episodes": float(len(self.bc_train))}  # fmt: skip
-
-    def state_dict(self) -> dict[str, Any]:
-        return {"planner_train": list(self.planner_train), "bc_train": list(self.bc_train)}
-
-    def load_state_dict(self, state: dict[str, Any]) -> None:
-        self.planner_train = deque(float(x) for x in state["planner_train"])
-        self.bc_train = deque(float(x) for x in state["bc_train"])

@@ -97,10 +97,7 @@ class TrainConfig:
     # episode, over the rest of the run; docs/training.md) | validated-best (recommended, the
     # quick preset's: anchored's training, and evaluation acts with the frozen BC policy until
     # a planner beats it beyond noise on validation episodes, handover_validation=20 keep=best
-    # cost=lean) | anchored-guard (anchored, except that evaluation acts with the frozen BC
-    # policy while the planner's last 10 training episodes did no better than the BC
-    # controller's last 10: no validation episodes). Your own settings of those win (the
-    # research settings at the end).
+    # cost=lean). Your own settings of those win (the research settings at the end).
     remedies: str = "none"
     # observations
     obs: str = "rgb+state"  # rgb+state | rgb | state
@@ -221,11 +218,6 @@ class TrainConfig:
     # decision cannot change or when the first 5 do not beat the BC policy's validation, each
     # round on layouts of its own (handover.py VALIDATION_COSTS)
     handover_validation_cost: str = "full"
-    # ours (modem/agent/handover.py RecordGuard): W > 0 keeps the clock's training and
-    # evaluation, except that evaluation acts with the frozen BC policy while the planner's
-    # last W training episodes succeeded no more often than the BC controller's last W (their
-    # mean return where episodes report no success); it costs no environment step
-    handover_guard: int = 0
     # == the baselines' own settings (saved only for their runs): dapg.<key>, ferm.<key>
     dapg: DapgConfig = field(default_factory=DapgConfig)
     ferm: FermConfig = field(default_factory=FermConfig)
@@ -295,7 +287,6 @@ _ANCHORED: dict[str, Any] = dict(
 REMEDIES: dict[str, dict[str, Any]] = {
     "none": {},
     "anchored": _ANCHORED,
-    "anchored-guard": {**_ANCHORED, "handover_guard": 10},
     "validated-best": {
         **_ANCHORED, "handover_validation": 20, "handover_validation_keep": "best",
         "handover_validation_cost": "lean",
@@ -452,30 +443,6 @@ def check(cfg: TrainConfig) -> None:
     check_anchor(cfg)
 
 
-def check_guard(cfg: TrainConfig, hint: str) -> None:
-    """handover_guard: what it needs (the clock, one controller per training episode, the
-    frozen BC action) and that it is not combined with validation."""
-    guard = f"handover_guard={cfg.handover_guard}"
-    if cfg.mix_steps <= 0 or cfg.mix_unit != "episode":
-        raise ModemUserError(
-            f"{guard} compares the two controllers of the handover by their training episodes: "
-            f"it needs mix_steps > 0 and mix_unit=episode (each episode acted by one of them); "
-            f"mix_steps={cfg.mix_steps}, mix_unit={cfg.mix_unit}" + hint
-        )
-    if cfg.bc_centre_std != 0:
-        raise ModemUserError(
-            f"{guard} falls back to the frozen BC policy, whose record is that of the BC "
-            f"controller only with bc_centre_std=0 (the BC action itself); bc_centre_std="
-            f"{cfg.bc_centre_std}" + hint
-        )
-    if cfg.handover_validation > 0:
-        raise ModemUserError(
-            f"{guard} and handover_validation={cfg.handover_validation} are two rules for "
-            "the controller evaluation acts with: use one (remedies=anchored-guard or "
-            "remedies=validated-best)"
-        )
-
-
 def check_anchor(cfg: TrainConfig) -> None:
     """The research settings (the remedies' parts): their ranges, and that they have what
     they need."""
@@ -491,7 +458,7 @@ def check_anchor(cfg: TrainConfig) -> None:
         raise ModemUserError(
             f"plan_centre_std={cfg.plan_centre_std} is not allowed; it must be > 0"
         )
-    for key in ("bc_weight", "mix_steps", "bc_centre_std", "handover_validation", "handover_guard"):
+    for key in ("bc_weight", "mix_steps", "bc_centre_std", "handover_validation"):
         if getattr(cfg, key) < 0:
             raise ModemUserError(f"{key}={getattr(cfg, key)} is not allowed; it must be >= 0")
     if cfg.bc_noise is not None and not 0 <= cfg.bc_noise <= 1:
@@ -525,8 +492,6 @@ def check_anchor(cfg: TrainConfig) -> None:
             f"bc_weight > 0 needs demo batches (oversample on, demos >= 1); algo={cfg.algo}, "
             f"demos={cfg.demos}, oversample={cfg.oversample}" + hint
         )
-    if cfg.handover_guard > 0:
-        check_guard(cfg, hint)
     validation_parts = [k for k in ("handover_validation_alpha", "handover_validation_keep",
                                     "handover_validation_cost")
                         if getattr(cfg, k) != getattr(TrainConfig, k)]  # fmt: skip
