@@ -109,3 +109,25 @@ def test_a_run_with_retired_settings_evaluates_and_refuses_to_resume(tmp_path, d
     assert any("used mix_draw, conservative, retired since" in line for line in lines)
     with pytest.raises(ModemUserError, match="used mix_draw, a setting retired on 2026-12-23"):
         train(TrainConfig(resume=str(run)), log=lambda _: None)
+
+
+def test_an_archived_run_of_the_retired_guard_still_reports(tmp_path):
+    """remedies=anchored-guard (handover_guard, retired the day it was made): its archived runs
+    report under the bundle's name, and a new run refuses the setting."""
+    from modem.report import find_runs, method_labels
+
+    name = "seed=1,task=mw-soccer"
+    for sweep in ("heldout-guard", "quick-utd2"):
+        shutil.copytree(ARCHIVE / sweep / name, tmp_path / "runs" / sweep / name)
+    guarded = tmp_path / "runs" / "heldout-guard" / name
+    saved = OmegaConf.to_container(OmegaConf.load(guarded / "config.yaml"))
+    assert used_retired(saved) == ["handover_guard"]
+    runs = find_runs([tmp_path / "runs"])
+    labels = {r.path: label for r, label in zip(runs, method_labels(runs), strict=True)
+              if r.algo != "bc-policy"}  # fmt: skip
+    assert labels == {
+        guarded: "modem remedies=anchored-guard",
+        tmp_path / "runs" / "quick-utd2" / name: "modem remedies=anchored",
+    }
+    with pytest.raises(ModemUserError, match="this run used handover_guard, a setting retired"):
+        from_dict(saved)

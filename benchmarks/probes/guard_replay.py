@@ -1,10 +1,15 @@
-"""Replay remedies=anchored-guard's rule (RecordGuard) over runs whose training is anchored's.
+"""Replay a zero-cost guard on remedies=anchored over runs whose training is anchored's.
+
+The guard (``handover_guard=W``, ``remedies=anchored-guard``; built, measured and retired on
+2026-12-24, docs/studies/2026-12-24-record-guard.md): evaluation acts as anchored's except that
+it acts with the frozen BC policy while the planner's last W training episodes succeeded no
+more often than the BC controller's last W (ties, and no episode yet on either side: BC).
 
 The guard changes evaluation only: where it holds, evaluation acts with the frozen BC policy,
 whose evaluation is the run's BC level exactly (evaluation episodes are the same layouts every
 time, and the BC policy is frozen and noise-free); where it does not, evaluation is anchored's.
 The guard's record is the training episodes, logged in train.csv (``bc_episode``: which
-controller acted each), so it is replayed by feeding them to a RecordGuard in order.
+controller acted each), so it is replayed by feeding them to a ``Guard`` in order.
 
 - A ``remedies=anchored`` run (``mix_unit=episode``, no validation): anchored's evaluation is the
   run's own, so the replay is exact.
@@ -21,14 +26,31 @@ from __future__ import annotations
 import csv
 import math
 import sys
-from collections import defaultdict
+from collections import defaultdict, deque
 from pathlib import Path
 from statistics import mean
 
 from omegaconf import OmegaConf
 
-from modem.agent.handover import RecordGuard
 from run_logs import found_runs, log_parser
+
+
+class Guard:
+    """The rule as it was built (modem/agent/handover.py ``RecordGuard`` until it was retired):
+    each controller's last ``window`` training successes; it holds unless the planner's mean is
+    above the BC controller's."""
+
+    def __init__(self, window: int) -> None:
+        self.planner: deque[float] = deque(maxlen=window)
+        self.bc: deque[float] = deque(maxlen=window)
+
+    def record_training(self, *, bc: bool, success: bool) -> None:
+        (self.bc if bc else self.planner).append(float(success))
+
+    def holds(self) -> bool:
+        if not self.planner or not self.bc:
+            return True
+        return sum(self.planner) / len(self.planner) <= sum(self.bc) / len(self.bc) + 1e-9
 
 
 def read_csv(path: Path) -> list[dict[str, str]]:
@@ -40,6 +62,8 @@ def replay_run(run: Path, window: int) -> tuple[str, str, dict[int, tuple[float,
     """(task, how, {step: (anchored, guarded, BC)}) of one run; how = exact | estimated.
     ValueError where the run's training is not anchored's or its log has no controller."""
     cfg = OmegaConf.to_container(OmegaConf.load(run / "config.yaml"))
+    if int(cfg.get("handover_guard") or 0) > 0:
+        raise ValueError("it ran the guard itself: its evaluation is not anchored's")
     if not cfg.get("mix_steps") or cfg.get("mix_unit") != "episode":
         raise ValueError("its training is not anchored's (mix_steps > 0, mix_unit=episode)")
     episodes = [r for r in read_csv(run / "train.csv")
@@ -50,7 +74,7 @@ def replay_run(run: Path, window: int) -> tuple[str, str, dict[int, tuple[float,
     bc = float(evals[0]["success"])
     validated = int(cfg.get("handover_validation") or 0) > 0
     start = int(cfg["seed_steps"] if cfg.get("mix_start") is None else cfg["mix_start"])
-    guard, fed, out = RecordGuard(window=window), 0, {}
+    guard, fed, out = Guard(window), 0, {}
     for row in evals:
         step = int(float(row["step"]))
         while fed < len(episodes) and int(float(episodes[fed]["step"])) <= step:

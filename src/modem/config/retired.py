@@ -6,7 +6,8 @@ again (resume, a sweep continued), and read where it is only looked at (``modem 
 ``modem eval``: ``from_dict(..., retired="drop")``), which then see the run as if it had been
 made without it. A retired ``remedies`` bundle keeps its name in report labels (the settings it
 stood for are saved one by one in its runs' config.yaml). Their results:
-docs/studies/2026-12-23-results-notebook.md, section 5.
+docs/studies/2026-12-23-results-notebook.md, section 5, and (``handover_guard``)
+docs/studies/2026-12-24-record-guard.md.
 """
 
 from __future__ import annotations
@@ -40,6 +41,10 @@ RETIRED_SETTINGS: dict[str, tuple[Any, str]] = {
     "bc_encoder": (0.0, _SINCE_49),
     "value_clip": (False, _SINCE_49),
     "conservative": (0.0, _SINCE_49),
+    # the guard that held evaluation at the BC policy by the training record (remedies=
+    # anchored-guard): 3-seed means 0.10-0.15 below BC in real held-out runs (issue 47;
+    # docs/studies/2026-12-24-record-guard.md)
+    "handover_guard": (0, "on 2026-12-24, the day it was made (issue 47: it fell below BC)"),
 }
 
 _EVIDENCE: dict[str, Any] = {"handover_evidence": True, "bc_noise": 0.05, "handover_bc_all": True}
@@ -51,6 +56,7 @@ RETIRED_REMEDIES: dict[str, dict[str, Any]] = {
     "guarded": {**_EVIDENCE, "handover_training": "clock"},
     "vetted": {"handover_evidence": True, "handover_training": "clock", "handover_explore": 0.0},
     "validated": {"handover_validation": 20},
+    "anchored-guard": {"handover_guard": 10},
 }
 
 
