@@ -346,3 +346,17 @@ def test_a_user_env_that_terminates_trains_in_full_length_episodes(tmp_path, num
             first = int(np.argmax(a))
             assert a[first:].all() and (s[first + 1 :] == s[first]).all()
     assert steps_and_phases(run / "eval.csv")[-1] == (80, "interact")
+
+
+def test_side_by_side_episodes_log_which_controller_acted_each(tmp_path, point_demos):
+    """With the handover drawn per episode (remedies=anchored), train.csv says of each
+    phase-3 episode whether the BC controller acted it (``bc_episode``), with num_envs=2 as with
+    one environment: what the replays of archived runs read."""
+    from modem.config.train import apply_preset
+
+    keys = {"remedies", "num_envs", "demo_dir", "run_dir"}
+    cfg = TrainConfig(**RUN, remedies="anchored", num_envs=2, demo_dir=point_demos,
+                      run_dir=str(tmp_path / "r"))  # fmt: skip
+    run = train(apply_preset(cfg, keys), frozenset(keys), log=lambda _: None)
+    episodes = [r for r in rows(run / "train.csv") if r["phase"] == "interact"]
+    assert episodes and all(r["bc_episode"] in ("0.0", "1.0") for r in episodes)

@@ -612,6 +612,8 @@ class Trainer(Runner):
             logs = self.updates(episode.steps, step)
             step = episode.end_step
             logs.update(shares.logs())
+            if controllers is not None and len(controllers) == len(episodes):
+                logs["bc_episode"] = float(controllers[k])  # mix_unit=episode: which acted
             if episode.dropped is not None:
                 self.log_dropped(episode)
             self.log_episode(episode.ret, episode.success, "interact", logs, step=step)
