@@ -69,21 +69,30 @@ def test_a_setting_retired_on_the_command_line_says_so():
         compose("train", ["handover_evidence=true"])
 
 
+def archived_pair(tmp_path: Path, name: str, retired: str, other: str):
+    """Copies of run ``name`` of the archived sweeps ``retired`` and ``other`` under
+    tmp_path/runs: the retired run's path and saved config, and each MoDem run's report label."""
+    from modem.report import find_runs, method_labels
+
+    for sweep in (retired, other):
+        shutil.copytree(ARCHIVE / sweep / name, tmp_path / "runs" / sweep / name)
+    run = tmp_path / "runs" / retired / name
+    saved = OmegaConf.to_container(OmegaConf.load(run / "config.yaml"))
+    runs = find_runs([tmp_path / "runs"])
+    labels = {r.path: label for r, label in zip(runs, method_labels(runs), strict=True)
+              if r.algo != "bc-policy"}  # fmt: skip
+    return run, saved, labels
+
+
 def test_an_archived_run_of_a_retired_bundle_still_reports(tmp_path):
     """Copies of two archived runs of one task and seed, one made with remedies=vetted
     (handover_evidence and its parts), one with remedies=anchored: modem report reads both,
     names each by its bundle, and a new run refuses the retired one's settings."""
-    from modem.report import find_runs, method_labels, write_report
+    from modem.report import write_report
 
     name = "seed=1,task=mw-reach-wall"
-    for sweep in ("quick-vetted", "heldout2-quick"):
-        shutil.copytree(ARCHIVE / sweep / name, tmp_path / "runs" / sweep / name)
-    vetted = tmp_path / "runs" / "quick-vetted" / name
-    saved = OmegaConf.to_container(OmegaConf.load(vetted / "config.yaml"))
+    vetted, saved, labels = archived_pair(tmp_path, name, "quick-vetted", "heldout2-quick")
     assert "handover_evidence" in used_retired(saved)
-    runs = find_runs([tmp_path / "runs"])
-    labels = {r.path: label for r, label in zip(runs, method_labels(runs), strict=True)
-              if r.algo != "bc-policy"}  # fmt: skip
     assert labels == {
         vetted: "modem remedies=vetted",
         tmp_path / "runs" / "heldout2-quick" / name: "modem remedies=anchored",
@@ -114,17 +123,9 @@ def test_a_run_with_retired_settings_evaluates_and_refuses_to_resume(tmp_path, d
 def test_an_archived_run_of_the_retired_guard_still_reports(tmp_path):
     """remedies=anchored-guard (handover_guard, retired the day it was made): its archived runs
     report under the bundle's name, and a new run refuses the setting."""
-    from modem.report import find_runs, method_labels
-
     name = "seed=1,task=mw-soccer"
-    for sweep in ("heldout-guard", "quick-utd2"):
-        shutil.copytree(ARCHIVE / sweep / name, tmp_path / "runs" / sweep / name)
-    guarded = tmp_path / "runs" / "heldout-guard" / name
-    saved = OmegaConf.to_container(OmegaConf.load(guarded / "config.yaml"))
+    guarded, saved, labels = archived_pair(tmp_path, name, "heldout-guard", "quick-utd2")
     assert used_retired(saved) == ["handover_guard"]
-    runs = find_runs([tmp_path / "runs"])
-    labels = {r.path: label for r, label in zip(runs, method_labels(runs), strict=True)
-              if r.algo != "bc-policy"}  # fmt: skip
     assert labels == {
         guarded: "modem remedies=anchored-guard",
         tmp_path / "runs" / "quick-utd2" / name: "modem remedies=anchored",

@@ -23,7 +23,6 @@ controller acted each), so it is replayed by feeding them to a ``Guard`` in orde
 
 from __future__ import annotations
 
-import csv
 import math
 import sys
 from collections import defaultdict, deque
@@ -32,6 +31,8 @@ from statistics import mean
 
 from omegaconf import OmegaConf
 
+from modem.agent.planner import linear_schedule
+from modem.runlog import CsvLog
 from run_logs import found_runs, log_parser
 
 
@@ -53,11 +54,6 @@ class Guard:
         return sum(self.planner) / len(self.planner) <= sum(self.bc) / len(self.bc) + 1e-9
 
 
-def read_csv(path: Path) -> list[dict[str, str]]:
-    with path.open() as f:
-        return list(csv.DictReader(f))
-
-
 def replay_run(run: Path, window: int) -> tuple[str, str, dict[int, tuple[float, float, float]]]:
     """(task, how, {step: (anchored, guarded, BC)}) of one run; how = exact | estimated.
     ValueError where the run's training is not anchored's or its log has no controller."""
@@ -66,11 +62,11 @@ def replay_run(run: Path, window: int) -> tuple[str, str, dict[int, tuple[float,
         raise ValueError("it ran the guard itself: its evaluation is not anchored's")
     if not cfg.get("mix_steps") or cfg.get("mix_unit") != "episode":
         raise ValueError("its training is not anchored's (mix_steps > 0, mix_unit=episode)")
-    episodes = [r for r in read_csv(run / "train.csv")
+    episodes = [r for r in CsvLog(run / "train.csv").rows()
                 if r.get("phase") == "interact" and r.get("episode_success")]  # fmt: skip
     if not episodes or not episodes[0].get("bc_episode"):
         raise ValueError("train.csv does not say which controller acted each episode")
-    evals = read_csv(run / "eval.csv")
+    evals = CsvLog(run / "eval.csv").rows()
     bc = float(evals[0]["success"])
     validated = int(cfg.get("handover_validation") or 0) > 0
     start = int(cfg["seed_steps"] if cfg.get("mix_start") is None else cfg["mix_start"])
@@ -85,7 +81,7 @@ def replay_run(run: Path, window: int) -> tuple[str, str, dict[int, tuple[float,
         if row["phase"] != "interact" or not validated:
             anchored = float(row["success"])
         elif row.get("validation_planner") not in (None, "", "nan"):
-            p = min(max((step - start) / int(cfg["mix_steps"]), 0.0), 1.0)
+            p = linear_schedule(0.0, 1.0, int(cfg["mix_steps"]), step - start)  # the clock's
             anchored = p * float(row["validation_planner"]) + (1 - p) * bc
         else:
             continue  # not validated here: anchored's evaluation is not estimated

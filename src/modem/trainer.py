@@ -606,14 +606,16 @@ class Trainer(Runner):
         step = start_step
         episodes = self.run_episodes(act, self.episodes_to_run(self.cfg.steps))
         controllers = self.agent.episode_controllers  # the batch's, before an evaluation acts
+        if controllers is not None and len(controllers) != len(episodes):
+            controllers = None
         for k, episode in enumerate(episodes):
-            if controllers is not None and len(controllers) == len(episodes):
+            if controllers is not None:
                 self.record_training(controllers[k], episode.success, episode.ret)
             logs = self.updates(episode.steps, step)
             step = episode.end_step
             logs.update(shares.logs())
-            if controllers is not None and len(controllers) == len(episodes):
-                logs["bc_episode"] = float(controllers[k])  # mix_unit=episode: which acted
+            if controllers is not None:  # mix_unit=episode: which acted
+                logs["bc_episode"] = float(controllers[k])
             if episode.dropped is not None:
                 self.log_dropped(episode)
             self.log_episode(episode.ret, episode.success, "interact", logs, step=step)
