@@ -742,3 +742,70 @@ def test_cli_collect_show(tmp_path, capsys):
     assert main(["demos", "collect", "task=mw-reach", "n=many"]) == 2
     assert main(["demos", "show"]) == 2
     assert main(["demos", "frobnicate"]) == 2
+
+
+class StopAfter:
+    """An ``on_episode`` that keeps the set so far where a collection would, then stops the
+    collection after ``episodes`` episodes as a kill would."""
+
+    def __init__(self, path: Path, episodes: int) -> None:
+        self.path, self.episodes = path, episodes
+
+    def __call__(self, so_far: DemoSet) -> None:
+        save_demos(so_far, self.path)
+        if len(so_far.episodes) >= self.episodes:
+            raise KeyboardInterrupt
+
+
+def same_episodes(a: DemoSet, b: DemoSet) -> bool:
+    return len(a.episodes) == len(b.episodes) and all(
+        x.seed == y.seed
+        and np.array_equal(x.actions, y.actions)
+        and np.array_equal(x.states, y.states)
+        for x, y in zip(a.episodes, b.episodes, strict=True)
+    )
+
+
+@pytest.mark.parametrize(
+    "task, source, kwargs",
+    [
+        ("mw-reach", "scripted", {}),
+        ("walker-run", "mpc", dict(episode_length=6, samples=16, horizon=3, iterations=2)),
+    ],
+)
+def test_a_stopped_collection_continues_where_it_stopped(tmp_path, task, source, kwargs):
+    from modem.demos.partial import collect_resumable, partial_path
+    from modem.demos.sources import collect
+
+    whole = collect(task, n=3, source=source, image_size=None, **kwargs)
+    out = tmp_path / "set.hdf5"
+    partial = partial_path(out)
+    with pytest.raises(KeyboardInterrupt):
+        collect(task, n=3, source=source, image_size=None, on_episode=StopAfter(partial, 2),
+                **kwargs)  # fmt: skip
+    assert len(load_demos(partial).episodes) == 2 and not out.exists()
+    said: list[str] = []
+    demos = collect_resumable(task, out, n=3, source=source, image_size=None, log=said.append,
+                              **kwargs)  # fmt: skip
+    assert "continuing from the 2 episodes" in said[0]
+    assert same_episodes(demos, whole) and same_episodes(load_demos(out), whole)
+    assert not partial.exists()  # removed once the whole set is saved
+    if source == "mpc":  # the planner's random state went on from the stop: same episodes
+        assert demos.info["returns"] == whole.info["returns"]
+        assert "mpc_rng_state" not in demos.info
+
+
+def test_a_partial_set_of_other_settings_is_not_continued(tmp_path):
+    from modem.demos.partial import collect_resumable, partial_path
+
+    out = tmp_path / "set.hdf5"
+    save_demos(synthetic_set(task="mw-assembly", episodes=1), partial_path(out))
+    said: list[str] = []
+    demos = collect_resumable("mw-reach", out, n=1, source="scripted", image_size=None,
+                              log=said.append)  # fmt: skip
+    assert "not this collection; collecting afresh" in said[0]
+    assert demos.task == "mw-reach" and not partial_path(out).exists()
+    partial_path(out).write_bytes(b"not hdf5")
+    said.clear()
+    collect_resumable("mw-reach", out, n=1, source="scripted", image_size=None, log=said.append)
+    assert "unreadable" in said[0]

@@ -270,9 +270,9 @@ def cmd_report(args: list[str]) -> int:
 
 def cmd_demos_collect(args: list[str]) -> int:
     from modem.config import compose
-    from modem.demos.format import save_demos
+    from modem.demos.partial import collect_resumable
     from modem.demos.show import episode_table
-    from modem.demos.sources import collect, default_source
+    from modem.demos.sources import default_source
 
     cfg = compose("demos_collect", args)
     source = cfg.source or default_source(cfg.task)
@@ -280,8 +280,9 @@ def cmd_demos_collect(args: list[str]) -> int:
     name = f"{source}-{size}px" if size else f"{source}-state"
     out = Path(cfg.out or f"runs/demos/{cfg.task}/{name}.hdf5")
     start = time.perf_counter()
-    demos = collect(
+    demos = collect_resumable(
         cfg.task,
+        out,
         n=cfg.n,
         source=source,
         image_size=size,
@@ -289,8 +290,9 @@ def cmd_demos_collect(args: list[str]) -> int:
         data=cfg.data_dir,
         max_attempts=cfg.max_attempts,
         progress=_progress,
+        log=lambda line: print(line, file=sys.stderr),
     )
-    path = save_demos(demos, out)
+    path = out
     if sys.stderr.isatty():
         print(file=sys.stderr)
     print(episode_table(demos))

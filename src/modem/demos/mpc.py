@@ -11,12 +11,13 @@ from __future__ import annotations
 
 import os
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from typing import Any
 
 import numpy as np
 
-from modem.demos.episodes import DemoSet
+from modem.demos.episodes import DemoEpisode, DemoSet
 from modem.demos.recording import ProgressFn, demo_set_from_env, rollout
 from modem.envs import ModemEnv, make_env
 
@@ -117,11 +118,17 @@ def collect_mpc(
     seed: int = 0,
     progress: ProgressFn | None = None,
     episode_length: int | None = None,
+    done: DemoSet | None = None,
+    on_episode: Callable[[DemoSet], None] | None = None,
     **planner: Any,
 ) -> DemoSet:
     """``n`` episodes of ``task`` (seeds seed..seed+n-1) acted by :class:`TrueSimulatorMPPI`.
 
-    All are kept (DMControl has no success signal); their returns are in the set's info."""
+    All are kept (DMControl has no success signal); their returns are in the set's info.
+    ``on_episode`` gets the set so far after each episode but the last, with the planner's
+    random state in its info (``RNG_KEY``); a ``done`` set of that kind (the same seeds and
+    planner) is continued from there, so that the episodes after it are the ones an
+    uninterrupted collection records."""
     config = MPPIConfig(**planner)
     obs_mode = "rgb+state" if image_size else "state"
     env = make_env(
@@ -129,9 +136,26 @@ def collect_mpc(
     )
     mppi = TrueSimulatorMPPI(env, config, seed=seed)
     steps = env.task_spec.episode_length
-    episodes = []
+    episodes: list[DemoEpisode] = []
+    earlier = 0.0
+    if done is not None and _continues(done, seed, config, n):
+        episodes = list(done.episodes)
+        mppi.rng.bit_generator.state = done.info[RNG_KEY]
+        earlier = float(done.info.get("collect_seconds", 0.0))
     start = time.perf_counter()
-    for i in range(n):
+
+    def demo_set(**extra: Any) -> DemoSet:
+        return demo_set_from_env(
+            env,
+            "mpc",
+            list(episodes),
+            returns=[round(ep.total_return, 2) for ep in episodes],
+            planner=asdict(config),
+            collect_seconds=round(earlier + time.perf_counter() - start, 1),
+            **extra,
+        )
+
+    for i in range(len(episodes), n):
         t0 = time.perf_counter()
         counter = {"t": 0}
 
@@ -146,13 +170,25 @@ def collect_mpc(
         assert episode is not None
         episode.info["seconds"] = round(time.perf_counter() - t0, 1)
         episodes.append(episode)
-    demos = demo_set_from_env(
-        env,
-        "mpc",
-        episodes,
-        returns=[round(ep.total_return, 2) for ep in episodes],
-        planner=asdict(config),
-        collect_seconds=round(time.perf_counter() - start, 1),
-    )
+        if on_episode and len(episodes) < n:
+            on_episode(demo_set(**{RNG_KEY: mppi.rng.bit_generator.state, "first_seed": seed}))
+    demos = demo_set()
     env.close()
     return demos
+
+
+# where a partial MPC set keeps the planner's random state for the episodes after it
+RNG_KEY = "mpc_rng_state"
+
+
+def _continues(done: DemoSet, seed: int, config: MPPIConfig, n: int) -> bool:
+    """Whether ``done`` is a stopped collection this one continues: its episodes are those of
+    seeds seed, seed+1, .. with this planner, and it kept the planner's random state."""
+    seeds = [ep.seed for ep in done.episodes]
+    return (
+        RNG_KEY in done.info
+        and done.info.get("first_seed") == seed
+        and done.info.get("planner") == asdict(config)
+        and seeds == list(range(seed, seed + len(seeds)))
+        and len(seeds) < n
+    )

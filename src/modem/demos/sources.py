@@ -6,6 +6,10 @@ Every source records through :class:`~modem.demos.recording.EpisodeRecorder` on 
 success rule the agent sees.
 Policy sources are deterministic given the episode seed: candidate seeds are first tried
 without rendering (fast), and only successful ones are replayed with frames.
+
+The policy and MPC sources hand each recorded episode to ``on_episode`` (the set so far) and
+continue from a set of ``done`` episodes: :mod:`modem.demos.partial` saves the one and reads
+the other back, so that a stopped collection loses at most the episode under way.
 """
 
 from __future__ import annotations
@@ -13,6 +17,7 @@ from __future__ import annotations
 import os
 import time
 import warnings
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -85,10 +90,14 @@ def collect_with_policy(
     max_attempts: int | None = None,
     progress: ProgressFn | None = None,
     require_success: bool = True,
+    done: DemoSet | None = None,
+    on_episode: Callable[[DemoSet], None] | None = None,
     **env_kwargs: Any,
 ) -> DemoSet:
     """Try seeds ``seed, seed+1, ...`` without rendering; replay the first ``n`` successful
-    ones (all, if ``require_success`` is False) with frames and record them."""
+    ones (all, if ``require_success`` is False) with frames and record them. Episodes of
+    ``done`` (an earlier, stopped collection of the same seeds) are kept instead of recorded
+    again; ``on_episode`` gets the set so far after each recorded episode."""
     max_attempts = max_attempts or 20 * n
     probe = make_env(task, obs="state", **env_kwargs)
     chosen: list[int] = []
@@ -110,8 +119,23 @@ def collect_with_policy(
             f"{n} successful ones were asked for. Raise max_attempts or lower n."
         )
     env = recording_env(task, image_size, **env_kwargs)
-    episodes = []
-    for s in chosen:
+    episodes = list(done.episodes) if done is not None else []
+    if [ep.seed for ep in episodes] != chosen[: len(episodes)]:  # not these seeds' episodes
+        episodes = []
+    earlier = float(done.info.get("collect_seconds", 0.0)) if episodes and done else 0.0
+
+    def demo_set() -> DemoSet:
+        return demo_set_from_env(
+            env,
+            source,
+            list(episodes),
+            attempts=tried,
+            successes=len(chosen),
+            success_rate=len(chosen) / tried,
+            collect_seconds=round(earlier + time.perf_counter() - start, 1),
+        )
+
+    for s in chosen[len(episodes) :]:
         episode, ok = rollout(env, policy, s, record=True)
         assert episode is not None
         if require_success and not ok:
@@ -119,15 +143,9 @@ def collect_with_policy(
         episodes.append(episode)
         if progress:
             progress(f"{task}: recorded {len(episodes)}/{n}")
-    demos = demo_set_from_env(
-        env,
-        source,
-        episodes,
-        attempts=tried,
-        successes=len(chosen),
-        success_rate=len(chosen) / tried,
-        collect_seconds=round(time.perf_counter() - start, 1),
-    )
+        if on_episode and len(episodes) < n:
+            on_episode(demo_set())
+    demos = demo_set()
     env.close()
     return demos
 
@@ -219,9 +237,14 @@ def collect(
     data: str | os.PathLike | None = None,
     max_attempts: int | None = None,
     progress: ProgressFn | None = None,
+    done: DemoSet | None = None,
+    on_episode: Callable[[DemoSet], None] | None = None,
     **source_kwargs: Any,
 ) -> DemoSet:
-    """Collect ``n`` successful demonstrations of ``task`` from ``source`` (default per suite)."""
+    """Collect ``n`` successful demonstrations of ``task`` from ``source`` (default per suite).
+
+    ``done`` / ``on_episode``: continue a stopped collection / see each recorded episode (the
+    scripted, expert and mpc sources; the human replays take seconds and start afresh)."""
     parsed = parse_task(task)
     source = source or default_source(task)
     if source not in SOURCES:
@@ -248,8 +271,9 @@ def collect(
         from modem.demos.mpc import collect_mpc
 
         return collect_mpc(
-            task, n=n, image_size=image_size, seed=seed, progress=progress, **source_kwargs
-        )
+            task, n=n, image_size=image_size, seed=seed, progress=progress, done=done,
+            on_episode=on_episode, **source_kwargs,
+        )  # fmt: skip
     else:
         raise ModemUserError(
             "source=checkpoint needs the trainer (issue 4): it will roll out a trained agent's "
@@ -264,4 +288,6 @@ def collect(
         seed=seed,
         max_attempts=max_attempts,
         progress=progress,
+        done=done,
+        on_episode=on_episode,
     )

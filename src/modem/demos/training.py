@@ -9,7 +9,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 from modem.config.train import TrainConfig
-from modem.demos.format import DemoSet, load_demos, save_demos
+from modem.demos.format import DemoSet, load_demos
 from modem.demos.validate import validate
 from modem.errors import ModemUserError
 
@@ -33,7 +33,8 @@ def load_training_demos(cfg: TrainConfig, log: Callable[[str], None] = print) ->
     """The demos of the run: from ``demo_dir`` or the cache, collected there when missing."""
     if cfg.demos == 0:
         return None
-    from modem.demos.sources import collect, default_source
+    from modem.demos.partial import collect_resumable
+    from modem.demos.sources import default_source
 
     source = cfg.demo_source or default_source(cfg.task)
     path = demo_cache_path(cfg, source)
@@ -44,8 +45,9 @@ def load_training_demos(cfg: TrainConfig, log: Callable[[str], None] = print) ->
             log(f"demos: {cfg.demos} from {path}")
             return _checked(demos, cfg, path)
     log(f"demos: collecting {cfg.demos} with source={source} into {path}")
-    demos = collect(cfg.task, n=cfg.demos, source=source, image_size=size, data=cfg.data_dir)
-    save_demos(demos, path)
+    demos = collect_resumable(
+        cfg.task, path, n=cfg.demos, source=source, image_size=size, data=cfg.data_dir, log=log
+    )
     return _checked(demos, cfg, path)
 
 
