@@ -73,6 +73,7 @@ from pathlib import Path
 import numpy as np
 
 from modem.agent.handover import ValidationHandover, planner_p_value
+from modem.agent.planner import linear_schedule
 from modem.config.retired import used_retired
 from modem.report import (
     HEAD_START_COLUMNS,
@@ -645,7 +646,7 @@ def anchored_estimate(run: Validated) -> Run:
     mix_steps = int(run.config.get("mix_steps") or max(1, run.steps - mix_start))
     steps, values = [], []
     for e in run.evals:
-        p = min(max((e["step"] - mix_start) / mix_steps, 0.0), 1.0)
+        p = linear_schedule(0.0, 1.0, mix_steps, e["step"] - mix_start)  # training's clock
         steps.append(e["step"])
         values.append(p * e["count"] / run.episodes + (1.0 - p) * run.bc_level)
     return Run(path=run.path, task=run.task, suite="", algo="modem", seed=run.seed,
