@@ -208,6 +208,7 @@ def test_update_with_frozen_encoder_and_policy_trains_only_the_rest():
         ({"mix_start": -5, "mix_steps": 10}, "mix_start=-5 is not allowed"),
         ({"algo": "tdmpc", "demos": 0, "ibrl": True}, "ibrl need(s) the BC policy of phase 1"),
         ({"algo": "tdmpc-demos", "freeze_pretrain": True}, "freeze_pretrain need(s)"),
+        ({"algo": "tdmpc", "demos": 0, "freeze_encoder": True}, "freeze_encoder need(s)"),
         ({"algo": "tdmpc-demos", "bc_weight": 0.4}, "bc_weight > 0 needs demo batches"),
         ({"mix_unit": "hour"}, "mix_unit='hour' is not allowed"),
         ({"handover_validation": -1}, "handover_validation=-1 is not allowed"),
@@ -333,6 +334,22 @@ def test_freeze_pretrain_keeps_the_bc_policy_through_phase_2(tmp_path, demo_cach
     # so the policy after phase 2 evaluates exactly as the BC policy did
     saved = torch.load(tmp_path / "r" / "checkpoint.pt", weights_only=True)
     assert all(torch.equal(saved["bc_model"][k], v) for k, v in bc.items())
+
+
+def test_freeze_encoder_keeps_phase_1s_encoder_in_phases_2_and_3(tmp_path, demo_cache):
+    from tqdm import tqdm
+
+    from modem.trainer import Trainer
+
+    trainer = Trainer(TrainConfig(**TINY, freeze_encoder=True), tmp_path / "r")
+    trainer.phase_1_pretrain_policy()
+    bc = {k: v.clone() for k, v in trainer.agent.model.state_dict().items()}
+    with tqdm(disable=True) as bar:
+        trainer.phase_2_seed(bar)
+        trainer.updates(3, trainer.cfg.seed_steps)  # phase 3's updates
+    after = trainer.agent.model.state_dict()
+    for k, v in bc.items():  # the encoder as BC left it; the policy and the model trained
+        assert torch.equal(after[k], v) == k.startswith("encoder."), k
 
 
 def test_an_anchored_run_trains_logs_and_resumes(tmp_path, demo_cache):
