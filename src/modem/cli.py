@@ -292,14 +292,13 @@ def cmd_demos_collect(args: list[str]) -> int:
         progress=_progress,
         log=lambda line: print(line, file=sys.stderr),
     )
-    path = out
     if sys.stderr.isatty():
         print(file=sys.stderr)
     print(episode_table(demos))
     rate = demos.info.get("success_rate")
     rate_text = f", source success rate {rate:.0%}" if rate is not None else ""
     print(
-        f"saved {path} ({path.stat().st_size / 1e6:.1f} MB) in "
+        f"saved {out} ({out.stat().st_size / 1e6:.1f} MB) in "
         f"{time.perf_counter() - start:.0f} s{rate_text}"
     )
     return 0
