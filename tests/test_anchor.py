@@ -318,17 +318,25 @@ def test_remedies_anchored_sets_the_bundle_under_your_own_settings():
 TINY = {**TINY_RUN, "eval_episodes": 2}
 
 
-def test_freeze_pretrain_keeps_the_bc_policy_through_phase_2(tmp_path, demo_cache):
+def _weights_before_and_after(run_dir, phase_3_updates: int = 0, **settings):
+    """A tiny run's model weights right after phase 1 (BC) and after phase 2 plus
+    ``phase_3_updates`` of phase 3's updates."""
     from tqdm import tqdm
 
     from modem.trainer import Trainer
 
-    trainer = Trainer(TrainConfig(**TINY, freeze_pretrain=True), tmp_path / "r")
+    trainer = Trainer(TrainConfig(**TINY, **settings), run_dir)
     trainer.phase_1_pretrain_policy()
     bc = {k: v.clone() for k, v in trainer.agent.model.state_dict().items()}
     with tqdm(disable=True) as bar:
         trainer.phase_2_seed(bar)
-    after = trainer.agent.model.state_dict()
+    if phase_3_updates:
+        trainer.updates(phase_3_updates, trainer.cfg.seed_steps)
+    return bc, trainer.agent.model.state_dict()
+
+
+def test_freeze_pretrain_keeps_the_bc_policy_through_phase_2(tmp_path, demo_cache):
+    bc, after = _weights_before_and_after(tmp_path / "r", freeze_pretrain=True)
     for k, v in bc.items():
         assert torch.equal(after[k], v) == k.startswith(("encoder.", "policy.")), k
     # so the policy after phase 2 evaluates exactly as the BC policy did
@@ -337,17 +345,7 @@ def test_freeze_pretrain_keeps_the_bc_policy_through_phase_2(tmp_path, demo_cach
 
 
 def test_freeze_encoder_keeps_phase_1s_encoder_in_phases_2_and_3(tmp_path, demo_cache):
-    from tqdm import tqdm
-
-    from modem.trainer import Trainer
-
-    trainer = Trainer(TrainConfig(**TINY, freeze_encoder=True), tmp_path / "r")
-    trainer.phase_1_pretrain_policy()
-    bc = {k: v.clone() for k, v in trainer.agent.model.state_dict().items()}
-    with tqdm(disable=True) as bar:
-        trainer.phase_2_seed(bar)
-        trainer.updates(3, trainer.cfg.seed_steps)  # phase 3's updates
-    after = trainer.agent.model.state_dict()
+    bc, after = _weights_before_and_after(tmp_path / "r", phase_3_updates=3, freeze_encoder=True)
     for k, v in bc.items():  # the encoder as BC left it; the policy and the model trained
         assert torch.equal(after[k], v) == k.startswith("encoder."), k
 
