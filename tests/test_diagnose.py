@@ -86,6 +86,26 @@ def test_diagnosis_of_a_modem_run(run):
     assert "BC action error" in table and "demo-latent drift" in table and "Q(demo)" in table
 
 
+def test_the_rollouts_are_the_planners_where_validation_deployed_the_bc_policy(run, tmp_path):
+    """A validated run (remedies=validated-best) whose evaluation acts with the BC policy: the
+    diagnosis's rollouts still plan (they are the planner's statistics), as ``modem eval
+    controller=planner`` does."""
+    from dataclasses import replace
+
+    from modem.runlog import read_config
+
+    validated = tmp_path / "validated"
+    cfg = replace(read_config(run), run_dir=str(validated), handover_validation=2,
+                  mix_steps=200, bc_centre_std=0.0)  # fmt: skip
+    save_config(cfg, validated)
+    state = load_checkpoint(run / "checkpoint.pt")
+    state.pop("handover_gate", None)  # nothing validated yet: evaluation acts with BC
+    torch.save(state, validated / "checkpoint.pt")
+    result = diagnose(validated, states=10, episodes=1, log=lambda _: None)
+    assert result["rollout_states"] == 100  # one planned episode of mw-reach
+    assert set(result["planner_rollouts"]) == STATS
+
+
 def test_latent_drift_of_the_phase_1_model_against_itself_is_zero(run, phase_1_checkpoint):
     z = torch.randn(10, 8)
     assert latent_drift(z, z) == 0.0

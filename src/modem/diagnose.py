@@ -10,7 +10,8 @@ Four groups of numbers, all from the checkpoint and the run's demos (docs/traini
    observations.
 3. Planner statistics (:attr:`MPPIPlanner.last_stats`, means) on a sample of demo states,
    planned as one batch with ``first=True`` and no noise, and on the states of
-   evaluation-like rollouts (the evaluation seeds, ``eval_mode=True``).
+   evaluation-like rollouts (the evaluation seeds, ``eval_mode=True``) of the planner, also
+   where the run's validation deployed the BC policy (as ``modem eval controller=planner``).
 4. On the sampled demo states, min(Q1, Q2) of the current model on the current latent for the
    demo action, the planned action, the policy's action and the phase-1 BC model's action; the
    predicted reward of the demo and of the planned action; the share of states where the demo
@@ -32,6 +33,7 @@ import numpy as np
 import torch
 
 from modem.agent.buffer import stack_indices
+from modem.agent.handover import ValidationHandover
 from modem.demos.format import DemoSet
 from modem.errors import ModemUserError
 
@@ -233,6 +235,8 @@ def diagnose(path: Path, states: int = 512, episodes: int = 2, log=None) -> dict
     if bc is not None and z_bc is not None:
         result["q_bc"] = float(min_q(model, zs, bc.pi(z_bc[pick_t]).float()).mean())
 
+    if agent.gate is not None:  # validation may have deployed the BC policy: plan anyway
+        agent.gate = ValidationHandover(forced="planner")
     recorder = _RecordingAgent(agent)
     successes: list[float] = []
     returns: list[float] = []
