@@ -208,7 +208,6 @@ def test_update_with_frozen_encoder_and_policy_trains_only_the_rest():
         ({"mix_start": -5, "mix_steps": 10}, "mix_start=-5 is not allowed"),
         ({"algo": "tdmpc", "demos": 0, "ibrl": True}, "ibrl need(s) the BC policy of phase 1"),
         ({"algo": "tdmpc-demos", "freeze_pretrain": True}, "freeze_pretrain need(s)"),
-        ({"algo": "tdmpc", "demos": 0, "freeze_encoder": True}, "freeze_encoder need(s)"),
         ({"algo": "tdmpc-demos", "bc_weight": 0.4}, "bc_weight > 0 needs demo batches"),
         ({"mix_unit": "hour"}, "mix_unit='hour' is not allowed"),
         ({"handover_validation": -1}, "handover_validation=-1 is not allowed"),
@@ -318,36 +317,22 @@ def test_remedies_anchored_sets_the_bundle_under_your_own_settings():
 TINY = {**TINY_RUN, "eval_episodes": 2}
 
 
-def _weights_before_and_after(run_dir, phase_3_updates: int = 0, **settings):
-    """A tiny run's model weights right after phase 1 (BC) and after phase 2 plus
-    ``phase_3_updates`` of phase 3's updates."""
+def test_freeze_pretrain_keeps_the_bc_policy_through_phase_2(tmp_path, demo_cache):
     from tqdm import tqdm
 
     from modem.trainer import Trainer
 
-    trainer = Trainer(TrainConfig(**TINY, **settings), run_dir)
+    trainer = Trainer(TrainConfig(**TINY, freeze_pretrain=True), tmp_path / "r")
     trainer.phase_1_pretrain_policy()
     bc = {k: v.clone() for k, v in trainer.agent.model.state_dict().items()}
     with tqdm(disable=True) as bar:
         trainer.phase_2_seed(bar)
-    if phase_3_updates:
-        trainer.updates(phase_3_updates, trainer.cfg.seed_steps)
-    return bc, trainer.agent.model.state_dict()
-
-
-def test_freeze_pretrain_keeps_the_bc_policy_through_phase_2(tmp_path, demo_cache):
-    bc, after = _weights_before_and_after(tmp_path / "r", freeze_pretrain=True)
+    after = trainer.agent.model.state_dict()
     for k, v in bc.items():
         assert torch.equal(after[k], v) == k.startswith(("encoder.", "policy.")), k
     # so the policy after phase 2 evaluates exactly as the BC policy did
     saved = torch.load(tmp_path / "r" / "checkpoint.pt", weights_only=True)
     assert all(torch.equal(saved["bc_model"][k], v) for k, v in bc.items())
-
-
-def test_freeze_encoder_keeps_phase_1s_encoder_in_phases_2_and_3(tmp_path, demo_cache):
-    bc, after = _weights_before_and_after(tmp_path / "r", phase_3_updates=3, freeze_encoder=True)
-    for k, v in bc.items():  # the encoder as BC left it; the policy and the model trained
-        assert torch.equal(after[k], v) == k.startswith("encoder."), k
 
 
 def test_an_anchored_run_trains_logs_and_resumes(tmp_path, demo_cache):

@@ -168,8 +168,7 @@ class Trainer(Runner):
         updates in phase 2 (``pretrain``), ``updates_per_step`` per interaction step of the
         ``count`` steps from ``step`` in phase 3 (the demo share follows the step).
         ``pretrain`` with ``freeze_pretrain``: encoder and policy stay as BC left them
-        (MoDem-V2 ``freeze_bc``); with ``freeze_encoder`` the encoder stays as phase 1 left it
-        in every update."""
+        (MoDem-V2 ``freeze_bc``)."""
         frozen = pretrain and self.cfg.freeze_pretrain
         per_step = 1 if pretrain else self.cfg.updates_per_step
         logs: dict[str, float] = {}
@@ -186,10 +185,7 @@ class Trainer(Runner):
             )
             n_demo = len(idx.get("demos", ()))
             priorities, logs = self.agent.update(
-                batch,
-                n_demo=n_demo,
-                train_encoder=not (frozen or self.cfg.freeze_encoder),
-                train_policy=not frozen,
+                batch, n_demo=n_demo, train_encoder=not frozen, train_policy=not frozen
             )
             self.check_finite(logs, at)
             if "demos" in idx:

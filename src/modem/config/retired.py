@@ -45,6 +45,10 @@ RETIRED_SETTINGS: dict[str, tuple[Any, str]] = {
     # anchored-guard): 3-seed means 0.10-0.15 below BC in real held-out runs (issue 47;
     # docs/studies/2026-12-24-record-guard.md)
     "handover_guard": (0, "on 2026-12-24, the day it was made (issue 47: it fell below BC)"),
+    # the encoder held as phase 1 left it: a probe of the pixel critic; its planner stayed
+    # below the BC policy as the learned encoder's did (issue 48;
+    # docs/studies/2026-12-24-image-study.md)
+    "freeze_encoder": (False, "on 2026-12-24, after its one probe run (issue 48)"),
 }
 
 _EVIDENCE: dict[str, Any] = {"handover_evidence": True, "bc_noise": 0.05, "handover_bc_all": True}

@@ -180,9 +180,6 @@ class TrainConfig:
     copy_target_after_bc: bool = True  # False reproduces the reference (random target encoder)
     freeze_pretrain: bool = False  # phase-2 model pretraining leaves encoder + policy as BC
     # left them (MoDem-V2 freeze_bc / unfreeze_online); they train again in phase 3
-    freeze_encoder: bool = False  # the encoder stays as phase 1's BC trained it, in phases 2
-    # and 3 (the rest of the model and the policy train on its latents; a probe of what fails
-    # on pixels, docs/studies/2026-12-24-image-study.md)
     plan_centre: str = "zero"  # zero (TD-MPC: N(mean, 2) + 5% policy) | policy (MoDem-V2:
     # every planner sample starts as a policy rollout with noise plan_centre_std)
     plan_centre_std: float = 0.1  # MoDem-V2 scripts' min_std
@@ -484,8 +481,7 @@ def check_anchor(cfg: TrainConfig) -> None:
     )
     p = phases(cfg)
     needs_bc = [k for k, on in (("ibrl", cfg.ibrl), ("mix_steps", cfg.mix_steps > 0),
-                                ("freeze_pretrain", cfg.freeze_pretrain),
-                                ("freeze_encoder", cfg.freeze_encoder)) if on]  # fmt: skip
+                                ("freeze_pretrain", cfg.freeze_pretrain)) if on]  # fmt: skip
     if needs_bc and not p.bc_init:
         raise ModemUserError(
             f"{', '.join(needs_bc)} need(s) the BC policy of phase 1 as the agent's start "
