@@ -105,7 +105,9 @@ def test_an_archived_run_of_a_retired_bundle_still_reports(tmp_path):
 
 def test_a_run_with_retired_settings_evaluates_and_refuses_to_resume(tmp_path, demo_cache):
     """A run whose config.yaml carries retired settings (as one made before 2026-12-23 does):
-    modem eval evaluates it, saying what it ignores; resuming it refuses in one line."""
+    modem eval and modem diagnose read it, saying what they ignore; resuming it refuses in one
+    line."""
+    from modem.diagnose import diagnose
     from modem.entry import evaluate_checkpoint, train
 
     cfg = TrainConfig(**{**TINY_RUN, "steps": 200}, run_dir=str(tmp_path / "r"))
@@ -115,6 +117,9 @@ def test_a_run_with_retired_settings_evaluates_and_refuses_to_resume(tmp_path, d
     lines: list[str] = []
     result = evaluate_checkpoint(run, episodes=1, log=lines.append)
     assert 0.0 <= result["success"] <= 1.0
+    assert any("used mix_draw, conservative, retired since" in line for line in lines)
+    lines.clear()
+    assert diagnose(run, states=10, episodes=0, log=lines.append)["step"] == 200
     assert any("used mix_draw, conservative, retired since" in line for line in lines)
     with pytest.raises(ModemUserError, match="used mix_draw, a setting retired on 2026-12-23"):
         train(TrainConfig(resume=str(run)), log=lambda _: None)

@@ -158,7 +158,7 @@ def _load(path: Path):
         raise ModemUserError(f"no run directory or checkpoint at {path}")
     run_dir = path.parent if path.is_file() else path
     ckpt = path if path.is_file() else path / "checkpoint.pt"
-    cfg = read_config(run_dir)
+    cfg = read_config(run_dir, retired="drop")  # diagnosing a run never runs it again
     if cfg.algo not in ALGOS:
         raise ModemUserError(
             f"modem diagnose reads MoDem / TD-MPC runs (algo {', '.join(ALGOS)}); "
@@ -177,8 +177,10 @@ def diagnose(path: Path, states: int = 512, episodes: int = 2, log=None) -> dict
     """Diagnose the checkpoint at ``path`` (a run directory or a checkpoint file) on its demos:
     prints a table, writes ``diagnose-<step>.json`` into the run directory, returns the dict."""
     from modem.agent.build import build_eval_agent
+    from modem.config.retired import used_retired
     from modem.config.train import derive
     from modem.demos.training import load_training_demos
+    from modem.runlog import saved_config
     from modem.runner import _write, eval_episodes, make_eval_envs, pick_device
 
     log = _write if log is None else log
@@ -187,6 +189,10 @@ def diagnose(path: Path, states: int = 512, episodes: int = 2, log=None) -> dict
     if episodes < 0:
         raise ModemUserError(f"episodes={episodes} is not allowed; use 0 or more")
     cfg, state, run_dir, ckpt = _load(Path(path))
+    retired = used_retired(saved_config(run_dir))
+    if retired:
+        log(f"note: {run_dir} used {', '.join(retired)}, retired since (modem.config.retired): "
+            "it is diagnosed as the same method without them")  # fmt: skip
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
     envs = make_eval_envs(replace(cfg, eval_episodes=max(1, episodes)))
