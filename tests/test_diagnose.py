@@ -87,7 +87,7 @@ def test_diagnosis_of_a_modem_run(run):
 
 
 def test_the_rollouts_are_the_planners_where_validation_deployed_the_bc_policy(run, tmp_path):
-    """A validated run (remedies=validated-best) whose evaluation acts with the BC policy: the
+    """A validated run (handover_validation) whose evaluation acts with the BC policy: the
     diagnosis's rollouts still plan (they are the planner's statistics), as ``modem eval
     controller=planner`` does."""
     from dataclasses import replace
