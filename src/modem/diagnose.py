@@ -150,15 +150,15 @@ class _RecordingAgent:
 
 
 # -- the command -----------------------------------------------------------------------------
-def _load(path: Path):
+def _load(path: Path, log):
     """cfg, checkpoint state, run dir and checkpoint file of ``path`` (a run dir or a file)."""
-    from modem.runlog import load_checkpoint, read_config
+    from modem.runlog import load_checkpoint, read_config_to_look_at
 
     if not path.exists():
         raise ModemUserError(f"no run directory or checkpoint at {path}")
     run_dir = path.parent if path.is_file() else path
     ckpt = path if path.is_file() else path / "checkpoint.pt"
-    cfg = read_config(run_dir, retired="drop")  # diagnosing a run never runs it again
+    cfg, _ = read_config_to_look_at(run_dir, log, "diagnosed")
     if cfg.algo not in ALGOS:
         raise ModemUserError(
             f"modem diagnose reads MoDem / TD-MPC runs (algo {', '.join(ALGOS)}); "
@@ -177,10 +177,8 @@ def diagnose(path: Path, states: int = 512, episodes: int = 2, log=None) -> dict
     """Diagnose the checkpoint at ``path`` (a run directory or a checkpoint file) on its demos:
     prints a table, writes ``diagnose-<step>.json`` into the run directory, returns the dict."""
     from modem.agent.build import build_eval_agent
-    from modem.config.retired import used_retired
     from modem.config.train import derive
     from modem.demos.training import load_training_demos
-    from modem.runlog import saved_config
     from modem.runner import _write, eval_episodes, make_eval_envs, pick_device
 
     log = _write if log is None else log
@@ -188,11 +186,7 @@ def diagnose(path: Path, states: int = 512, episodes: int = 2, log=None) -> dict
         raise ModemUserError(f"states={states} is not allowed; use 1 or more")
     if episodes < 0:
         raise ModemUserError(f"episodes={episodes} is not allowed; use 0 or more")
-    cfg, state, run_dir, ckpt = _load(Path(path))
-    retired = used_retired(saved_config(run_dir))
-    if retired:
-        log(f"note: {run_dir} used {', '.join(retired)}, retired since (modem.config.retired): "
-            "it is diagnosed as the same method without them")  # fmt: skip
+    cfg, state, run_dir, ckpt = _load(Path(path), log)
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
     envs = make_eval_envs(replace(cfg, eval_episodes=max(1, episodes)))

@@ -16,7 +16,7 @@ from typing import Any
 from modem.config.train import VIDEO_FORMATS, TrainConfig
 from modem.envs.workers import EnvWorkers
 from modem.errors import ModemUserError, Preempted
-from modem.runlog import load_checkpoint, read_config, run_lock, save_config, saved_config
+from modem.runlog import load_checkpoint, read_config, read_config_to_look_at, run_lock, save_config
 from modem.runner import (
     LAYOUTS,
     PREEMPT_SIGNALS,
@@ -211,16 +211,11 @@ def evaluate_checkpoint(
     from modem.agent.build import build_eval_agent
     from modem.agent.handover import ValidationHandover
     from modem.baselines import runner_class
-    from modem.config.retired import used_retired
     from modem.config.train import derive
 
     run_dir = path.parent if path.is_file() else path
     ckpt = path if path.is_file() else path / "checkpoint.pt"
-    cfg = read_config(run_dir, retired="drop")  # evaluating a run never runs it again
-    retired = used_retired(saved_config(run_dir))
-    if retired:
-        log(f"note: {run_dir} used {', '.join(retired)}, retired since (modem.config.retired): "
-            "it is evaluated as the same method without them")  # fmt: skip
+    cfg, retired = read_config_to_look_at(run_dir, log, "evaluated")
     state = load_checkpoint(ckpt)
     if video and "rgb" not in cfg.obs:
         raise ModemUserError(f"video=true needs an image run; {run_dir} has obs={cfg.obs}")

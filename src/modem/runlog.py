@@ -27,7 +27,7 @@ import platform
 import shutil
 import socket
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager, suppress
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -313,6 +313,23 @@ def read_config(run_dir: Path, retired: str = "refuse") -> TrainConfig:
     from modem.config.train import from_dict
 
     return from_dict(saved_config(run_dir), retired)
+
+
+def read_config_to_look_at(
+    run_dir: Path, log: Callable[[str], None], looked_at: str
+) -> tuple[TrainConfig, list[str]]:
+    """The config of a run that is only looked at (``modem eval``, ``modem diagnose``: never
+    run again) and the retired settings it used, dropped, with a note saying so
+    (``looked_at``: "evaluated", "diagnosed")."""
+    from modem.config.retired import used_retired
+    from modem.config.train import from_dict
+
+    saved = saved_config(run_dir)
+    retired = used_retired(saved)
+    if retired:
+        log(f"note: {run_dir} used {', '.join(retired)}, retired since (modem.config.retired): "
+            f"it is {looked_at} as the same method without them")  # fmt: skip
+    return from_dict(saved, retired="drop"), retired
 
 
 COMPLETE_FILE = "complete.json"
