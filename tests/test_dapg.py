@@ -290,7 +290,8 @@ def test_resume_repeats_the_uninterrupted_run(tmp_path, monkeypatch):
     resume_run(tmp_path / "cut")
     a = load_checkpoint(whole / "checkpoint.pt")
     b = load_checkpoint(tmp_path / "cut" / "checkpoint.pt")
-    assert a["progress"] == b["progress"] and a["iteration"] == b["iteration"] == 4
+    untimed = [{k: v for k, v in s["progress"].items() if k != "wall_s"} for s in (a, b)]
+    assert untimed[0] == untimed[1] and a["iteration"] == b["iteration"] == 4
     for key in ("policy", "baseline"):
         for name, tensor in a[key].items():
             assert torch.equal(tensor, b[key][name]), f"{key}.{name}"

@@ -264,7 +264,8 @@ def test_resume_after_a_crash_continues_to_the_same_result(point_demos, tmp_path
 
     a = torch.load(whole / "checkpoint.pt", weights_only=True)
     b = torch.load(cut / "checkpoint.pt", weights_only=True)
-    assert a["progress"] == b["progress"]
+    untimed = [{k: v for k, v in s["progress"].items() if k != "wall_s"} for s in (a, b)]
+    assert untimed[0] == untimed[1]
     for part in ("critic", "actor", "critic_target"):
         for (name, x), y in zip(a["agent"][part].items(), b["agent"][part].values(), strict=True):
             assert torch.equal(x, y), f"{part}.{name}"

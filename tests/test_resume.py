@@ -13,6 +13,7 @@ from dataclasses import replace
 from pathlib import Path
 
 import pytest
+import torch
 
 from modem.config.train import TrainConfig
 from modem.entry import resume_run, train
@@ -146,3 +147,26 @@ def test_killed_twice_in_a_row(point_demos, uninterrupted, tmp_path, monkeypatch
             continue_run(cfg)
     continue_run(cfg)
     assert (eval_steps(Path(cfg.run_dir)), train_rows(Path(cfg.run_dir))) == uninterrupted["modem"]
+
+
+def test_wall_seconds_go_on_across_a_resume(point_demos, tmp_path, monkeypatch):
+    """eval.csv's wall_s counts the run's time over its processes: a resumed run goes on from
+    the wall seconds its checkpoint saved (here set to 10,000, as after a long first process),
+    not from 0."""
+    cfg = config(point_demos, tmp_path, "modem")
+    with monkeypatch.context() as m:
+        kill_after(m, "evaluation", 4)  # at step 120, in phase 3
+        with pytest.raises(Killed):
+            train(cfg, log=lambda _: None)
+    path = Path(cfg.run_dir) / "checkpoint.pt"
+    state = torch.load(path, weights_only=True)
+    saved_at = state["progress"]["step"]
+    assert 0 < saved_at < 120 and state["progress"]["wall_s"] > 0
+    state["progress"]["wall_s"] = 10_000.0
+    torch.save(state, path)
+    continue_run(cfg)
+    walls = [(int(r["step"]), float(r["wall_s"])) for r in rows(Path(cfg.run_dir) / "eval.csv")]
+    assert [w < 10_000 for s, w in walls if s <= saved_at] == [True, True]  # as they were
+    later = [w for s, w in walls if s > saved_at]
+    assert len(later) == 3 and 10_000 < later[0] <= later[-1] < 10_000 + 600
+    assert torch.load(path, weights_only=True)["progress"]["wall_s"] >= later[-1]

@@ -344,7 +344,7 @@ class Trainer(Runner):
         a = self.agent
         return {
             "config": to_dict(self.cfg),
-            "progress": vars(self.progress).copy(),
+            "progress": self.progress_state(),
             "model": a.model.state_dict(),
             "target": a.target.state_dict(),
             "optim": a.optim.state_dict(),

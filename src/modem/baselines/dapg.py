@@ -317,7 +317,7 @@ class DAPGRunner(Runner):
     def state_dict(self) -> dict[str, Any]:
         return {
             "config": to_dict(self.cfg),
-            "progress": vars(self.progress).copy(),
+            "progress": self.progress_state(),
             "policy": self.policy.state_dict(),
             "baseline": self.baseline.net.state_dict(),
             "baseline_optim": self.baseline.optim.state_dict(),

@@ -389,7 +389,7 @@ class FERMRunner(Runner):
     def state_dict(self) -> dict[str, Any]:
         return {
             "config": to_dict(self.cfg),
-            "progress": vars(self.progress).copy(),
+            "progress": self.progress_state(),
             "agent": self.agent.state_dict(),
             "torch_rng": torch.get_rng_state(),
             "numpy_rng": self.rng.bit_generator.state,
@@ -466,7 +466,7 @@ class FERMRunner(Runner):
         logs = means.result()
         logs["update_ms"] = 1000 * update_s / max(1, means.counts.get("critic_loss", 0))
         logs["updates"] = self.agent.updates
-        logs["wall_s"] = round(time.perf_counter() - self._start, 1)
+        logs["wall_s"] = round(self.wall_s(), 1)
         return ret, success, logs
 
     def phase_interact(self, bar) -> None:
