@@ -78,9 +78,10 @@ class Progress:
     # deployed controller: part of the budget) and the reported evaluation's episodes
     validation_steps: int = 0
     eval_steps: int = 0
-    # wall-clock seconds the run took up to this checkpoint, over every process that ran it
-    # (eval.csv's wall_s goes on from it after a resume; the killed process's time after its
-    # last checkpoint is not in it: those steps are redone, and counted as they are)
+    # wall-clock seconds the run took before this process, over every process that ran it up
+    # to the checkpoint it resumed from (a checkpoint saves the run's seconds so far here;
+    # eval.csv's wall_s goes on from it; the killed process's time after its last checkpoint
+    # is not in it: those steps are redone, and counted as they are)
     wall_s: float = 0.0
 
 
@@ -502,7 +503,6 @@ class Runner(ABC):
         )
         record_machine(run_dir, machine_record(self.device))
         self._start = time.perf_counter()
-        self._wall_before = 0.0  # the run's wall seconds before this process (resumed runs)
         self._steps_at_start = 0
         self.last_eval: dict[str, float] = {}
         self.stop_signal: int | None = None  # set by a PREEMPT_SIGNALS handler (entry.py)
@@ -725,12 +725,11 @@ class Runner(ABC):
     def wall_s(self) -> float:
         """Wall-clock seconds the run has taken so far, its earlier processes' included (up to
         the checkpoint this one resumed from)."""
-        return self._wall_before + time.perf_counter() - self._start
+        return self.progress.wall_s + time.perf_counter() - self._start
 
     def progress_state(self) -> dict[str, Any]:
         """``progress`` as a checkpoint saves it, with the run's wall seconds so far."""
-        self.progress.wall_s = round(self.wall_s(), 1)
-        return vars(self.progress).copy()
+        return {**vars(self.progress), "wall_s": round(self.wall_s(), 1)}
 
     def restore_progress(self, saved: dict[str, Any]) -> Progress:
         """A checkpoint's ``progress``; the run's wall seconds go on from its ``wall_s`` (0 in
@@ -738,7 +737,6 @@ class Runner(ABC):
         its validation and evaluation steps from eval.csv up to its last evaluation, as
         ``modem report`` reads such runs (modem.budget.budget_rows)."""
         progress = Progress(**saved)
-        self._wall_before = progress.wall_s
         if "validation_steps" in saved and "eval_steps" in saved:
             return progress
         from modem.budget import budget_rows, episode_length_of
