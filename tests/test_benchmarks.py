@@ -355,3 +355,63 @@ def test_guard_replay_holds_bc_until_the_planners_training_record_is_ahead(tmp_p
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert "anchored estimated" in proc.stdout and "| 0.70 / 0.70 |" in proc.stdout
     assert "0.40 / 0.40 | 0.70" in proc.stdout  # 2000 is not validated: left out
+
+
+def test_paired_anchored_evaluates_as_an_anchored_run_does(tmp_path, point_state_demos,
+                                                           monkeypatch):  # fmt: skip
+    """paired_anchored.py: a validated run's second evaluation, acting as remedies=anchored's,
+    gives a real anchored run's evaluations to the digit (the two train alike, draw for draw;
+    PointReach's dense returns differ from episode to episode), and the validated run itself
+    trains and evaluates as without it; ``export`` makes them a run folder modem report reads."""
+    import csv
+
+    from modem.config.train import TrainConfig, apply_preset
+    from modem.entry import train
+    from modem.report import read_run
+    from modem.trainer import Trainer
+    from tiny import TINY_RUN
+
+    monkeypatch.syspath_prepend(str(PROBES))
+    import paired_anchored
+
+    point = dict(task="gym:ModemTestPointReach-v0", demo_dir=point_state_demos,
+                 demo_source="scripted", steps=160, seed_steps=40, eval_every=40,
+                 eval_episodes=2, checkpoint_every=40, horizon_warmup=40,
+                 demo_fraction_steps=120)  # fmt: skip
+
+    def run(name: str, paired: bool = False, **settings) -> Path:
+        cfg = TrainConfig(**{**TINY_RUN, **point, **settings}, run_dir=str(tmp_path / name))
+        with monkeypatch.context() as patch:
+            if paired:
+                patch.setattr(Trainer, "evaluate", paired_anchored.evaluate_both)
+            return train(apply_preset(cfg, set(settings)), frozenset(settings),
+                         log=lambda _: None)  # fmt: skip
+
+    def rows(path: Path, *skip: str) -> list[dict[str, str]]:
+        with path.open() as f:
+            return [{k: v for k, v in r.items() if k not in skip} for r in csv.DictReader(f)]
+
+    def evals(path: Path) -> list[tuple[float, ...]]:
+        return [(float(r["step"]), float(r["success"]), float(r["return"]))
+                for r in rows(path) if r["phase"] != "bc"]  # fmt: skip
+
+    validated = {"remedies": "validated-best", "handover_validation": 2,
+                 "handover_validation_cost": "full"}  # fmt: skip
+    anchored, plain = run("anchored", remedies="anchored"), run("plain", **validated)
+    paired = run("sweep/paired", paired=True, **validated)
+    shadow = evals(paired / paired_anchored.ANCHORED_LOG)
+    assert len(shadow) == 4 and len({r[2] for r in shadow}) > 1
+    assert shadow == evals(anchored / "eval.csv")
+    timing = ("steps_per_s", "wall_s")
+    assert rows(paired / "train.csv", *timing) == rows(plain / "train.csv", *timing)
+    assert rows(paired / "eval.csv", *timing) == rows(plain / "eval.csv", *timing)
+    assert paired_anchored.export(tmp_path / "sweep", tmp_path / "out") == 0
+    read = read_run(tmp_path / "out" / "paired", x="interaction")
+    assert read is not None and read.config["remedies"] == "anchored"
+    assert list(read.steps) == [r[0] for r in shadow]  # its budget: training alone
+    column = 2 if read.metric == "return" else 1  # a gym: task is judged by its return
+    assert list(read.values) == [r[column] for r in shadow]
+    bc = next(r for r in rows(paired / "eval.csv") if r["phase"] == "bc")
+    assert read.bc_value == float(bc[read.metric])
+    assert "(benchmarks/probes/paired_anchored.py)" in (tmp_path / "out" / "paired" /
+                                                         "paired.txt").read_text()  # fmt: skip
