@@ -19,13 +19,15 @@ anchored run's evaluations, equal to the digit).
 
 ``export SWEEP OUT`` writes each such run's anchored evaluations as a run folder of its own
 under OUT (config.yaml: the run's, as ``remedies=anchored``; eval.csv: the run's BC evaluation,
-then anchored's; ``paired.txt`` names the run), which ``modem report`` reads beside the
-validated runs (anchored's total steps are its training steps: it validates nothing).
+then anchored's; machine.json: the run's; ``paired.txt`` names the run), which ``modem report``
+reads beside the validated runs (anchored's total steps are its training steps: it validates
+nothing).
 """
 
 from __future__ import annotations
 
 import csv
+import shutil
 import sys
 from pathlib import Path
 
@@ -107,6 +109,8 @@ def export(sweep: Path, out: Path) -> int:
             for r in bc[:1]:
                 writer.writerow({**r, "validation_steps": 0, "interaction_steps": 0})
             writer.writerows(by_step[s] for s in sorted(by_step))
+        if (run / "machine.json").is_file():  # the machine its training ran on
+            shutil.copy2(run / "machine.json", target / "machine.json")
         (target / "paired.txt").write_text(
             f"remedies=anchored's evaluations of the training of {run.resolve()}\n"
             "(benchmarks/probes/paired_anchored.py)\n"
