@@ -31,6 +31,25 @@ SPEED_ARGS = ["--baseline", "HEAD", "--sizes", "0", "--rounds", "1", "--repeats"
               "--batch", "16", "--threads", "1"]  # fmt: skip
 
 
+def in_process(script: str, args: list[str], capsys) -> subprocess.CompletedProcess:
+    """A probe's ``main(args)`` run in this process, as ``subprocess.run`` would give it (exit
+    code, stdout, stderr), without an interpreter start and torch import per call."""
+    import importlib
+
+    sys.path.insert(0, str(PROBES))
+    try:
+        module = importlib.import_module(Path(script).stem)
+        capsys.readouterr()
+        try:
+            code = module.main(args)
+        except SystemExit as stop:  # argparse's errors
+            code = stop.code if isinstance(stop.code, int) else 1
+    finally:
+        sys.path.remove(str(PROBES))
+    out = capsys.readouterr()
+    return subprocess.CompletedProcess(args, code, out.out, out.err)
+
+
 @pytest.mark.parametrize(
     ("script", "args", "table"),
     [
@@ -117,24 +136,24 @@ def test_gpu_check_dry_run_runs_every_part_on_the_cpu(tmp_path):
     assert "[modem train] peak GPU memory" in proc.stdout
 
 
-def test_controller_episodes_prints_a_table_per_run(tmp_path):
+def test_controller_episodes_prints_a_table_per_run(tmp_path, capsys):
     run = tmp_path / "sweep" / "seed=1"
     run.mkdir(parents=True)
     (run / "config.yaml").write_text("task: mw-reach\n")
     (run / "eval.csv").write_text("step,phase,success\n0,bc,0.5\n")
     (run / "train.csv").write_text("step,phase,episode_success,bc_episode\n"
                                    "100,interact,1.0,1.0\n200,interact,0.0,0.0\n")  # fmt: skip
-    script = str(PROBES / "controller_episodes.py")
-    proc = subprocess.run([sys.executable, script, str(tmp_path / "sweep"), "--window", "1000"],
-                          capture_output=True, text=True, timeout=120)  # fmt: skip
+    script = "controller_episodes.py"
+    proc = in_process(script, [str(tmp_path / "sweep"), "--window", "1000"], capsys)
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert "| 0-200 | 1.00 (1) | 0.00 (1) |" in proc.stdout
-    empty = subprocess.run([sys.executable, script, str(tmp_path / "none")],
-                           capture_output=True, text=True, timeout=120)  # fmt: skip
+    empty = in_process(script, [str(tmp_path / "none")], capsys)
     assert empty.returncode == 2 and "no run directory" in empty.stderr
 
 
-def test_value_trace_reads_q_back_from_the_policy_loss_and_marks_impossible_values(tmp_path):
+def test_value_trace_reads_q_back_from_the_policy_loss_and_marks_impossible_values(
+    tmp_path, capsys
+):
     run = tmp_path / "sweep" / "seed=1,task=adroit-door"
     run.mkdir(parents=True)
     (run / "config.yaml").write_text("task: adroit-door\nhorizon: 1\nbc_weight: 10.0\n")
@@ -146,9 +165,8 @@ def test_value_trace_reads_q_back_from_the_policy_loss_and_marks_impossible_valu
         "1000,interact,1.0,15.0,-20.0,-21.0\n"  # Q -10
         "1500,interact,3.0,-3.0,-2.0,-1.0\n"  # Q +2: above what -1/0 rewards allow
     )
-    script = str(PROBES / "value_trace.py")
-    proc = subprocess.run([sys.executable, script, str(tmp_path / "sweep"), "--window", "1000"],
-                          capture_output=True, text=True, timeout=120)  # fmt: skip
+    script = "value_trace.py"
+    proc = in_process(script, [str(tmp_path / "sweep"), "--window", "1000"], capsys)
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert "values allowed: [-100, 0]" in proc.stdout
     assert "| 0-1000 | 1.0 | -10.0 | -20.0 | -21.0 | 0.25 |" in proc.stdout
@@ -164,7 +182,7 @@ def validated_run(tmp_path: Path, eval_csv: str) -> Path:
     return run
 
 
-def test_validation_bias_averages_the_deployed_validation_minus_the_evaluation(tmp_path):
+def test_validation_bias_averages_the_deployed_validation_minus_the_evaluation(tmp_path, capsys):
     run = validated_run(
         tmp_path,
         "step,phase,success,validation_bc,validation_planner,deployed_planner,deployed_validation\n"
@@ -173,20 +191,17 @@ def test_validation_bias_averages_the_deployed_validation_minus_the_evaluation(t
         "2000,interact,0.60,0.40,0.90,1.0,0.90\n"  # kept: +0.30, the current one +0.30
         "3000,interact,0.70,0.40,0.50,1.0,0.90\n",  # still 2K's: +0.20; the current -0.20
     )
-    script = str(PROBES / "validation_bias.py")
-    proc = subprocess.run([sys.executable, script, str(tmp_path / "sweep")],
-                          capture_output=True, text=True, timeout=120)  # fmt: skip
+    script = "validation_bias.py"
+    proc = in_process(script, [str(tmp_path / "sweep")], capsys)
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert "| 1 | 2 | +0.250 | +0.050 |" in proc.stdout
-    proc = subprocess.run([sys.executable, script, str(run), "--after", "2000"],
-                          capture_output=True, text=True, timeout=120)  # fmt: skip
+    proc = in_process(script, [str(run), "--after", "2000"], capsys)
     assert "| 1 | 1 | +0.200 | -0.200 |" in proc.stdout
-    empty = subprocess.run([sys.executable, script, str(tmp_path / "none")],
-                           capture_output=True, text=True, timeout=120)  # fmt: skip
+    empty = in_process(script, [str(tmp_path / "none")], capsys)
     assert empty.returncode == 2 and "no run directory" in empty.stderr
 
 
-def test_validation_replay_keeps_bc_where_the_test_does_not_put_the_planner_ahead(tmp_path):
+def test_validation_replay_keeps_bc_where_the_test_does_not_put_the_planner_ahead(tmp_path, capsys):
     run = validated_run(
         tmp_path,
         "step,phase,success,validation_bc,validation_planner,deployed_planner\n"
@@ -195,9 +210,8 @@ def test_validation_replay_keeps_bc_where_the_test_does_not_put_the_planner_ahea
         "2000,interact,0.80,0.40,0.90,1.0\n"  # p = 0.001: the planner at any level
         "3000,interact,0.35,0.40,0.30,0.0\n",  # the run kept BC: its level at every one
     )
-    script = str(PROBES / "validation_replay.py")
-    proc = subprocess.run([sys.executable, script, str(tmp_path / "sweep"), "--alpha", "1", "0.2"],
-                          capture_output=True, text=True, timeout=120)  # fmt: skip
+    script = "validation_replay.py"
+    proc = in_process(script, [str(tmp_path / "sweep"), "--alpha", "1", "0.2"], capsys)
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert "1000 validation planner 0.45 / BC 0.40 p 0.500" in proc.stdout
     assert "replayed at alpha 1:0.20 0.2:0.35" in proc.stdout  # the test keeps BC's 0.35
@@ -205,14 +219,12 @@ def test_validation_replay_keeps_bc_where_the_test_does_not_put_the_planner_ahea
     assert "1: 1 / 1 / 0 | +0.100, -0.15" in proc.stdout  # 1K fell 0.15 below BC
     assert "0.2: 0 / 0 / 0 | +0.150, +0.00" in proc.stdout
     # --keep best: 2K's planner (0.90 in validation) stays deployed at 3K, with 2K's value
-    proc = subprocess.run([sys.executable, script, str(run), "--alpha", "0.2", "--keep", "best"],
-                          capture_output=True, text=True, timeout=120)  # fmt: skip
+    proc = in_process(script, [str(run), "--alpha", "0.2", "--keep", "best"], capsys)
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert "own 0.35 (BC) | replayed at alpha 0.2:0.80" in proc.stdout  # 3K
     assert "0.2: 0 / 0 / 0 | +0.300, +0.00 | 0.800 / 0.350" in proc.stdout
     # --by-task: modem report's tables over the curves replayed at that level
-    proc = subprocess.run([sys.executable, script, str(run), "--alpha", "1", "--by-task", "0.2"],
-                          capture_output=True, text=True, timeout=120)  # fmt: skip
+    proc = in_process(script, [str(run), "--alpha", "1", "--by-task", "0.2"], capsys)
     assert proc.returncode == 0, proc.stderr[-3000:]
     by_task = proc.stdout.split("replayed at alpha 0.2, 1 runs")[1]
     assert "| mw-reach | modem | 1000 | 1 | 0.35 |" in by_task  # the plain rule's 0.20 kept BC
@@ -220,27 +232,23 @@ def test_validation_replay_keeps_bc_where_the_test_does_not_put_the_planner_ahea
     # head start: BC 0.35, right after phase 2 0.35, lowest 0 below BC (at 1K), end 0.35
     head_start = "| mw-reach | modem | 1 | 0.35 | 0.35 | 0.35 | 0.35 | 0 | 1000 | 3000 | 0.35 |"
     assert head_start in by_task
-    bad = subprocess.run([sys.executable, script, str(run), "--alpha", "0"],
-                         capture_output=True, text=True, timeout=120)  # fmt: skip
+    bad = in_process(script, [str(run), "--alpha", "0"], capsys)
     assert bad.returncode == 2 and "--alpha values in (0, 1]" in bad.stderr
     # --bc-episodes: the BC policy's validation on 100 layouts, here 0.10 (its 20 said 0.40):
     # 1K's planner (0.45) is now ahead at 0.2 (p 0.0007), 3K's (0.30, p 0.03) too, where the
     # run kept BC: unknown
     wide = {"episodes": 100, "layouts": "validation", "success": 0.10, "return": -95.0}
     (run / "validation-bc-100.json").write_text(json.dumps(wide))
-    proc = subprocess.run([sys.executable, script, str(run), "--alpha", "0.2", "--bc-episodes",
-                           "100"], capture_output=True, text=True, timeout=120)  # fmt: skip
+    proc = in_process(script, [str(run), "--alpha", "0.2", "--bc-episodes", "100"], capsys)
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert "1000 validation planner 0.45 / BC 0.10 p 0.001" in proc.stdout
     assert "replayed at alpha 0.2:0.20" in proc.stdout and "alpha 0.2:?" in proc.stdout
     assert "0.2: 1 / 1 / 1 | +0.150, -0.15" in proc.stdout  # 1K, 2K known; 3K unknown
     args = [str(run), "--alpha", "0.2", "--bc-episodes", "100", "--by-task", "0.2"]
-    proc = subprocess.run([sys.executable, script, *args], capture_output=True, text=True,
-                          timeout=120)  # fmt: skip
+    proc = in_process(script, args, capsys)
     assert "alpha 0.2: no run is known at this level" in proc.stdout  # 3K is unknown there
     (run / "validation-bc-100.json").unlink()  # and no checkpoint to measure it on
-    proc = subprocess.run([sys.executable, script, str(run), "--bc-episodes", "100"],
-                          capture_output=True, text=True, timeout=120)  # fmt: skip
+    proc = in_process(script, [str(run), "--bc-episodes", "100"], capsys)
     assert proc.returncode == 2 and "no validation-bc-100.json and no checkpoint" in proc.stdout
     assert "no validation columns" not in proc.stdout  # one reason, the right one
 
@@ -316,7 +324,7 @@ def test_the_anchored_estimate_mixes_the_planners_validation_by_the_clock(tmp_pa
     assert estimate.values == pytest.approx([0.4, 0.5 * 0.8 + 0.5 * 0.4, 1.0])
 
 
-def test_guard_replay_holds_bc_until_the_planners_training_record_is_ahead(tmp_path):
+def test_guard_replay_holds_bc_until_the_planners_training_record_is_ahead(tmp_path, capsys):
     """guard_replay.py replays remedies=anchored-guard's rule over an anchored run: the BC level
     where the guard holds, the run's own evaluation where it does not; over a keep=best run,
     anchored's evaluation is estimated from the planner's validation."""
@@ -334,9 +342,8 @@ def test_guard_replay_holds_bc_until_the_planners_training_record_is_ahead(tmp_p
         "step,phase,episode_success,bc_episode\n500,seed,1.0,\n"
         + "".join(f"{s},interact,{float(ok)},{float(bc)}\n" for s, ok, bc in episodes)
     )
-    script = str(PROBES / "guard_replay.py")
-    proc = subprocess.run([sys.executable, script, str(tmp_path / "sweep"), "--min-seeds", "1"],
-                          capture_output=True, text=True, timeout=120)  # fmt: skip
+    script = "guard_replay.py"
+    proc = in_process(script, [str(tmp_path / "sweep"), "--min-seeds", "1"], capsys)
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert "anchored exact" in proc.stdout
     assert "| mw-reach | 1 | 0.40 | 0.40 / 0.40 | 0.40 / 0.40 | 0.20 / 0.40 | 0.70 / 0.70 |" in (
@@ -350,8 +357,7 @@ def test_guard_replay_holds_bc_until_the_planners_training_record_is_ahead(tmp_p
         "step,phase,success,validation_planner\n0,bc,0.40,\n1000,seed,0.40,\n"
         "2000,interact,0.40,\n3000,interact,0.40,0.85\n"
     )
-    proc = subprocess.run([sys.executable, script, str(anchored)], capture_output=True,
-                          text=True, timeout=120)  # fmt: skip
+    proc = in_process(script, [str(anchored)], capsys)
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert "anchored estimated" in proc.stdout and "| 0.70 / 0.70 |" in proc.stdout
     assert "0.40 / 0.40 | 0.70" in proc.stdout  # 2000 is not validated: left out
