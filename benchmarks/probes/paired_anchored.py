@@ -34,6 +34,7 @@ from pathlib import Path
 from omegaconf import OmegaConf
 
 from modem.agent.handover import ValidationHandover
+from modem.runlog import CsvLog
 from modem.runner import eval_episodes, eval_width, summarize
 from modem.trainer import Trainer
 
@@ -66,21 +67,10 @@ def evaluate_both(self: Trainer, step: int, phase: str, *, plan: bool = True) ->
                     **summarize("success", successes), **summarize("return", returns),
                     "episodes": len(successes), "validation_steps": 0,
                     "interaction_steps": step}  # fmt: skip
-        path = self.run_dir / ANCHORED_LOG
-        new = not path.exists()
-        with path.open("a", newline="") as f:
-            writer = csv.DictWriter(f, fieldnames=COLUMNS, extrasaction="ignore")
-            if new:
-                writer.writeheader()
-            writer.writerow(anchored)
+        CsvLog(self.run_dir / ANCHORED_LOG).write(anchored)  # as eval.csv is written
         self.print(f"anchored's evaluation at step {step}: success {anchored['success']:.2f}, "
                    f"return {anchored['return']:.1f}")  # fmt: skip
     return row
-
-
-def read_rows(path: Path) -> list[dict[str, str]]:
-    with path.open(newline="") as f:
-        return list(csv.DictReader(f))
 
 
 def export(sweep: Path, out: Path) -> int:
@@ -90,10 +80,9 @@ def export(sweep: Path, out: Path) -> int:
         print(f"no {ANCHORED_LOG} under {sweep}", file=sys.stderr)
         return 2
     for run in runs:
-        own = read_rows(run / "eval.csv")
-        bc = [r for r in own if r["phase"] == "bc"]
+        bc = [r for r in CsvLog(run / "eval.csv").rows() if r["phase"] == "bc"]
         by_step: dict[int, dict[str, str]] = {}
-        for r in read_rows(run / ANCHORED_LOG):  # rows redone after a resume: the last one
+        for r in CsvLog(run / ANCHORED_LOG).rows():  # rows redone after a resume: the last one
             by_step[int(float(r["step"]))] = r
         cfg = OmegaConf.load(run / "config.yaml")
         cfg.remedies = "anchored"
@@ -108,14 +97,14 @@ def export(sweep: Path, out: Path) -> int:
             writer.writeheader()
             for r in bc[:1]:
                 writer.writerow({**r, "validation_steps": 0, "interaction_steps": 0})
-            writer.writerows(by_step[s] for s in sorted(by_step))
+            steps = sorted(by_step)
+            writer.writerows(by_step[s] for s in steps)
         if (run / "machine.json").is_file():  # the machine its training ran on
             shutil.copy2(run / "machine.json", target / "machine.json")
         (target / "paired.txt").write_text(
             f"remedies=anchored's evaluations of the training of {run.resolve()}\n"
             "(benchmarks/probes/paired_anchored.py)\n"
         )
-        steps = sorted(by_step)
         last = by_step[steps[-1]]
         print(f"{target}: {len(steps)} evaluations, to step {steps[-1]} "
               f"(success {float(last['success']):.2f})")  # fmt: skip
